@@ -1,18 +1,30 @@
-"""Cross-correlations of plant input and output with the exogenous signal.
+"""Cross-correlations of plant input and output with the exogenous signal (docs/method.md §1).
 
-``R_sr(τ) = (1/N) Σ_t s(t+τ) r(t)ᵀ`` for ``s ∈ {u, y}`` and ``τ ∈ [τ0, τ1]`` (method.md step 1,
-paper eq. 5), after removing each segment's mean. Two estimators give the same numbers:
+``R_sq(τ) = Σ_pairs s(t+τ) q(t)ᵀ / n(τ)`` over lags ``τ ∈ [τ0, τ1]``, after removing each segment's
+mean, where ``n(τ)`` is the number (with forgetting: the weight) of the pairs ``τ`` apart that the
+data hold: each lag is normalised by its own pairs, so that records cut into short segments do not
+shrink the long lags (docs/method.md, "Support of the lag window"). The sequences kept:
+
+* ``R_ur``, ``R_yr`` — the method's input/output correlations with the excitation;
+* ``R_rr``, ``R_yy`` — the autocorrelations of the excitation and the output, which the data
+  judgement needs (feedback test: :mod:`servoid.core.judge`).
+
+Two estimators give the same numbers:
 
 * :func:`correlations` — batch, FFT, O(N log N).
 * :class:`CorrelationAccumulator` — streaming: blocks of any size, segments separated by gaps,
   optional exponential forgetting. It keeps *raw* additive pair sums per segment and centres them
   exactly when asked, so block boundaries never change the result beyond rounding. The raw sums
-  of a segment (:class:`RawSums`, :meth:`CorrelationAccumulator.raw_sums`) are public: the exact
-  sliding window of :mod:`servoid.core.sliding` adds and subtracts them.
+  (:class:`RawSums`) are public: the exact sliding windows of :mod:`servoid.core.sliding` add and
+  subtract them.
 
-Pair convention: a pair ``(s(t+τ), r(t))`` belongs to the block holding its *later* sample
+Pair convention: a pair ``(s(t+τ), q(t))`` belongs to the block holding its *later* sample
 ``max(t, t+τ)``; with forgetting factor ``λ`` it is weighted ``λ^(age of that later sample)``
 (the newest sample has weight 1). No pair spans a segment boundary.
+
+Precision: raw sums are taken of the samples minus a per-segment *shift* (its first sample), so
+a large operating point (a PWM of 1500 µs, an rpm of 20 000) costs no digits; centring is exact
+for any shift.
 """
 
 from __future__ import annotations
@@ -35,6 +47,9 @@ class Correlations:
     lags : (L,) int64 — consecutive lags ``τ0 … τ1`` [samples]
     r_ur : (L, n_u, n_r) float64 — ``R_ur(τ)``
     r_yr : (L, n_y, n_r) float64 — ``R_yr(τ)``
+    r_rr : (L, n_r, n_r) float64 — ``R_rr(τ)`` (``R_rr(−τ) = R_rr(τ)ᵀ``)
+    r_yy : (L, n_y, n_y) float64 — ``R_yy(τ)``
+    pairs : (L,) float64 — weight of the pairs behind each lag (their count without forgetting)
     var_r, var_u, var_y : (n_r,), (n_u,), (n_y,) float64 — zero-lag variances (centred)
     mean_r, mean_u, mean_y : (n_r,), (n_u,), (n_y,) float64 — (weighted) means over the window
     weight : float — effective number of samples ``Σ λ^age`` (= samples without forgetting)
@@ -46,6 +61,9 @@ class Correlations:
     lags: np.ndarray
     r_ur: np.ndarray
     r_yr: np.ndarray
+    r_rr: np.ndarray
+    r_yy: np.ndarray
+    pairs: np.ndarray
     var_r: np.ndarray
     var_u: np.ndarray
     var_y: np.ndarray
@@ -61,6 +79,15 @@ class Correlations:
     def tau0(self) -> int:
         return int(self.lags[0])
 
+    @property
+    def tau1(self) -> int:
+        return int(self.lags[-1])
+
+    @property
+    def channels(self) -> tuple[int, int, int]:
+        """``(n_r, n_u, n_y)``."""
+        return self.r_ur.shape[2], self.r_ur.shape[1], self.r_yr.shape[1]
+
     def at(self, tau0: int, tau1: int) -> "Correlations":
         """The sub-window ``[tau0, tau1]`` of these lags."""
         if tau0 < self.lags[0] or tau1 > self.lags[-1] or tau1 < tau0:
@@ -68,9 +95,9 @@ class Correlations:
                 f"lag window [{tau0}, {tau1}] is not inside [{self.lags[0]}, {self.lags[-1]}]"
             )
         k = slice(tau0 - int(self.lags[0]), tau1 - int(self.lags[0]) + 1)
-        return Correlations(self.lags[k], self.r_ur[k], self.r_yr[k], self.var_r, self.var_u, self.var_y,
-                            self.mean_r, self.mean_u, self.mean_y, self.weight, self.samples,
-                            self.segments, self.ts)
+        return Correlations(self.lags[k], self.r_ur[k], self.r_yr[k], self.r_rr[k], self.r_yy[k], self.pairs[k],
+                            self.var_r, self.var_u, self.var_y, self.mean_r, self.mean_u, self.mean_y,
+                            self.weight, self.samples, self.segments, self.ts)
 
 
 def _check_lags(tau0: int, tau1: int) -> np.ndarray:
@@ -79,18 +106,52 @@ def _check_lags(tau0: int, tau1: int) -> np.ndarray:
     return np.arange(int(tau0), int(tau1) + 1, dtype=np.int64)
 
 
+@dataclass(frozen=True, slots=True)
+class Layout:
+    """Where ``r``, ``u``, ``y`` sit in a row ``[r | u | y]`` (the wire order) and in the sums.
+
+    Raw sums pair ``s = [u, y, r, 1]`` (leading index) with ``q = [r, y, 1]`` (trailing index).
+    """
+
+    n_r: int
+    n_u: int
+    n_y: int
+
+    @property
+    def width(self) -> int:
+        return self.n_r + self.n_u + self.n_y
+
+    @property
+    def n_s(self) -> int:
+        return self.n_u + self.n_y + self.n_r
+
+    @property
+    def n_q(self) -> int:
+        return self.n_r + self.n_y
+
+    @property
+    def s_rows(self) -> np.ndarray:
+        """Row indices of ``[u, y, r]`` in ``[r | u | y]``."""
+        return np.r_[self.n_r:self.width, 0:self.n_r]
+
+    @property
+    def q_rows(self) -> np.ndarray:
+        """Row indices of ``[r, y]`` in ``[r | u | y]``."""
+        return np.r_[0:self.n_r, self.n_r + self.n_u:self.width]
+
+
 def _xcorr(p_spec: np.ndarray, q_spec: np.ndarray, n: int, lags: np.ndarray) -> np.ndarray:
     """``c[τ, i, j] = Σ_t p_i(t+τ) q_j(t)`` from spectra ``(n_p, n_freq)``, ``(n_q, n_freq)``."""
     cross = p_spec[:, None, :] * np.conj(q_spec[None, :, :])
     return sfft.irfft(cross, n, axis=-1)[:, :, lags % n].transpose(2, 0, 1)
 
 
-def _pair_sums(s: np.ndarray, r: np.ndarray, lags: np.ndarray, hist: int,
+def _pair_sums(s: np.ndarray, q: np.ndarray, lags: np.ndarray, hist: int,
                weights: np.ndarray | None, workers: int | None = None) -> np.ndarray:
-    """Sums over pairs whose later sample index is ``>= hist`` of ``w[later] s(t+τ) r(t)ᵀ``.
+    """Sums over pairs whose later sample index is ``>= hist`` of ``w[later] s(t+τ) q(t)ᵀ``.
 
     Channel-first (contiguous rows make the FFTs several times faster): ``s (n_s, M)``,
-    ``r (n_r, M)``; returns ``(L, n_s, n_r)``. ``weights (M,)`` (zero before ``hist``) or ``None``
+    ``q (n_q, M)``; returns ``(L, n_s, n_q)``. ``weights (M,)`` (zero before ``hist``) or ``None``
     for weight 1.
     """
     m = s.shape[1]
@@ -101,16 +162,16 @@ def _pair_sums(s: np.ndarray, r: np.ndarray, lags: np.ndarray, hist: int,
         return sfft.rfft(x, n, axis=-1, workers=workers)
 
     if weights is None:
-        out = _xcorr(spec(s), spec(r), n, lags)
+        out = _xcorr(spec(s), spec(q), n, lags)
         if hist:
-            out -= _pair_sums(s[:, :hist], r[:, :hist], lags, 0, None)
+            out -= _pair_sums(s[:, :hist], q[:, :hist], lags, 0, None)
         return out
     later_s = lags >= 0
-    out = np.empty((len(lags), s.shape[0], r.shape[0]))
+    out = np.empty((len(lags), s.shape[0], q.shape[0]))
     if later_s.any():
-        out[later_s] = _xcorr(spec(weights * s), spec(r), n, lags[later_s])
+        out[later_s] = _xcorr(spec(weights * s), spec(q), n, lags[later_s])
     if (~later_s).any():
-        out[~later_s] = _xcorr(spec(s), spec(weights * r), n, lags[~later_s])
+        out[~later_s] = _xcorr(spec(s), spec(weights * q), n, lags[~later_s])
     return out
 
 
@@ -125,181 +186,218 @@ def _check_forgetting(forgetting: float | None) -> None:
         raise DataShapeError(f"forgetting must be in (0, 1], got {forgetting}")
 
 
-def correlations(signals: Signals, tau0: int, tau1: int, *, forgetting: float | None = None,
-                 workers: int | None = None) -> Correlations:
-    """Batch estimate of ``R_ur``, ``R_yr`` over lags ``[tau0, tau1]`` (FFT, per-segment means removed).
-
-    With ``forgetting`` λ, sample ``k`` of ``N`` (segments concatenated) weighs ``λ^(N-1-k)`` on the
-    later sample of each pair, exactly as :class:`CorrelationAccumulator` does. ``workers`` is
-    passed to ``scipy.fft`` (``-1``: all cores; default one).
-    """
-    _check_forgetting(forgetting)
-    lags = _check_lags(tau0, tau1)
-    n_r, n_u, n_y = signals.r.shape[1], signals.u.shape[1], signals.y.shape[1]
-    w_all = _forgetting_weights(signals.n_samples, forgetting)
-    sums = np.zeros((len(lags), n_u + n_y, n_r))
-    sq_s, sq_r, weight = np.zeros(n_u + n_y), np.zeros(n_r), 0.0
-    sum_s, sum_r = np.zeros(n_u + n_y), np.zeros(n_r)
-    bounds = signals.segment_bounds()
-    s_all = np.vstack([signals.u.T, signals.y.T])  # channel-first copies
-    r_all = np.ascontiguousarray(signals.r.T)
-    for start, stop in bounds:
-        s, r = s_all[:, start:stop], r_all[:, start:stop]
-        w = None if w_all is None else w_all[start:stop]
-        wsum = float(stop - start) if w is None else float(w.sum())
-        if wsum == 0:
-            continue
-        seg_sum_s, seg_sum_r = (s.sum(axis=1), r.sum(axis=1)) if w is None else (s @ w, r @ w)
-        sum_s += seg_sum_s
-        sum_r += seg_sum_r
-        if w is None:
-            s, r = s - (seg_sum_s / wsum)[:, None], r - (seg_sum_r / wsum)[:, None]
-            sq_s += np.einsum("ik,ik->i", s, s)
-            sq_r += np.einsum("ik,ik->i", r, r)
-        else:
-            s = s - (seg_sum_s / wsum)[:, None]
-            r = r - (seg_sum_r / wsum)[:, None]
-            sq_s += np.einsum("k,ik,ik->i", w, s, s)
-            sq_r += np.einsum("k,ik,ik->i", w, r, r)
-        sums += _pair_sums(s, r, lags, 0, w, workers=workers)
-        weight += wsum
-    return _normalise(lags, sums, sq_s, sq_r, sum_s, sum_r, weight, signals.n_samples, len(bounds), n_u,
-                      signals.ts)
-
-
-def _normalise(lags, sums, sq_s, sq_r, sum_s, sum_r, weight, samples, segments, n_u, ts) -> Correlations:
-    scale = 1.0 / weight if weight > 0 else 0.0
-    rr = sums * scale
-    var_s, mean_s = sq_s * scale, sum_s * scale
-    arrays = [lags, rr[:, :n_u], rr[:, n_u:], sq_r * scale, var_s[:n_u], var_s[n_u:], sum_r * scale,
-              mean_s[:n_u], mean_s[n_u:]]
-    for a in arrays:
-        a.setflags(write=False)
-    return Correlations(*arrays, weight=float(weight), samples=int(samples), segments=int(segments),
-                        ts=float(ts))
-
-
-def combine_correlations(parts) -> Correlations:
-    """Correlations of the union of disjoint data windows, from each window's :class:`Correlations`.
-
-    The sums behind the estimates are additive: ``R = Σ_i w_i R_i / Σ_i w_i`` (``w_i`` = each part's
-    ``weight``), and likewise the variances and means; ``samples``, ``segments`` and ``weight`` add
-    up. Each part keeps its own centring, so the result equals :func:`correlations` of the parts
-    concatenated as separate segments (no pair spans two parts). Used for leave-one-out
-    (jackknife) estimates over segments. All parts must share lags, channel counts and ``ts``.
-    """
-    parts = list(parts)
-    if not parts:
-        raise DataShapeError("combine_correlations needs at least one part")
-    first = parts[0]
-    for p in parts[1:]:
-        if not np.array_equal(p.lags, first.lags) or p.r_ur.shape != first.r_ur.shape \
-                or p.r_yr.shape != first.r_yr.shape:
-            raise DataShapeError("correlation parts must share lags and channel counts")
-        if p.ts != first.ts:
-            raise DataShapeError(f"correlation parts have different ts ({p.ts} vs {first.ts})")
-    w = np.array([p.weight for p in parts], dtype=float)
-
-    def wsum(name):
-        return sum(wi * getattr(p, name) for wi, p in zip(w, parts))
-
-    sums = np.concatenate([wsum("r_ur"), wsum("r_yr")], axis=1)
-    sq_s = np.concatenate([wsum("var_u"), wsum("var_y")])
-    sum_s = np.concatenate([wsum("mean_u"), wsum("mean_y")])
-    return _normalise(first.lags.copy(), sums, sq_s, wsum("var_r"), sum_s, wsum("mean_r"), float(w.sum()),
-                      sum(p.samples for p in parts), sum(p.segments for p in parts), first.r_ur.shape[1], first.ts)
-
-
 def _as_block(values) -> np.ndarray:
     """``(B,)`` or ``(B, k)`` → float64 ``(B, k)`` (an empty block stays empty)."""
     arr = np.asarray(values, dtype=np.float64)
     return arr[:, None] if arr.ndim == 1 else arr
 
 
-def _centre(pairs: np.ndarray, sq_s: np.ndarray, sq_r: np.ndarray,
-            zero_lag: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
-    """Centre raw sums of one segment with its own weighted means (the one centring of this module).
-
-    Returns ``Σ w (s−m_s)(r−m_r)ᵀ`` per lag ``(L, n_s, n_r)``, the centred squares and the weight.
-    """
-    p = pairs
-    weight = p[zero_lag, -1, -1]
-    if weight <= 0:
-        return np.zeros_like(p[:, :-1, :-1]), np.zeros_like(sq_s), np.zeros_like(sq_r), 0.0
-    sum_s, sum_r = p[zero_lag, :-1, -1], p[zero_lag, -1, :-1]
-    m_s, m_r = sum_s / weight, sum_r / weight
-    a_s, a_r, n_tau = p[:, :-1, -1], p[:, -1, :-1], p[:, -1, -1]
-    c = (p[:, :-1, :-1] - a_s[:, :, None] * m_r[None, None, :] - m_s[None, :, None] * a_r[:, None, :]
-         + n_tau[:, None, None] * np.outer(m_s, m_r)[None])
-    return c, sq_s - sum_s * m_s, sq_r - sum_r * m_r, float(weight)
+def _extended(rows: np.ndarray, layout: Layout) -> tuple[np.ndarray, np.ndarray]:
+    """Channel-first ``rows (width, B)`` → ``s = [u, y, r, 1]``, ``q = [r, y, 1]``."""
+    ones = np.ones((1, rows.shape[1]))
+    return np.vstack([rows[layout.s_rows], ones]), np.vstack([rows[layout.q_rows], ones])
 
 
 @dataclass(frozen=True, slots=True, eq=False)
 class RawSums:
     """Raw (uncentred) weighted sums over a set of pairs of one segment; additive over disjoint sets.
 
-    Channels ``s = [u, y, 1]`` and ``r = [r, 1]`` (constant-one channels last), lags ``lo … hi`` with
-    ``lo = min(τ0, 0)``, ``hi = max(τ1, 0)`` (:meth:`CorrelationAccumulator.raw_sums`).
+    Channels ``s = [u, y, r, 1]`` and ``q = [r, y, 1]`` (constant-one channels last), samples minus the
+    segment's ``shift``, lags ``lo … hi`` with ``lo = min(τ0, 0)``, ``hi = max(τ1, 0)``.
 
     Attributes
     ----------
-    pairs : (L, n_s + 1, n_r + 1) float64 — ``Σ w s(t+τ) r(t)ᵀ`` per lag: ``pairs[τ, :-1, -1]`` sums
-        ``s``, ``pairs[τ, -1, :-1]`` sums ``r``, ``pairs[τ, -1, -1]`` sums the weights of the pairs
+    pairs : (L, n_s + 1, n_q + 1) float64 — ``Σ w s(t+τ) q(t)ᵀ`` per lag: ``pairs[τ, :-1, -1]`` sums
+        ``s``, ``pairs[τ, -1, :-1]`` sums ``q``, ``pairs[τ, -1, -1]`` sums the weights of the pairs
         (at lag 0: the sample sums and the weight)
-    sq_s : (n_s,) float64, sq_r : (n_r,) float64 — ``Σ w s²``, ``Σ w r²`` over the samples
+    sq : (n_s,) float64 — ``Σ w s²`` over the samples
     """
 
     pairs: np.ndarray
-    sq_s: np.ndarray
-    sq_r: np.ndarray
+    sq: np.ndarray
 
     @classmethod
-    def zeros(cls, n_lags: int, n_s: int, n_r: int) -> "RawSums":
-        return cls(np.zeros((n_lags, n_s + 1, n_r + 1)), np.zeros(n_s), np.zeros(n_r))
+    def zeros(cls, n_lags: int, layout: Layout) -> "RawSums":
+        return cls(np.zeros((n_lags, layout.n_s + 1, layout.n_q + 1)), np.zeros(layout.n_s))
 
     def __add__(self, other: "RawSums") -> "RawSums":
-        return RawSums(self.pairs + other.pairs, self.sq_s + other.sq_s, self.sq_r + other.sq_r)
+        return RawSums(self.pairs + other.pairs, self.sq + other.sq)
 
     def __sub__(self, other: "RawSums") -> "RawSums":
-        return RawSums(self.pairs - other.pairs, self.sq_s - other.sq_s, self.sq_r - other.sq_r)
+        return RawSums(self.pairs - other.pairs, self.sq - other.sq)
 
-    def sums(self, zero_lag: int) -> tuple[np.ndarray, np.ndarray]:
-        """Weighted sums of ``s`` and ``r`` over the samples (``zero_lag``: index of lag 0)."""
-        return self.pairs[zero_lag, :-1, -1], self.pairs[zero_lag, -1, :-1]
 
-    def centred(self, zero_lag: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
-        """Centred on the set's own means, as one segment: ``(c (L, n_s, n_r), sq_s, sq_r, weight)``."""
-        return _centre(self.pairs, self.sq_s, self.sq_r, zero_lag)
+class Totals:
+    """Centred sums of several runs (segments), each centred with its own mean; → :class:`Correlations`."""
+
+    def __init__(self, n_lags: int, layout: Layout, zero: int):
+        self.layout, self.zero = layout, zero
+        self.c = np.zeros((n_lags, layout.n_s, layout.n_q))
+        self.n = np.zeros(n_lags)
+        self.sq = np.zeros(layout.n_s)
+        self.sums = np.zeros(layout.n_s)
+        self.weight = 0.0
+        self.samples = 0
+        self.segments = 0
+
+    def add_run(self, raw: RawSums, shift_s: np.ndarray, samples: int) -> None:
+        """Add one run's raw sums (samples minus ``shift_s``, the ``[u, y, r]`` shift)."""
+        p = raw.pairs
+        weight = p[self.zero, -1, -1]
+        if weight <= 0:
+            return
+        sum_s, sum_q = p[self.zero, :-1, -1], p[self.zero, -1, :-1]
+        m_s, m_q = sum_s / weight, sum_q / weight
+        a_s, a_q, n_tau = p[:, :-1, -1], p[:, -1, :-1], p[:, -1, -1]
+        self.c += (p[:, :-1, :-1] - a_s[:, :, None] * m_q[None, None, :] - m_s[None, :, None] * a_q[:, None, :]
+                   + n_tau[:, None, None] * np.outer(m_s, m_q)[None])
+        self.n += n_tau
+        self.sq += raw.sq - sum_s * m_s
+        self.sums += sum_s + weight * shift_s
+        self.weight += float(weight)
+        self.samples += int(samples)
+        self.segments += 1
+
+    def add(self, other: "Totals") -> None:
+        self.c += other.c
+        self.n += other.n
+        self.sq += other.sq
+        self.sums += other.sums
+        self.weight += other.weight
+        self.samples += other.samples
+        self.segments += other.segments
+
+    def scale(self, factor: float) -> None:
+        self.c *= factor
+        self.n *= factor
+        self.sq *= factor
+        self.sums *= factor
+        self.weight *= factor
+
+    def result(self, lags: np.ndarray, out: slice, ts: float) -> Correlations:
+        """Normalise per lag; ``out`` selects ``lags`` among the internal lags."""
+        layout = self.layout
+        n = self.n[out]
+        scale = np.divide(1.0, n, out=np.zeros_like(n), where=n > 0)
+        rr = self.c[out] * scale[:, None, None]
+        w = self.weight
+        var = self.sq / w if w > 0 else np.zeros_like(self.sq)
+        mean = self.sums / w if w > 0 else np.zeros_like(self.sums)
+        n_u, n_y, n_r = layout.n_u, layout.n_y, layout.n_r
+        su, sy, sr = slice(0, n_u), slice(n_u, n_u + n_y), slice(n_u + n_y, n_u + n_y + n_r)
+        qr, qy = slice(0, n_r), slice(n_r, n_r + n_y)
+        arrays = [lags.copy(), rr[:, su, qr], rr[:, sy, qr], rr[:, sr, qr], rr[:, sy, qy], n.copy(),
+                  var[sr], var[su], var[sy], mean[sr], mean[su], mean[sy]]
+        arrays = [np.ascontiguousarray(a) for a in arrays]
+        for a in arrays:
+            a.setflags(write=False)
+        return Correlations(*arrays, weight=float(w), samples=int(self.samples), segments=int(self.segments),
+                            ts=float(ts))
+
+
+def correlations(signals: Signals, tau0: int, tau1: int, *, forgetting: float | None = None,
+                 workers: int | None = None) -> Correlations:
+    """Batch estimate over lags ``[tau0, tau1]`` (FFT, per-segment means removed, per-lag normalisation).
+
+    With ``forgetting`` λ, sample ``k`` of ``N`` (segments concatenated) weighs ``λ^(N-1-k)`` on the
+    later sample of each pair, exactly as :class:`CorrelationAccumulator` does. ``workers`` is
+    passed to ``scipy.fft`` (``-1``: all cores; default one).
+    """
+    _check_forgetting(forgetting)
+    out_lags = _check_lags(tau0, tau1)
+    lo, hi = min(int(tau0), 0), max(int(tau1), 0)
+    lags = np.arange(lo, hi + 1, dtype=np.int64)
+    layout = Layout(signals.r.shape[1], signals.u.shape[1], signals.y.shape[1])
+    w_all = _forgetting_weights(signals.n_samples, forgetting)
+    rows_all = np.vstack([signals.r.T, signals.u.T, signals.y.T])  # channel-first [r | u | y]
+    totals = Totals(len(lags), layout, -lo)
+    bounds = signals.segment_bounds()
+    for start, stop in bounds:
+        rows = rows_all[:, start:stop]
+        w = None if w_all is None else w_all[start:stop]
+        wsum = float(stop - start) if w is None else float(w.sum())
+        if wsum == 0:
+            continue
+        shift = (rows.sum(axis=1) if w is None else rows @ w) / wsum  # the exact mean: centring is trivial
+        s, q = _extended(rows - shift[:, None], layout)
+        pairs = _pair_sums(s, q, lags, 0, w, workers=workers)
+        pairs[:, -1, -1] = _pair_weights(stop - start, lags, w)
+        sq = np.einsum("ik,ik->i", s[:-1], s[:-1]) if w is None else np.einsum("k,ik,ik->i", w, s[:-1], s[:-1])
+        totals.add_run(RawSums(pairs, sq), shift[layout.s_rows], stop - start)
+    totals.segments = len(bounds)
+    return totals.result(out_lags, slice(int(tau0) - lo, int(tau1) - lo + 1), signals.ts)
+
+
+def _pair_weights(count: int, lags: np.ndarray, weights: np.ndarray | None) -> np.ndarray:
+    """Exact weight of the pairs at each lag in one segment of ``count`` samples (later sample weighs)."""
+    gap = np.abs(lags)
+    if weights is None:
+        return np.maximum(count - gap, 0).astype(float)
+    tail = np.concatenate([np.cumsum(weights[::-1])[::-1], [0.0]])  # tail[k] = Σ_{i>=k} w_i
+    return tail[np.minimum(gap, count)]
+
+
+def combine_correlations(parts) -> Correlations:
+    """Correlations of the union of disjoint data windows, from each window's :class:`Correlations`.
+
+    The sums behind the estimates are additive: ``R(τ) = Σ_i n_i(τ) R_i(τ) / Σ_i n_i(τ)`` (``n_i`` = each
+    part's pair weights), and the variances and means by the parts' ``weight``; ``samples``,
+    ``segments`` and ``weight`` add up. Each part keeps its own centring, so the result equals
+    :func:`correlations` of the parts concatenated as separate segments (no pair spans two parts).
+    All parts must share lags, channel counts and ``ts``.
+    """
+    parts = list(parts)
+    if not parts:
+        raise DataShapeError("combine_correlations needs at least one part")
+    first = parts[0]
+    for p in parts[1:]:
+        if not np.array_equal(p.lags, first.lags) or p.channels != first.channels:
+            raise DataShapeError("correlation parts must share lags and channel counts")
+        if p.ts != first.ts:
+            raise DataShapeError(f"correlation parts have different ts ({p.ts} vs {first.ts})")
+    n = sum(p.pairs for p in parts)
+    scale = np.divide(1.0, n, out=np.zeros_like(n), where=n > 0)[:, None, None]
+    w = np.array([p.weight for p in parts], dtype=float)
+    total = float(w.sum())
+
+    def lagged(name):
+        return sum(p.pairs[:, None, None] * getattr(p, name) for p in parts) * scale
+
+    def weighted(name):
+        return sum(wi * getattr(p, name) for wi, p in zip(w, parts)) / total if total > 0 else getattr(first, name) * 0
+
+    arrays = [first.lags.copy(), lagged("r_ur"), lagged("r_yr"), lagged("r_rr"), lagged("r_yy"), n.astype(float),
+              weighted("var_r"), weighted("var_u"), weighted("var_y"),
+              weighted("mean_r"), weighted("mean_u"), weighted("mean_y")]
+    for a in arrays:
+        a.setflags(write=False)
+    return Correlations(*arrays, weight=total, samples=sum(p.samples for p in parts),
+                        segments=sum(p.segments for p in parts), ts=first.ts)
 
 
 class _Segment:
-    """Raw weighted sums of one contiguous segment (channels: ``s = [u, y, 1]``, ``r = [r, 1]``)."""
+    """Raw weighted sums of one contiguous segment (channels ``s = [u, y, r, 1]``, ``q = [r, y, 1]``)."""
 
-    __slots__ = ("pairs", "sq_s", "sq_r", "tail_s", "tail_r")
+    __slots__ = ("pairs", "sq", "tail_s", "tail_q", "shift", "samples")
 
-    def __init__(self, n_lags: int, n_s: int, n_r: int):
-        self.pairs = np.zeros((n_lags, n_s + 1, n_r + 1))
-        self.sq_s = np.zeros(n_s)
-        self.sq_r = np.zeros(n_r)
-        self.tail_s = np.zeros((n_s + 1, 0))  # channel-first history
-        self.tail_r = np.zeros((n_r + 1, 0))
+    def __init__(self, n_lags: int, layout: Layout):
+        self.pairs = np.zeros((n_lags, layout.n_s + 1, layout.n_q + 1))
+        self.sq = np.zeros(layout.n_s)
+        self.tail_s = np.zeros((layout.n_s + 1, 0))  # channel-first history
+        self.tail_q = np.zeros((layout.n_q + 1, 0))
+        self.shift: np.ndarray | None = None  # (width,) in [r | u | y]
+        self.samples = 0
 
     def scale(self, factor: float) -> None:
         self.pairs *= factor
-        self.sq_s *= factor
-        self.sq_r *= factor
+        self.sq *= factor
 
-    def sums(self, zero_lag: int) -> tuple[np.ndarray, np.ndarray]:
-        """Weighted sums of ``s`` and ``r`` over the segment's samples."""
-        return self.pairs[zero_lag, :-1, -1], self.pairs[zero_lag, -1, :-1]
-
-    def centred(self, zero_lag: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
-        """``Σ w (s−m_s)(r−m_r)ᵀ`` per lag, centred squares and weight, with the segment's weighted means."""
-        return _centre(self.pairs, self.sq_s, self.sq_r, zero_lag)
+    def raw(self) -> RawSums:
+        return RawSums(self.pairs.copy(), self.sq.copy())
 
 
 class CorrelationAccumulator:
-    """Streaming ``R_ur``, ``R_yr`` over lags ``[tau0, tau1]``; equals :func:`correlations` to rounding.
+    """Streaming correlations over lags ``[tau0, tau1]``; equals :func:`correlations` to rounding.
 
     Parameters
     ----------
@@ -310,6 +408,8 @@ class CorrelationAccumulator:
     min_block : int — pushes are buffered until this many samples are pending (or until
         :meth:`correlations` / :meth:`new_segment`), so that small pushes cost no more per sample
         than large ones. Buffering never changes the result.
+    shift : ``"first"`` (default: each segment's first sample is subtracted before summing, for
+        precision) or ``None`` (the caller has shifted the samples; :mod:`servoid.core.sliding`).
 
     Cost per sample is O(log B) per channel pair for blocks of B samples (FFT of the block plus the
     last ``max(|τ0|, τ1)`` samples kept from the previous block).
@@ -329,10 +429,12 @@ class CorrelationAccumulator:
     """
 
     def __init__(self, tau0: int, tau1: int, *, n_r: int, n_u: int, n_y: int, ts: float,
-                 forgetting: float | None = None, min_block: int = 4096):
+                 forgetting: float | None = None, min_block: int = 4096, shift: str | None = "first"):
         _check_forgetting(forgetting)
         if min(n_r, n_u, n_y) < 1:
             raise DataShapeError(f"channel counts must be >= 1, got n_r={n_r}, n_u={n_u}, n_y={n_y}")
+        if shift not in ("first", None):
+            raise DataShapeError(f"shift must be 'first' or None, got {shift!r}")
         self._lags_out = _check_lags(tau0, tau1)
         lo, hi = min(int(tau0), 0), max(int(tau1), 0)
         self._lags = np.arange(lo, hi + 1, dtype=np.int64)
@@ -340,14 +442,12 @@ class CorrelationAccumulator:
         self._zero = -lo
         self._reach = max(hi, -lo)
         self.n_r, self.n_u, self.n_y, self.ts, self.forgetting = n_r, n_u, n_y, float(ts), forgetting
+        self.layout = Layout(n_r, n_u, n_y)
         self.min_block = int(min_block)
-        n_s = n_u + n_y
-        self._closed = np.zeros((len(self._lags), n_s, n_r))
-        self._closed_sq_s, self._closed_sq_r, self._closed_weight = np.zeros(n_s), np.zeros(n_r), 0.0
-        self._closed_sum_s, self._closed_sum_r = np.zeros(n_s), np.zeros(n_r)
-        self._started = False  # the current segment has samples
-        self._current = _Segment(len(self._lags), n_s, n_r)
-        self._pending: list[np.ndarray] = []  # (n_r + n_u + n_y, B) channel-first blocks
+        self._auto_shift = shift == "first"
+        self._closed = Totals(len(self._lags), self.layout, self._zero)
+        self._current = _Segment(len(self._lags), self.layout)
+        self._pending: list[np.ndarray] = []  # (width, B) channel-first blocks [r | u | y]
         self._pending_count = 0
         self._segment_id: int | None = None
         self.samples = 0
@@ -356,16 +456,13 @@ class CorrelationAccumulator:
     def new_segment(self) -> None:
         """Close the current segment: no pair will span the gap that follows."""
         self._flush()
-        c, sq_s, sq_r, weight = self._current.centred(self._zero)
-        sum_s, sum_r = self._current.sums(self._zero)
-        self._closed += c
-        self._closed_sq_s += sq_s
-        self._closed_sq_r += sq_r
-        self._closed_sum_s += sum_s
-        self._closed_sum_r += sum_r
-        self._closed_weight += weight
-        self._current = _Segment(len(self._lags), self.n_u + self.n_y, self.n_r)
-        self._started = False
+        seg = self._current
+        if seg.samples:
+            self._closed.add_run(RawSums(seg.pairs, seg.sq), self._shift_s(seg), seg.samples)
+        self._current = _Segment(len(self._lags), self.layout)
+
+    def _shift_s(self, seg: _Segment) -> np.ndarray:
+        return np.zeros(self.layout.n_s) if seg.shift is None else seg.shift[self.layout.s_rows]
 
     def push(self, r, u, y, *, segment_id: int | None = None) -> None:
         """Add a block of samples ``(B, n_r)``, ``(B, n_u)``, ``(B, n_y)``.
@@ -389,10 +486,11 @@ class CorrelationAccumulator:
             self._segment_id = segment_id
         if not block.shape[1]:
             return
-        if not self._started:
+        seg = self._current
+        if seg.shift is None and not self._pending:
             self.segments += 1
-            self._started = True
-        self._pending.append(block)
+            seg.shift = block[:, 0].copy() if self._auto_shift else np.zeros(block.shape[0])
+        self._pending.append(block - seg.shift[:, None])
         self._pending_count += block.shape[1]
         self.samples += block.shape[1]
         if self._pending_count >= self.min_block:
@@ -403,52 +501,48 @@ class CorrelationAccumulator:
             return
         block = self._pending[0] if len(self._pending) == 1 else np.hstack(self._pending)
         self._pending, self._pending_count = [], 0
-        n_r = self.n_r
         b = block.shape[1]
         seg = self._current
-        ones = np.ones((1, b))
-        s_ext = np.hstack([seg.tail_s, np.vstack([block[n_r:], ones])])
-        r_ext = np.hstack([seg.tail_r, np.vstack([block[:n_r], ones])])
+        s_new, q_new = _extended(block, self.layout)
+        s_ext = np.hstack([seg.tail_s, s_new])
+        q_ext = np.hstack([seg.tail_q, q_new])
         hist = seg.tail_s.shape[1]
         if self.forgetting is None:
             weights = w_block = None
         else:
             decay = self.forgetting ** b
             seg.scale(decay)
-            self._closed *= decay
-            self._closed_sq_s *= decay
-            self._closed_sq_r *= decay
-            self._closed_sum_s *= decay
-            self._closed_sum_r *= decay
-            self._closed_weight *= decay
+            self._closed.scale(decay)
             w_block = _forgetting_weights(b, self.forgetting)
             weights = np.concatenate([np.zeros(hist), w_block])
-        seg.pairs += _pair_sums(s_ext, r_ext, self._lags, hist, weights)
-        s_new, r_new = block[n_r:], block[:n_r]
-        if w_block is None:
-            seg.sq_s += np.einsum("ik,ik->i", s_new, s_new)
-            seg.sq_r += np.einsum("ik,ik->i", r_new, r_new)
-        else:
-            seg.sq_s += np.einsum("k,ik,ik->i", w_block, s_new, s_new)
-            seg.sq_r += np.einsum("k,ik,ik->i", w_block, r_new, r_new)
+        pairs = _pair_sums(s_ext, q_ext, self._lags, hist, weights)
+        if weights is None:
+            # Pair counts are integers: set them exactly (the FFT leaves them rounded).
+            gap = np.abs(self._lags)
+            pairs[:, -1, -1] = np.maximum(seg.samples + b - gap, 0) - np.maximum(seg.samples - gap, 0)
+        seg.pairs += pairs
+        s0 = s_new[:-1]
+        seg.sq += np.einsum("ik,ik->i", s0, s0) if w_block is None else np.einsum("k,ik,ik->i", w_block, s0, s0)
+        seg.samples += b
         keep = max(s_ext.shape[1] - self._reach, 0)
-        seg.tail_s, seg.tail_r = s_ext[:, keep:], r_ext[:, keep:]
+        seg.tail_s, seg.tail_q = s_ext[:, keep:], q_ext[:, keep:]
 
     def raw_sums(self) -> RawSums:
         """Raw sums (copies) of the current segment: the pairs pushed since the last new segment.
 
-        Over the internal lags ``[min(tau0, 0), max(tau1, 0)]``; with forgetting, weighted as now.
+        Over the internal lags ``[min(tau0, 0), max(tau1, 0)]``, samples minus the segment's shift;
+        with forgetting, weighted as now.
         """
         self._flush()
-        seg = self._current
-        return RawSums(seg.pairs.copy(), seg.sq_s.copy(), seg.sq_r.copy())
+        return self._current.raw()
 
     def correlations(self) -> Correlations:
         """The current estimate over ``[tau0, tau1]``."""
         self._flush()
-        c, sq_s, sq_r, weight = self._current.centred(self._zero)
-        sum_s, sum_r = self._current.sums(self._zero)
-        sums = (self._closed + c)[self._out]
-        return _normalise(self._lags_out, sums, self._closed_sq_s + sq_s, self._closed_sq_r + sq_r,
-                          self._closed_sum_s + sum_s, self._closed_sum_r + sum_r, self._closed_weight + weight,
-                          self.samples, self.segments, self.n_u, self.ts)
+        totals = Totals(len(self._lags), self.layout, self._zero)
+        totals.add(self._closed)
+        seg = self._current
+        if seg.samples:
+            totals.add_run(RawSums(seg.pairs, seg.sq), self._shift_s(seg), seg.samples)
+        totals.samples, totals.segments = self.samples, self.segments
+        return totals.result(self._lags_out, self._out, self.ts)

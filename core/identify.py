@@ -12,14 +12,20 @@ from .pbsid import identify_pbsid
 from .signals import Signals
 from .simpca import identify_simpca
 from .sopim import identify_sopim
+from .sliding import window_sums
 from .subspace import MIN_SAMPLES_PER_LAG, CorrConfig, correlation_regressors, identify_correlations
+from .trust import DEFAULT_TRUST, TrustConfig, identify_window, lag_window
 
 METHODS = ("corr", "moesp", "sopim", "simpca", "pbsid")
 
 
-def identify(signals: Signals, order: int | str = "auto", method: str = "corr", *, horizon: int = 10,
+#: Blocks a record is cut into for the block resampling (merged into 8–20 groups, :mod:`.trust`).
+BLOCKS = 40
+
+
+def identify(signals: Signals, order: int | str = "auto", method: str = "corr", *, horizon: int | None = None,
              columns: int | None = None, tau0: int | None = None, estimate_d: bool = False,
-             max_order: int | None = None) -> Model:
+             max_order: int | None = None, trust: TrustConfig | None = DEFAULT_TRUST, blocks: int = BLOCKS) -> Model:
     """Identify the plant between ``signals.u`` and ``signals.y``.
 
     Parameters
@@ -29,9 +35,15 @@ def identify(signals: Signals, order: int | str = "auto", method: str = "corr", 
     method : ``"corr"`` (closed-loop correlation method, default), ``"moesp"`` (open-loop PO-MOESP),
         or the closed-loop baselines ``"sopim"``, ``"simpca"`` (instruments: past I/O and the
         excitation ``r``; :mod:`.sopim`, :mod:`.simpca`) and ``"pbsid"`` (PBSID-opt, :mod:`.pbsid`).
-    horizon : ``f``, Hankel block rows (``i`` in the paper); for ``sopim``/``simpca`` the future and
-        the past block rows (``p = f``), for ``pbsid`` the future window with VARX order ``p = 4 f``.
-    columns, tau0 : Hankel block columns ``j`` and first lag (default ``−horizon``); ``corr`` only.
+    horizon : ``f``, Hankel block rows (``i`` in the paper); ``None`` (``corr``): chosen from the data
+        with the order; for ``sopim``/``simpca`` (default 10) the future and the past block rows
+        (``p = f``), for ``pbsid`` the future window with VARX order ``p = 4 f``.
+    columns, tau0 : Hankel block columns ``j`` and first lag (default ``−horizon``); ``corr`` with
+        ``trust=None`` only.
+    trust : ``corr``: judge the data, choose the structure by held-out prediction, bound the model
+        (:func:`servoid.core.trust.identify_window`; the default); ``None``: one plain fit at
+        ``horizon`` (default 10) with the order from the singular-value gap.
+    blocks : ``corr`` with ``trust``: blocks the record is cut into for the resampling.
     estimate_d : estimate the feedthrough ``D`` (default: ``D = 0``; ``pbsid`` is consistent in
         closed loop only with ``D = 0``).
     max_order : upper bound of the ``"auto"`` order search (and, for the baselines, of the number of
@@ -39,8 +51,8 @@ def identify(signals: Signals, order: int | str = "auto", method: str = "corr", 
 
     Returns
     -------
-    Model — check ``model.status``: a weak window returns ``insufficient_data``,
-    ``insufficient_excitation`` or ``ill_conditioned`` with a ``message`` instead of raising.
+    Model — check ``model.status``: only ``ok`` is to be used; weak data give another status with a
+    ``message`` instead of raising (:data:`servoid.core.model.STATUSES`).
 
     Raises
     ------
@@ -48,6 +60,17 @@ def identify(signals: Signals, order: int | str = "auto", method: str = "corr", 
     """
     if not isinstance(signals, Signals):
         raise DataShapeError(f"signals must be a servoid.core.Signals, got {type(signals).__name__}")
+    if method == "corr" and trust is not None:
+        if columns is not None or tau0 is not None or max_order is not None:
+            raise DataShapeError("columns, tau0 and max_order apply to the plain fit (trust=None) only")
+        n_r, n_u, n_y = signals.r.shape[1], signals.u.shape[1], signals.y.shape[1]
+        lo, hi = lag_window(n_r, n_u, n_y, horizon, trust)
+        if signals.n_samples < 2:
+            return Model.failed("insufficient_data", f"{signals.n_samples} sample(s)", ts=signals.ts, n_u=n_u,
+                                n_y=n_y, method="corr")
+        window = window_sums(signals, lo, hi, blocks=min(blocks, signals.n_samples))
+        return identify_window(window, order=order, horizon=horizon, estimate_d=estimate_d, config=trust)
+    horizon = 10 if horizon is None else horizon
     if method == "moesp":
         return identify_moesp(signals, order=order, horizon=horizon, estimate_d=estimate_d, max_order=max_order)
     if method == "sopim":

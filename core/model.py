@@ -15,9 +15,105 @@ import numpy as np
 from .errors import DataShapeError
 from .signals import as_seconds
 
-Status = Literal["ok", "insufficient_excitation", "insufficient_data", "ill_conditioned", "error"]
-STATUSES: tuple[str, ...] = ("ok", "insufficient_excitation", "insufficient_data", "ill_conditioned", "error")
+Status = Literal["ok", "insufficient_excitation", "not_persistently_exciting", "output_not_excited",
+                 "reference_not_exogenous", "insufficient_data", "segments_too_short", "uncertain",
+                 "ill_conditioned", "error"]
+#: Every status; only ``ok`` means "use this model" (the meaning of each: docs/contracts.md).
+STATUSES: tuple[str, ...] = ("ok", "insufficient_excitation", "not_persistently_exciting", "output_not_excited",
+                             "reference_not_exogenous", "insufficient_data", "segments_too_short", "uncertain",
+                             "ill_conditioned", "error")
 SCHEMA = "servoid.model/1"
+
+
+def _floats(value) -> np.ndarray:
+    arr = np.array(value, dtype=np.float64)
+    arr.setflags(write=False)
+    return arr
+
+
+@dataclass(frozen=True, slots=True)
+class Candidate:
+    """One structure tried by the automatic selection: held-out score (relative squared error, lower
+    is better; ``inf`` when the fit failed)."""
+
+    horizon: int
+    order: int
+    score: float
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"horizon": self.horizon, "order": self.order,
+                "score": self.score if np.isfinite(self.score) else None}
+
+
+@dataclass(frozen=True, slots=True)
+class Structure:
+    """How the horizon and order were chosen: ``selection`` is ``holdout`` (from the data) or ``fixed``."""
+
+    horizon: int
+    order: int
+    selection: str
+    candidates: tuple[Candidate, ...] = ()
+    reason: str = ""
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"horizon": self.horizon, "order": self.order, "selection": self.selection,
+                "candidates": [c.to_dict() for c in self.candidates], "reason": self.reason}
+
+    @classmethod
+    def from_dict(cls, obj: dict[str, Any]) -> "Structure":
+        cands = tuple(Candidate(int(c["horizon"]), int(c["order"]),
+                                float("inf") if c.get("score") is None else float(c["score"]))
+                      for c in obj.get("candidates") or ())
+        return cls(int(obj["horizon"]), int(obj["order"]), str(obj.get("selection", "")), cands,
+                   str(obj.get("reason", "")))
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Band:
+    """The 95 % band of the frequency response and the spread of the poles (docs/method.md, "Uncertainty").
+
+    Arrays ``(F, n_y, n_u)``: magnitude [dB] and phase [deg] of the model and the band's lower and
+    upper bounds at ``freq_hz`` (log-spaced up to Nyquist); ``poles_std (n, 2)`` — standard
+    deviations of the real and imaginary parts of each pole, in the order of :meth:`Model.poles`;
+    ``width_db`` / ``width_deg`` — median half-widths over the frequencies where the model's gain is
+    within 40 dB of its peak; ``replicates`` — block replicates behind the band.
+    """
+
+    level: float
+    method: str
+    freq_hz: np.ndarray
+    mag_db: np.ndarray
+    mag_db_lo: np.ndarray
+    mag_db_hi: np.ndarray
+    phase_deg: np.ndarray
+    phase_deg_lo: np.ndarray
+    phase_deg_hi: np.ndarray
+    poles_std: np.ndarray
+    width_db: float
+    width_deg: float
+    replicates: int
+
+    def __post_init__(self) -> None:
+        for name in ("freq_hz", "mag_db", "mag_db_lo", "mag_db_hi", "phase_deg", "phase_deg_lo", "phase_deg_hi",
+                     "poles_std"):
+            object.__setattr__(self, name, _floats(getattr(self, name)))
+
+    def to_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"level": self.level, "method": self.method}
+        for name in ("freq_hz", "mag_db", "mag_db_lo", "mag_db_hi", "phase_deg", "phase_deg_lo", "phase_deg_hi",
+                     "poles_std"):
+            out[name] = np.round(getattr(self, name), 6).tolist()
+        out.update(width_db=self.width_db, width_deg=self.width_deg, replicates=self.replicates)
+        return out
+
+    @classmethod
+    def from_dict(cls, obj: dict[str, Any]) -> "Band":
+        arrays = {k: obj[k] for k in ("freq_hz", "mag_db", "mag_db_lo", "mag_db_hi", "phase_deg", "phase_deg_lo",
+                                      "phase_deg_hi")}
+        poles_std = np.array(obj.get("poles_std") or [], dtype=float).reshape(-1, 2)
+        return cls(float(obj["level"]), str(obj.get("method", "")), **arrays, poles_std=poles_std,
+                   width_db=float(obj.get("width_db", np.nan)), width_deg=float(obj.get("width_deg", np.nan)),
+                   replicates=int(obj.get("replicates", 0)))
 
 
 def _matrix(value, name: str, rows: int | None = None, cols: int | None = None) -> np.ndarray:
@@ -51,6 +147,8 @@ class Model:
     fit : dict — e.g. ``{"correlation_fit_pct": 97.1}``
     message : str — human-readable detail (always set when status is not ok)
     info : dict — extra JSON-serialisable diagnostics (lag window, condition numbers, …)
+    structure : how horizon and order were chosen (:class:`Structure`), when known
+    uncertainty : the frequency-response band and pole spread (:class:`Band`), when computed
     """
 
     a: np.ndarray
@@ -65,6 +163,8 @@ class Model:
     fit: dict[str, float] = field(default_factory=dict)
     message: str = ""
     info: dict[str, Any] = field(default_factory=dict)
+    structure: Structure | None = None
+    uncertainty: Band | None = None
 
     def __post_init__(self) -> None:
         a = _matrix(self.a, "a")
@@ -84,13 +184,19 @@ class Model:
 
     @classmethod
     def failed(cls, status: Status, message: str, *, ts: float, n_u: int, n_y: int, method: str,
-               singular_values=(), info: dict | None = None) -> "Model":
+               singular_values=(), info: dict | None = None, structure: Structure | None = None) -> "Model":
         """A model that carries only a non-ok status and why."""
         if status == "ok":
             raise ValueError("failed() needs a non-ok status")
         return cls(np.zeros((0, 0)), np.zeros((0, n_u)), np.zeros((n_y, 0)), np.zeros((n_y, n_u)), ts,
                    method=method, status=status, singular_values=np.asarray(singular_values),
-                   message=message, info=dict(info or {}))
+                   message=message, info=dict(info or {}), structure=structure)
+
+    def rejected(self, status: Status, message: str) -> "Model":
+        """This model, kept for inspection, with a non-ok status and why (consumers act on ``status``)."""
+        if status == "ok":
+            raise ValueError("rejected() needs a non-ok status")
+        return replace(self, status=status, message=message)
 
     @property
     def order(self) -> int:
@@ -137,6 +243,10 @@ class Model:
         if self.message or self.status != "ok":
             out["message"] = self.message
         out["order_selection"] = self.order_selection
+        if self.structure is not None:
+            out["structure"] = self.structure.to_dict()
+        if self.uncertainty is not None:
+            out["uncertainty"] = self.uncertainty.to_dict()
         if self.info:
             out["info"] = self.info
         return out
@@ -160,7 +270,9 @@ class Model:
                        status=obj.get("status", "ok"), singular_values=obj.get("singular_values", []),
                        order_selection=str(obj.get("order_selection", "fixed")),
                        fit={k: float(v) for k, v in (obj.get("fit") or {}).items()},
-                       message=str(obj.get("message", "")), info=dict(obj.get("info") or {}))
+                       message=str(obj.get("message", "")), info=dict(obj.get("info") or {}),
+                       structure=Structure.from_dict(obj["structure"]) if obj.get("structure") else None,
+                       uncertainty=Band.from_dict(obj["uncertainty"]) if obj.get("uncertainty") else None)
         except (KeyError, TypeError, ValueError, IndexError) as exc:
             if isinstance(exc, DataShapeError):
                 raise

@@ -1,65 +1,178 @@
-"""Exact sliding-window correlations over a stream of update blocks.
+"""Exact window correlations over a stream of blocks, and of any subset of a window's blocks.
 
-:class:`~servoid.core.CorrelationAccumulator` only grows: it has no removal. :class:`SlidingCorrelations`
-keeps a ring of *pieces*, one per (update block, segment), each with its :class:`RawSums` (raw pair
-sums are additive). A window's sums are the sums of its pieces, plus the pairs that cross from
-one piece into the next, minus the pairs that reach back from the window into evicted data, each
-window segment centred with its own mean at the end — the same numbers as batch
-:func:`~servoid.core.correlations` on the window's samples, to rounding.
+:class:`~servoid.core.CorrelationAccumulator` only grows. :class:`SlidingCorrelations` keeps a ring of
+*pieces*, one per (block, segment), each with the :class:`~servoid.core.correlation.RawSums` of the
+pairs inside it and of the pairs that cross into it from the samples just before. A window's
+correlations are the sums over its pieces, each maximal run of adjacent pieces of one segment
+centred with its own mean — the same numbers as batch :func:`~servoid.core.correlations` on the
+window's samples, to rounding.
 
-Pair convention as in :mod:`servoid.core.correlation` (a pair belongs to the piece holding its later
-sample); the pairs crossing a piece boundary (at most ``reach = max(|lo|, hi)`` per lag) are
-summed directly.
+:meth:`SlidingCorrelations.window` freezes the pieces of a window into :class:`WindowSums`, which
+gives the correlations of the whole window or of any subset of its blocks, *exactly* as if the
+left-out blocks were gaps (no pair touches a left-out sample). The block resampling of
+:mod:`servoid.core.trust` (jackknife, held-out folds) works on these, in the batch CLI and in the
+streaming service alike.
+
+Pair convention as in :mod:`servoid.core.correlation`; the pairs crossing a piece boundary (at
+most ``reach = max(|lo|, hi)`` per lag) are summed from the ``reach`` rows on either side. Samples are stored minus their
+segment's first sample (the segment *shift*) for precision.
 """
 
 from __future__ import annotations
 
-import functools
+from dataclasses import dataclass
 
 import numpy as np
 
-from .correlation import CorrelationAccumulator, Correlations, RawSums, _as_block, _check_lags, _normalise
+from .correlation import (CorrelationAccumulator, Correlations, Layout, RawSums, Totals, _as_block,
+                          _check_lags, _extended, _pair_sums)
+from .errors import DataShapeError
+from .signals import Signals
 
 #: Rows a piece gathers before one accumulator push (the push costs more per call than per row).
 PENDING_ROWS = 4096
 
 
-@functools.lru_cache(maxsize=256)
-def _crossing_index(nb: int, na: int, lo: int, hi: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Row indices ``(s row, r row)`` of the crossing pairs per lag, padded to ``reach``, and their mask."""
-    m, lags = nb + na, np.arange(lo, hi + 1)
-    width = max(hi, -lo, 1)
-    s_idx = np.zeros((len(lags), width), dtype=np.int64)
-    r_idx = np.zeros((len(lags), width), dtype=np.int64)
-    mask = np.zeros((len(lags), width))
-    for i, tau in enumerate(lags):
-        # t indexes r, t + tau indexes s; crossing: the earlier sample < nb <= the later one.
-        start, stop = (max(0, nb - tau), min(nb, m - tau)) if tau > 0 else (max(nb, -tau), min(m, nb - tau))
-        t = np.arange(start, stop)[:width]
-        s_idx[i, :len(t)], r_idx[i, :len(t)], mask[i, :len(t)] = t + tau, t, 1.0
-    for a in (s_idx, r_idx, mask):
-        a.setflags(write=False)
-    return s_idx, r_idx, mask
+@dataclass(frozen=True, slots=True, eq=False)
+class Piece:
+    """One segment's samples inside one block, as raw sums (samples minus the segment's ``shift``).
+
+    internal : the pairs with both samples in the piece; cross : the pairs with the later sample in
+    the piece and the earlier one in ``pre``; pre : up to ``reach`` rows before the piece in the same
+    segment; head : the piece's first ``reach`` rows (rows are ``[r | u | y]``, shifted).
+    """
+
+    block: int
+    segment: int
+    samples: int
+    internal: RawSums
+    cross: RawSums
+    pre: np.ndarray
+    head: np.ndarray
+    shift: np.ndarray
 
 
-class _Piece:
-    """One segment's samples inside one block: an accumulator while open, raw sums once closed."""
+@dataclass(frozen=True, slots=True, eq=False)
+class WindowSums:
+    """The pieces of one window, frozen: correlations of the window or of a subset of its blocks.
 
-    __slots__ = ("block", "segment", "acc", "pending", "pending_rows", "head", "pre", "internal", "cross",
-                 "samples")
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from servoid.core import Signals, correlations
+    >>> rng = np.random.default_rng(0)
+    >>> r, u, y = rng.standard_normal((3, 900, 1))
+    >>> w = window_sums(Signals(r=r, u=u, y=y, ts=0.01), -3, 5, blocks=3)
+    >>> w.blocks
+    (0, 1, 2)
+    >>> gap = Signals(r=r, u=u, y=y, ts=0.01, segments=np.repeat([0, 1, 2], 300))
+    >>> bool(np.allclose(w.correlations(exclude={1}).r_yr,
+    ...                  correlations(gap[:300], -3, 5).r_yr * 0 + correlations(
+    ...                      Signals(r=np.r_[r[:300], r[600:]], u=np.r_[u[:300], u[600:]], y=np.r_[y[:300], y[600:]],
+    ...                              ts=0.01, segments=np.repeat([0, 2], 300)), -3, 5).r_yr))
+    True
+    """
 
-    def __init__(self, acc: CorrelationAccumulator, block: int, segment: int, pre: np.ndarray, width: int):
-        self.block, self.segment, self.pre, self.acc = block, segment, pre, acc
+    pieces: tuple[Piece, ...]
+    tau0: int
+    tau1: int
+    layout: Layout
+    ts: float
+
+    @property
+    def lo(self) -> int:
+        return min(self.tau0, 0)
+
+    @property
+    def hi(self) -> int:
+        return max(self.tau1, 0)
+
+    @property
+    def reach(self) -> int:
+        return max(self.hi, -self.lo)
+
+    @property
+    def blocks(self) -> tuple[int, ...]:
+        """The distinct block numbers of the window, in time order."""
+        seen: list[int] = []
+        for p in self.pieces:
+            if not seen or seen[-1] != p.block:
+                seen.append(p.block)
+        return tuple(seen)
+
+    def samples_per_block(self) -> dict[int, int]:
+        out: dict[int, int] = {}
+        for p in self.pieces:
+            out[p.block] = out.get(p.block, 0) + p.samples
+        return out
+
+    def correlations(self, *, include=None, exclude=None) -> Correlations | None:
+        """Exact correlations of the pieces whose block is in ``include`` (default: all) and not in
+        ``exclude``; the left-out blocks act as gaps. ``None`` when nothing is left."""
+        chosen = [(include is None or p.block in include) and (exclude is None or p.block not in exclude)
+                  for p in self.pieces]
+        n_lags = self.hi - self.lo + 1
+        totals = Totals(n_lags, self.layout, -self.lo)
+        run: list[Piece] = []
+        for p, keep in zip(self.pieces, chosen):
+            if run and (not keep or p.segment != run[-1].segment):
+                self._add_run(totals, run)
+                run = []
+            if keep:
+                run.append(p)
+        if run:
+            self._add_run(totals, run)
+        if totals.samples == 0:
+            return None
+        lags = _check_lags(self.tau0, self.tau1)
+        return totals.result(lags, slice(self.tau0 - self.lo, self.tau1 - self.lo + 1), self.ts)
+
+    def _add_run(self, totals: Totals, run: list[Piece]) -> None:
+        totals.add_run(self._run_sums(run), run[0].shift[self.layout.s_rows], sum(p.samples for p in run))
+
+    def _run_sums(self, run: list[Piece]) -> RawSums:
+        """Raw sums of the pairs with both samples inside one run of adjacent pieces of one segment."""
+        total = run[0].internal
+        for p in run[1:]:
+            total = total + p.internal + p.cross
+        first = run[0]
+        if len(first.pre) == 0 or len(first.head) >= self.reach or len(run) == 1:
+            return total  # no pair of a later piece reaches back past the run's start
+        head = np.vstack([p.head for p in run])[:self.reach]
+        # A short first piece: pairs from before the run reach past it into later pieces.
+        return total + first.cross - crossing(first.pre, head, self.lo, self.hi, self.layout)
+
+
+def crossing(before: np.ndarray, after: np.ndarray, lo: int, hi: int, layout: Layout) -> RawSums:
+    """Pairs with one sample in ``before`` and the other in ``after`` (contiguous rows ``[r | u | y]``,
+    in that order): the pairs of the two together whose later sample is in ``after``, minus ``after``'s own."""
+    nb, na = len(before), len(after)
+    if nb == 0 or na == 0:
+        return RawSums.zeros(hi - lo + 1, layout)
+    lags = np.arange(lo, hi + 1, dtype=np.int64)
+    s, q = _extended(np.vstack([before, after]).T, layout)
+    pairs = _pair_sums(s, q, lags, nb, None) - _pair_sums(s[:, nb:], q[:, nb:], lags, 0, None)
+    gap = np.abs(lags)
+    pairs[:, -1, -1] = np.maximum(nb + na - gap, 0) - np.maximum(nb - gap, 0) - np.maximum(na - gap, 0)
+    return RawSums(pairs, np.zeros(layout.n_s))
+
+
+class _OpenPiece:
+    """The piece being filled: an accumulator, its first rows and the rows before it."""
+
+    __slots__ = ("block", "segment", "acc", "pending", "pending_rows", "head", "pre", "samples", "shift")
+
+    def __init__(self, acc: CorrelationAccumulator, block: int, segment: int, pre: np.ndarray, width: int,
+                 shift: np.ndarray):
+        self.block, self.segment, self.pre, self.acc, self.shift = block, segment, pre, acc, shift
         self.pending: list[np.ndarray] = []  # rows not yet in the accumulator (one push per many batches)
         self.pending_rows = 0
         self.head = np.zeros((0, width))
-        self.internal: RawSums | None = None
-        self.cross: RawSums | None = None
         self.samples = 0
 
 
 class SlidingCorrelations:
-    """``R_ur``, ``R_yr`` over lags ``[tau0, tau1]`` of the last ``blocks`` update blocks, exact.
+    """Correlations over lags ``[tau0, tau1]`` of the last ``blocks`` blocks of a stream, exact.
 
     Parameters
     ----------
@@ -89,23 +202,22 @@ class SlidingCorrelations:
 
     def __init__(self, tau0: int, tau1: int, *, n_r: int, n_u: int, n_y: int, ts: float, blocks: int):
         if blocks < 1:
-            raise ValueError(f"blocks must be >= 1, got {blocks}")
-        self._lags_out = _check_lags(tau0, tau1)
+            raise DataShapeError(f"blocks must be >= 1, got {blocks}")
+        _check_lags(tau0, tau1)
         self.tau0, self.tau1, self.n_r, self.n_u, self.n_y, self.ts = int(tau0), int(tau1), n_r, n_u, n_y, float(ts)
         self.blocks = int(blocks)
+        self.layout = Layout(n_r, n_u, n_y)
         self._lo, self._hi = min(self.tau0, 0), max(self.tau1, 0)
-        self._lags = np.arange(self._lo, self._hi + 1, dtype=np.int64)
-        self._n_lags, self._zero = len(self._lags), -self._lo
-        self._out = slice(self.tau0 - self._lo, self.tau1 - self._lo + 1)
         self._reach = max(self._hi, -self._lo)
-        self._width = n_r + n_u + n_y
+        self._width = self.layout.width
         self.reset()
 
     def reset(self) -> None:
         """Forget everything (e.g. after a clock reset)."""
-        self._pieces: list[_Piece] = []
-        self._open: _Piece | None = None
+        self._pieces: list[Piece] = []
+        self._open: _OpenPiece | None = None
         self._tail_segment: int | None = None
+        self._shift: np.ndarray | None = None
         self._recent: list[np.ndarray] = []  # the latest segment's last pushes, >= reach rows when possible
         self._recent_rows = 0
 
@@ -116,16 +228,23 @@ class SlidingCorrelations:
         spans two different segments.
         """
         rows = np.concatenate((_as_block(r), _as_block(u), _as_block(y)), axis=1)  # [r | u | y]
+        self.push_rows(rows, block=block, segment=segment)
+
+    def push_rows(self, rows: np.ndarray, *, block: int, segment: int) -> None:
+        """:meth:`push` for rows ``(B, n_r + n_u + n_y)`` in the wire order ``[r | u | y]``."""
         if len(rows) == 0:
             return
+        if self._tail_segment != segment:
+            self._tail_segment, self._recent, self._recent_rows = None, [], 0
+            self._shift = np.array(rows[0], dtype=float)
+        rows = rows - self._shift
         piece = self._open
         if piece is None or piece.block != block or piece.segment != segment:
             self.close()
             pre = self._tail(self._reach) if self._tail_segment == segment else np.zeros((0, self._width))
-            acc = CorrelationAccumulator(self._lo, self._hi, n_r=self.n_r, n_u=self.n_u, n_y=self.n_y, ts=self.ts)
-            piece = _Piece(acc, block, segment, pre, self._width)
-            self._pieces.append(piece)
-            self._open = piece
+            acc = CorrelationAccumulator(self._lo, self._hi, n_r=self.n_r, n_u=self.n_u, n_y=self.n_y, ts=self.ts,
+                                         shift=None)
+            piece = self._open = _OpenPiece(acc, block, segment, pre, self._width, self._shift)
         piece.pending.append(rows)
         piece.pending_rows += len(rows)
         if piece.pending_rows >= PENDING_ROWS:
@@ -133,14 +252,13 @@ class SlidingCorrelations:
         if len(piece.head) < self._reach:
             piece.head = np.vstack([piece.head, rows[:self._reach - len(piece.head)]])
         piece.samples += len(rows)
-        if self._tail_segment != segment:
-            self._tail_segment, self._recent, self._recent_rows = segment, [], 0
+        self._tail_segment = segment
         self._recent.append(rows)
         self._recent_rows += len(rows)
         while self._recent_rows - len(self._recent[0]) >= self._reach:
             self._recent_rows -= len(self._recent.pop(0))
 
-    def _feed(self, piece: _Piece) -> None:
+    def _feed(self, piece: _OpenPiece) -> None:
         if piece.pending:
             rows = piece.pending[0] if len(piece.pending) == 1 else np.vstack(piece.pending)
             a, b = self.n_r, self.n_r + self.n_u
@@ -156,77 +274,57 @@ class SlidingCorrelations:
         return rows[max(len(rows) - count, 0):]
 
     def close(self) -> None:
-        """Turn the open piece into raw sums (at block ends; idempotent; :meth:`correlations` calls it)."""
+        """Turn the open piece into raw sums (at block ends; idempotent; :meth:`window` calls it)."""
         piece, self._open = self._open, None
         if piece is None:
             return
         self._feed(piece)
         internal = piece.acc.raw_sums()
-        # No forgetting: the pair counts are integers, exact (the FFT leaves them rounded).
-        internal.pairs[:, -1, -1] = np.maximum(piece.samples - np.abs(self._lags), 0)
-        piece.internal = internal
-        piece.cross = self._crossing(piece.pre, piece.head)
-        piece.acc = None
+        self._pieces.append(Piece(piece.block, piece.segment, piece.samples, internal,
+                                  crossing(piece.pre, piece.head, self._lo, self._hi, self.layout),
+                                  piece.pre, piece.head, piece.shift))
 
-    def correlations(self, block: int) -> Correlations | None:
-        """Close the open piece, evict blocks older than the window ending at ``block``, and sum.
-
-        ``None`` when the window holds no samples.
-        """
+    def window(self, block: int) -> WindowSums | None:
+        """Close the open piece, evict blocks older than the window ending at ``block``, and freeze
+        the window's pieces. ``None`` when the window holds no samples."""
         self.close()
         first_block = block - self.blocks + 1
         self._pieces = [p for p in self._pieces if p.block >= first_block]
-        window = [p for p in self._pieces if p.block <= block]
-        if not window:
+        inside = tuple(p for p in self._pieces if p.block <= block)
+        if not inside:
             return None
-        n_s = self.n_u + self.n_y
-        c = np.zeros((self._n_lags, n_s, self.n_r))
-        sq_s, sq_r, sum_s, sum_r, weight = np.zeros(n_s), np.zeros(self.n_r), np.zeros(n_s), np.zeros(self.n_r), 0.0
-        samples = segments = 0
-        for run in _segment_runs(window):
-            total = self._run_sums(run)
-            pc, ps, pr, w = total.centred(self._zero)
-            ss, sr = total.sums(self._zero)
-            c, sq_s, sq_r, sum_s, sum_r, weight = c + pc, sq_s + ps, sq_r + pr, sum_s + ss, sum_r + sr, weight + w
-            samples += sum(p.samples for p in run)
-            segments += 1
-        return _normalise(self._lags_out, c[self._out], sq_s, sq_r, sum_s, sum_r, weight, samples, segments,
-                          self.n_u, self.ts)
+        return WindowSums(inside, self.tau0, self.tau1, self.layout, self.ts)
 
-    def _run_sums(self, run: list[_Piece]) -> RawSums:
-        """Raw sums of the pairs with both samples inside one window segment."""
-        total = run[0].internal
-        for p in run[1:]:
-            total = total + p.internal + p.cross
-        first = run[0]
-        if len(first.pre) == 0 or len(first.head) == self._reach:
-            return total  # the first piece's own crossing pairs are exactly the ones reaching back
-        head = np.vstack([p.head for p in run])[:self._reach]
-        # A short first piece: pairs from before the window reach past it into later pieces.
-        return total + first.cross - self._crossing(first.pre, head)
-
-    def _crossing(self, before: np.ndarray, after: np.ndarray) -> RawSums:
-        """Pairs with one sample in ``before`` and the other in ``after`` (contiguous rows, in that order).
-
-        Direct sums over at most ``reach`` pairs per lag (the runs need be no longer than ``reach``).
-        """
-        nb, na, n_r = len(before), len(after), self.n_r
-        if nb == 0 or na == 0:
-            return RawSums.zeros(self._n_lags, self.n_u + self.n_y, n_r)
-        later, earlier, mask = _crossing_index(nb, na, self._lo, self._hi)
-        rows = np.vstack([before, after])
-        ones = np.ones((len(rows), 1))
-        s = np.hstack([rows[:, n_r:], ones])
-        r = np.hstack([rows[:, :n_r], ones])
-        pairs = np.matmul((s[later] * mask[:, :, None]).transpose(0, 2, 1), r[earlier])
-        return RawSums(pairs, np.zeros(self.n_u + self.n_y), np.zeros(n_r))
+    def correlations(self, block: int) -> Correlations | None:
+        """The correlations of the window ending at ``block`` (``None`` when it holds no samples)."""
+        window = self.window(block)
+        return None if window is None else window.correlations()
 
 
-def _segment_runs(pieces: list[_Piece]) -> list[list[_Piece]]:
-    runs: list[list[_Piece]] = []
-    for p in pieces:
-        if runs and runs[-1][-1].segment == p.segment:
-            runs[-1].append(p)
-        else:
-            runs.append([p])
-    return runs
+def block_edges(signals: Signals, blocks: int) -> np.ndarray:
+    """Sample indices cutting ``signals`` into ``blocks`` contiguous blocks of nearly equal length."""
+    if not isinstance(blocks, (int, np.integer)) or blocks < 1:
+        raise DataShapeError(f"blocks must be a positive integer, got {blocks!r}")
+    return np.linspace(0, signals.n_samples, int(blocks) + 1).round().astype(int)
+
+
+def window_sums(signals: Signals, tau0: int, tau1: int, *, blocks: int = 1, edges=None) -> WindowSums:
+    """The :class:`WindowSums` of a whole record cut into ``blocks`` equal blocks (or at ``edges``).
+
+    Segments (``signals.segments``) are kept: no pair spans a gap.
+    """
+    edges = block_edges(signals, blocks) if edges is None else np.asarray(edges, dtype=int)
+    n_r, n_u, n_y = signals.r.shape[1], signals.u.shape[1], signals.y.shape[1]
+    sliding = SlidingCorrelations(tau0, tau1, n_r=n_r, n_u=n_u, n_y=n_y, ts=signals.ts, blocks=len(edges) - 1)
+    rows = np.hstack([signals.r, signals.u, signals.y])
+    seg = np.zeros(signals.n_samples, dtype=np.int64) if signals.segments is None else signals.segments
+    for b, (start, stop) in enumerate(zip(edges[:-1], edges[1:])):
+        if stop <= start:
+            continue
+        cuts = np.flatnonzero(np.diff(seg[start:stop])) + 1 + start
+        for a, z in zip([start, *cuts], [*cuts, stop]):
+            sliding.push_rows(rows[a:z], block=b, segment=int(seg[a]))
+    window = sliding.window(len(edges) - 2)
+    if window is None:
+        raise DataShapeError("no samples")
+    return window

@@ -1,4 +1,4 @@
-"""The correlation-function closed-loop subspace identifier (She & Zhao 2018; ``docs/method.md``).
+"""The correlation-function closed-loop subspace identifier (She & Zhao 2018; docs/method.md).
 
 Steps, with the paper's equation numbers:
 
@@ -11,6 +11,9 @@ Steps, with the paper's equation numbers:
 5. ``B``, ``D`` and the correlation initial state ``R_xr(τ0)`` by least squares on the correlation
    sequences (the instrument equation of method.md step 6) — *not* the paper's eqs. 28–30, which
    regress raw ``y`` on raw ``u`` and are biased in closed loop.
+
+:func:`identify_correlations` is one fit at one structure. Choosing the structure from the data,
+judging the data and the model's uncertainty are :mod:`servoid.core.trust`'s.
 """
 
 from __future__ import annotations
@@ -28,13 +31,13 @@ from .model import Model
 #: Normalised cross-correlation ``max|R_ur| / (σ_u σ_r)`` below this many ``1/√N`` counts as "r does
 #: not reach u" (independent white signals stay below ~4/√N over 100 lags).
 EXCITATION_SIGMAS = 6.0
-#: A window shorter than this many times the lag-window length is ``insufficient_data``.
+#: A window shorter than this many times the lag-window length cannot be identified at all.
 MIN_SAMPLES_PER_LAG = 4
 
 
 @dataclass(frozen=True, slots=True)
 class CorrConfig:
-    """Options of the correlation method.
+    """Options of one fit of the correlation method.
 
     horizon : ``f``, block rows of the Hankel matrices (the paper's ``i``); ``f > order``.
     columns : ``j``, block columns; default ``max(4 f, ⌈((f+1) n_u + f n_y + 2) / n_r⌉)``.
@@ -53,7 +56,7 @@ class CorrConfig:
     estimate_d: bool = False
 
     def __post_init__(self) -> None:
-        if not isinstance(self.horizon, int) or self.horizon < 2:
+        if not isinstance(self.horizon, int) or isinstance(self.horizon, bool) or self.horizon < 2:
             raise DataShapeError(f"horizon must be an integer >= 2, got {self.horizon!r}")
         if self.columns is not None and (not isinstance(self.columns, int) or self.columns < 1):
             raise DataShapeError(f"columns must be a positive integer, got {self.columns!r}")
@@ -77,8 +80,12 @@ class CorrConfig:
     def columns_for(self, n_r: int, n_u: int, n_y: int) -> int:
         if self.columns is not None:
             return self.columns
-        f = self.horizon
-        return max(4 * f, math.ceil(((f + 1) * n_u + f * n_y + 2) / n_r))
+        return default_columns(self.horizon, n_r, n_u, n_y)
+
+
+def default_columns(f: int, n_r: int, n_u: int, n_y: int) -> int:
+    """``j = max(4 f, ⌈((f+1) n_u + f n_y + 2) / n_r⌉)``: the null space of ``H^u`` stays larger than ``f n_y``."""
+    return max(4 * f, math.ceil(((f + 1) * n_u + f * n_y + 2) / n_r))
 
 
 def block_hankel(seq: np.ndarray, rows: int, cols: int, start: int = 0) -> np.ndarray:
@@ -102,42 +109,215 @@ def select_order(singular_values: np.ndarray, max_order: int) -> int:
     return int(np.argmax(gaps)) + 1
 
 
+# --- the linear algebra of the instrument equation, on stacks ---------------------------------------
+#
+# Every function below takes a *stack* of problems along a leading axis ``S`` (the folds or block
+# replicates of one window, :mod:`servoid.core.trust`): numpy's linear algebra runs on stacks of small
+# matrices at nearly the cost of one.
+
+
+def observability_powers(a: np.ndarray, c: np.ndarray, count: int) -> np.ndarray:
+    """``C Aⁱ`` for ``i < count``: ``a (S, n, n)``, ``c (S, n_y, n)`` → ``(S, count, n_y, n)`` (repeated squaring)."""
+    out = np.empty(a.shape[:-2] + (count,) + c.shape[-2:])
+    if count == 0:
+        return out
+    out[..., 0, :, :] = c
+    power, m = a, 1
+    with np.errstate(over="ignore", invalid="ignore"):
+        while m < count:
+            k = min(m, count - m)
+            out[..., m:m + k, :, :] = out[..., :k, :, :] @ power[..., None, :, :]
+            power = power @ power
+            m *= 2
+    return out
+
+
+def _rfft_len(length: int) -> int:
+    return 1 << max(2 * length - 1, 1).bit_length()
+
+
+def causal_matmul(h: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """``out[..., i, :, :] = Σ_{k≤i} h[..., i−k, :, :] @ x[..., k, :, :]`` (lags on axis −3; FFT)."""
+    length = h.shape[-3]
+    nfft = _rfft_len(length)
+    hf = np.fft.rfft(h, nfft, axis=-3)
+    xf = np.fft.rfft(x, nfft, axis=-3)
+    return np.fft.irfft(hf @ xf, nfft, axis=-3)[..., :length, :, :]
+
+
+def markov_parameters(a, b, c, d, count: int) -> np.ndarray:
+    """``M_0 = D``, ``M_k = C A^{k−1} B``: ``(S, count, n_y, n_u)``."""
+    out = np.empty(a.shape[:-2] + (count,) + (c.shape[-2], b.shape[-1]))
+    out[..., 0, :, :] = d
+    if count > 1:
+        out[..., 1:, :, :] = observability_powers(a, c, count - 1) @ b[..., None, :, :]
+    return out
+
+
+def forced_response(a, b, c, d, r_ur: np.ndarray) -> np.ndarray:
+    """The model's ``R_yr`` from a zero correlation state, driven by ``R_ur (S, L, n_u, n_r)``: ``(S, L, n_y, n_r)``."""
+    return causal_matmul(markov_parameters(a, b, c, d, r_ur.shape[-3]), r_ur)
+
+
 def correlation_regressors(a: np.ndarray, c: np.ndarray, r_ur: np.ndarray, *, with_b: bool = True,
                            with_d: bool = False) -> np.ndarray:
-    """Regressor of the instrument equation for ``θ = [vec R_xr(τ0); vec B; vec D]``.
+    """Regressor of the instrument equation for ``θ = [vec R_xr(τ0); vec B; vec D]`` (one problem or a stack).
 
     ``R_yr(τ0+i) = C Aⁱ R_xr(τ0) + Σ_{k<i} C A^{i−1−k} B R_ur(τ0+k) + D R_ur(τ0+i)``.
-    Returns ``Φ`` of shape ``(L·n_r·n_y, n·n_r [+ n·n_u] [+ n_y·n_u])``, rows ordered (τ, r-channel,
-    y-channel) to match ``R_yr.transpose(0, 2, 1).reshape(-1)``. ``vec`` is column-major.
+    Returns ``Φ`` of shape ``([S,] L·n_r·n_y, n·n_r [+ n·n_u] [+ n_y·n_u])``, rows ordered (τ, r-channel,
+    y-channel) to match :func:`vec_yr`. ``vec`` is column-major.
     """
-    n_lags, n_u, n_r = r_ur.shape
-    n, n_y = a.shape[0], c.shape[0]
-    blocks = []
-    # x0 part: C A^i acting on column c of R_xr(τ0).
-    powers = np.empty((n_lags, n_y, n))
-    m = c.copy()
-    for i in range(n_lags):
-        powers[i] = m
-        m = m @ a
-    eye_r = np.eye(n_r)
-    blocks.append(np.einsum("iyn,rs->irysn", powers, eye_r).reshape(n_lags * n_r * n_y, n_r * n))
+    single = a.ndim == 2
+    if single:
+        a, c, r_ur = a[None], c[None], r_ur[None]
+    s_count, n_lags, n_u, n_r = r_ur.shape
+    n, n_y = a.shape[-1], c.shape[-2]
+    rows = n_lags * n_r * n_y
+    powers = observability_powers(a, c, n_lags)  # (S, L, n_y, n)
+    blocks = [np.einsum("siyn,rq->siryqn", powers, np.eye(n_r)).reshape(s_count, rows, n_r * n)]
     if with_b:
-        # G_c(i) = Σ_{k<i} (w_c(k)ᵀ ⊗ A^{i−1−k}), recursion G(i+1) = A G(i) + w(i)ᵀ ⊗ I.
-        g = np.zeros((n_r, n, n * n_u))
-        rows = np.empty((n_lags, n_r, n_y, n * n_u))
-        eye_n = np.eye(n)
-        for i in range(n_lags):
-            rows[i] = np.einsum("yn,rnk->ryk", c, g)
-            g = np.einsum("nm,rmk->rnk", a, g) + np.einsum("ur,nm->rnum", r_ur[i], eye_n).reshape(n_r, n, n * n_u)
-        blocks.append(rows.reshape(n_lags * n_r * n_y, n * n_u))
+        # Coefficient of B[m, u] in column r at lag i: Σ_{k<i} (C A^{i−1−k})[y, m] R_ur(k)[u, r].
+        conv = np.zeros((s_count, n_lags, n_y, n, n_u, n_r))
+        if n_lags > 1:
+            length = n_lags - 1
+            nfft = _rfft_len(length)
+            hf = np.fft.rfft(powers[:, :-1].reshape(s_count, length, n_y * n), nfft, axis=1)
+            xf = np.fft.rfft(r_ur[:, :-1].reshape(s_count, length, n_u * n_r), nfft, axis=1)
+            prod = np.fft.irfft(hf[:, :, :, None] * xf[:, :, None, :], nfft, axis=1)[:, :length]
+            conv[:, 1:] = prod.reshape(s_count, length, n_y, n, n_u, n_r)
+        blocks.append(conv.transpose(0, 1, 5, 2, 4, 3).reshape(s_count, rows, n_u * n))
     if with_d:
-        eye_y = np.eye(n_y)
-        blocks.append(np.einsum("iur,yz->iryuz", r_ur, eye_y).reshape(n_lags * n_r * n_y, n_u * n_y))
-    return np.hstack(blocks)
+        blocks.append(np.einsum("siur,yz->siryuz", r_ur, np.eye(n_y)).reshape(s_count, rows, n_u * n_y))
+    out = np.concatenate(blocks, axis=2)
+    return out[0] if single else out
 
 
-def _vec_yr(r_yr: np.ndarray) -> np.ndarray:
-    return r_yr.transpose(0, 2, 1).reshape(-1)
+def vec_yr(r_yr: np.ndarray) -> np.ndarray:
+    """``R_yr ([S,] L, n_y, n_r)`` in the row order of :func:`correlation_regressors`."""
+    return np.swapaxes(r_yr, -1, -2).reshape(r_yr.shape[:-3] + (-1,))
+
+
+# --- structures ---------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Projection:
+    """LQ and SVD of one horizon for a stack of correlation sets: what every order shares.
+
+    u_svd ``(S, f n_y, f n_y)``, singular_values ``(S, f n_y)`` of ``L22``; hu_singular_values
+    ``(S, ·)`` of ``H^u``; r_ur, r_yr ``(S, L, ·, n_r)``: the lag window ``[τ0, τ0 + f + j − 1]``.
+    """
+
+    horizon: int
+    columns: int
+    tau0: int
+    u_svd: np.ndarray
+    singular_values: np.ndarray
+    hu_singular_values: np.ndarray
+    hy_norm: np.ndarray
+    r_ur: np.ndarray
+    r_yr: np.ndarray
+
+    @property
+    def size(self) -> int:
+        return self.u_svd.shape[0]
+
+
+def _window_of(corr: Correlations, t0: int, t1: int) -> tuple[np.ndarray, np.ndarray]:
+    if corr.lags[0] > t0 or corr.lags[-1] < t1:
+        raise DataShapeError(f"correlations cover lags [{corr.lags[0]}, {corr.lags[-1]}], the method needs [{t0}, {t1}]")
+    k = slice(t0 - int(corr.lags[0]), t1 - int(corr.lags[0]) + 1)
+    return corr.r_ur[k], corr.r_yr[k]
+
+
+def project(corrs: Correlations | list[Correlations], horizon: int, columns: int | None = None,
+            tau0: int | None = None) -> Projection:
+    """Steps 2–4 up to the SVD at one horizon, for one :class:`Correlations` or a list (a stack)."""
+    corrs = [corrs] if isinstance(corrs, Correlations) else list(corrs)
+    n_r, n_u, n_y = corrs[0].channels
+    f = horizon
+    j = default_columns(f, n_r, n_u, n_y) if columns is None else columns
+    t0 = -f if tau0 is None else tau0
+    t1 = t0 + f + j - 1
+    pairs = [_window_of(c, t0, t1) for c in corrs]
+    r_ur = np.stack([p[0] for p in pairs])
+    r_yr = np.stack([p[1] for p in pairs])
+    idx = np.arange(f + 1)[:, None] + np.arange(j)[None, :]
+    s_count = len(corrs)
+    h_u = r_ur[:, idx].transpose(0, 1, 3, 2, 4).reshape(s_count, (f + 1) * n_u, j * n_r)
+    h_y = r_yr[:, idx[:f]].transpose(0, 1, 3, 2, 4).reshape(s_count, f * n_y, j * n_r)
+    rows_u = h_u.shape[1]
+    if j * n_r < rows_u + f * n_y:
+        raise DataShapeError(f"columns j={j} too few: need j*n_r >= {(rows_u + f * n_y)}")
+    lower = np.swapaxes(np.linalg.qr(np.swapaxes(np.concatenate([h_u, h_y], axis=1), 1, 2), mode="r"), 1, 2)
+    l22 = lower[:, rows_u:rows_u + f * n_y, rows_u:rows_u + f * n_y]
+    u_svd, sv, _ = np.linalg.svd(l22)
+    hu_sv = np.linalg.svd(h_u, compute_uv=False)
+    return Projection(f, j, t0, u_svd, sv, hu_sv, np.linalg.norm(h_y, axis=(1, 2)), r_ur, r_yr)
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Fit:
+    """Models of one structure for a stack: ``a (S, n, n)``, ``b (S, n, n_u)``, ``c (S, n_y, n)``,
+    ``d (S, n_y, n_u)``, the correlation initial state ``x0 (S, n, n_r)``, the in-sample fit [%]
+    ``(S,)`` and ``valid (S,)`` (finite matrices, full-rank least squares)."""
+
+    a: np.ndarray
+    b: np.ndarray
+    c: np.ndarray
+    d: np.ndarray
+    x0: np.ndarray
+    fit_pct: np.ndarray
+    valid: np.ndarray
+
+    @property
+    def order(self) -> int:
+        return self.a.shape[-1]
+
+    def __getitem__(self, i: int) -> "Fit":
+        """The ``i``-th model as a stack of one."""
+        k = slice(i, i + 1)
+        return Fit(self.a[k], self.b[k], self.c[k], self.d[k], self.x0[k], self.fit_pct[k], self.valid[k])
+
+
+def _lstsq_stack(phi: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Column-equilibrated least squares per stack member: ``(θ (S, p), full rank (S,))``."""
+    col = np.linalg.norm(phi, axis=1)
+    col[col == 0] = 1.0
+    q, r = np.linalg.qr(phi / col[:, None, :])
+    diag = np.abs(np.diagonal(r, axis1=1, axis2=2))
+    full = diag.min(axis=1) > 1e-12 * np.maximum(diag.max(axis=1), 1e-300)
+    with np.errstate(all="ignore"):
+        rhs = np.einsum("srp,sr->sp", q, target)
+        theta = np.linalg.solve(r + np.where(full, 0.0, 1.0)[:, None, None] * np.eye(r.shape[-1]), rhs[..., None])[..., 0]
+    return theta / col, full
+
+
+def fit_order(proj: Projection, order: int, estimate_d: bool = False) -> Fit | None:
+    """Steps 4–5 at one order for every member of the stack; ``None`` when the order does not fit the horizon."""
+    s_count, n_lags, n_u, n_r = proj.r_ur.shape
+    n_y = proj.r_yr.shape[2]
+    n = order
+    if n < 1 or n > proj.horizon * n_y - n_y or n > proj.singular_values.shape[1]:
+        return None
+    gamma = proj.u_svd[:, :, :n] * np.sqrt(proj.singular_values[:, None, :n])
+    c = gamma[:, :n_y]
+    a = np.linalg.pinv(gamma[:, :-n_y]) @ gamma[:, n_y:]
+    phi = correlation_regressors(a, c, proj.r_ur, with_b=True, with_d=estimate_d)
+    target = vec_yr(proj.r_yr)
+    finite = np.isfinite(phi).all(axis=(1, 2))
+    phi = np.where(finite[:, None, None], phi, 0.0)
+    theta, full = _lstsq_stack(phi, target)
+    k0, kb = n * n_r, n * n_r + n * n_u
+    x0 = theta[:, :k0].reshape(s_count, n_r, n).transpose(0, 2, 1)
+    b = theta[:, k0:kb].reshape(s_count, n_u, n).transpose(0, 2, 1)
+    d = (theta[:, kb:].reshape(s_count, n_u, n_y).transpose(0, 2, 1) if estimate_d
+         else np.zeros((s_count, n_y, n_u)))
+    valid = finite & full & np.isfinite(a).all(axis=(1, 2)) & np.isfinite(theta).all(axis=1)
+    norm = np.linalg.norm(target, axis=1)
+    resid = np.linalg.norm(target - np.einsum("srp,sp->sr", phi, np.where(np.isfinite(theta), theta, 0.0)), axis=1)
+    fit = np.where(norm > 0, 100.0 * (1.0 - resid / np.where(norm > 0, norm, 1.0)), 0.0)
+    return Fit(a, b, c, d, x0, fit, valid)
 
 
 def _failed(status, message, corr: Correlations, **kw) -> Model:
@@ -170,12 +350,13 @@ def check_excitation(corr: Correlations) -> str | None:
 
 
 def identify_correlations(corr: Correlations, config: CorrConfig = CorrConfig()) -> Model:
-    """Identify ``(A, B, C, D)`` from correlation sequences (steps 2–6 of the module docstring).
+    """Identify ``(A, B, C, D)`` from correlation sequences at one structure (module docstring).
 
-    ``corr`` must cover ``config.lag_window(...)``; larger windows are cut to it.
+    ``corr`` must cover ``config.lag_window(...)``; larger windows are cut to it. Only the plain
+    checks apply here (constant signals, ``r`` not reaching ``u``, too few samples, numerical
+    failure); :func:`servoid.core.trust.identify_window` judges the data and the model.
     """
-    n_lags_have, n_u, n_r = corr.r_ur.shape
-    n_y = corr.r_yr.shape[1]
+    n_r, n_u, n_y = corr.channels
     f = config.horizon
     j = config.columns_for(n_r, n_u, n_y)
     tau0, tau1 = config.lag_window(n_r, n_u, n_y)
@@ -194,23 +375,12 @@ def identify_correlations(corr: Correlations, config: CorrConfig = CorrConfig())
     why = check_excitation(corr)
     if why:
         return _failed("insufficient_excitation", why, corr, info=info)
-    window = corr.at(tau0, tau1)
-    r_ur, r_yr = window.r_ur, window.r_yr
-
-    h_u = block_hankel(r_ur, f + 1, j)
-    h_y = block_hankel(r_yr, f, j)
-    rows_u = h_u.shape[0]
-    if j * n_r < rows_u + f * n_y:
-        raise DataShapeError(f"columns j={j} too few: need j*n_r >= {(rows_u + f * n_y)}")
-    r_factor = np.linalg.qr(np.vstack([h_u, h_y]).T, mode="r")
-    lower = r_factor.T
-    l11 = lower[:rows_u, :rows_u]
-    l22 = lower[rows_u:rows_u + f * n_y, rows_u:rows_u + f * n_y]
-    diag_u = np.abs(np.diag(l11))
-    info["hu_condition"] = float(diag_u.max() / max(diag_u.min(), np.finfo(float).tiny))
-    u_svd, sv, _ = np.linalg.svd(l22)
+    proj = project(corr, f, j, tau0)
+    hu = proj.hu_singular_values[0]
+    info["hu_condition"] = float(hu[0] / max(hu[-1], np.finfo(float).tiny))
+    sv = proj.singular_values[0]
     max_order = min(config.max_order or max(1, (f * n_y) // 2), f * n_y - 1, f - 1)
-    if sv[0] <= 1e-12 * max(np.linalg.norm(h_y), np.finfo(float).tiny):
+    if sv[0] <= 1e-12 * max(float(proj.hy_norm[0]), np.finfo(float).tiny):
         return _failed("ill_conditioned", "the projected output Hankel matrix is numerically zero", corr,
                        singular_values=sv, info=info)
     if config.order == "auto":
@@ -222,29 +392,9 @@ def identify_correlations(corr: Correlations, config: CorrConfig = CorrConfig())
     if n > f * n_y - n_y:
         return _failed("ill_conditioned", f"order {n} needs horizon > {n // n_y + 1}", corr,
                        singular_values=sv, info=info)
-    gamma = u_svd[:, :n] * np.sqrt(sv[:n])
-    c = gamma[:n_y]
-    a = np.linalg.lstsq(gamma[:-n_y], gamma[n_y:], rcond=None)[0]
-
-    phi = correlation_regressors(a, c, r_ur, with_b=True, with_d=config.estimate_d)
-    target = _vec_yr(r_yr)
-    # Equilibrate the columns: x0, B and D columns scale with different powers of the data units.
-    col_norm = np.linalg.norm(phi, axis=0)
-    col_norm[col_norm == 0] = 1.0
-    theta, _, rank, _ = np.linalg.lstsq(phi / col_norm, target, rcond=None)
-    theta = theta / col_norm
-    info["regression_rank"] = int(rank)
-    info["regression_columns"] = int(phi.shape[1])
-    if rank < phi.shape[1]:
-        return _failed("ill_conditioned",
-                       f"least squares for B/D is rank deficient ({rank} < {phi.shape[1]})", corr,
-                       singular_values=sv, info=info)
-    k0, kb = n * n_r, n * n_r + n * n_u
-    b = theta[k0:kb].reshape(n_u, n).T
-    d = theta[kb:].reshape(n_u, n_y).T if config.estimate_d else np.zeros((n_y, n_u))
-    residual = target - phi @ theta
-    fit = 100.0 * (1.0 - np.linalg.norm(residual) / np.linalg.norm(target))
-    if not (np.isfinite(a).all() and np.isfinite(b).all()):
-        return _failed("ill_conditioned", "non-finite model matrices", corr, singular_values=sv, info=info)
-    return Model(a, b, c, d, corr.ts, method="corr", singular_values=sv, order_selection=selection,
-                 fit={"correlation_fit_pct": float(fit)}, info=info)
+    fit = fit_order(proj, n, config.estimate_d)
+    if fit is None or not fit.valid[0]:
+        return _failed("ill_conditioned", "non-finite model matrices or rank-deficient least squares for B/D",
+                       corr, singular_values=sv, info=info)
+    return Model(fit.a[0], fit.b[0], fit.c[0], fit.d[0], corr.ts, method="corr", singular_values=sv,
+                 order_selection=selection, fit={"correlation_fit_pct": float(fit.fit_pct[0])}, info=info)

@@ -1,0 +1,103 @@
+"""Block resampling of a window's correlation sums: groups, delete-one replicates, held-out folds.
+
+The correlation sums are additive over time blocks (:class:`~servoid.core.sliding.WindowSums` gives
+the exact correlations of any subset of a window's blocks, the left-out blocks acting as gaps). Blocks
+are merged into *groups* long compared with the lag window (docs/method.md, "Uncertainty"); a
+replicate leaves one group out (delete-one jackknife), a fold holds a run of adjacent groups out.
+
+The jackknife covariance of any statistic ``θ`` (a vector) is ``(K−1)/K Σ_i (θ_(i) − θ̄)(θ_(i) − θ̄)ᵀ``.
+:func:`simultaneous_multiplier` turns it into a band that covers the whole vector at once: the
+quantile of ``max_k |e_k| / sd_k`` over draws ``e`` from a multivariate t with that covariance and
+``K − 1`` degrees of freedom (seeded: the same data give the same band).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .correlation import Correlations
+from .sliding import WindowSums
+
+#: Draws of the simultaneous-band simulation (seeded).
+SIMULATION_DRAWS = 2000
+
+
+def group_blocks(samples: list[tuple[int, int]], min_samples: int, max_groups: int) -> tuple[frozenset[int], ...]:
+    """Consecutive blocks ``[(block, samples), …]`` merged greedily into groups of ``>= min_samples``
+    samples (a short remainder joins the last group), then coarsened to at most ``max_groups``."""
+    total = sum(n for _, n in samples)
+    target = max(min_samples, -(-total // max(max_groups, 1)))
+    groups: list[list[int]] = []
+    count = 0
+    for block, n in samples:
+        if not groups or count >= target:
+            groups.append([])
+            count = 0
+        groups[-1].append(block)
+        count += n
+    if len(groups) > 1 and count < target:
+        groups[-2].extend(groups.pop())
+    return tuple(frozenset(g) for g in groups)
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Resampling:
+    """The groups of one window and the correlations of its replicates and folds (cached)."""
+
+    window: WindowSums
+    groups: tuple[frozenset[int], ...]
+    folds: int
+    full: Correlations
+    _cache: dict = field(default_factory=dict, repr=False)
+
+    @classmethod
+    def of(cls, window: WindowSums, groups: tuple[frozenset[int], ...], folds: int) -> "Resampling":
+        full = window.correlations()
+        return cls(window, groups, max(2, min(folds, len(groups))), full)
+
+    @property
+    def size(self) -> int:
+        return len(self.groups)
+
+    def replicate(self, i: int) -> Correlations | None:
+        """The window without group ``i``."""
+        key = ("replicate", i)
+        if key not in self._cache:
+            self._cache[key] = self.window.correlations(exclude=self.groups[i])
+        return self._cache[key]
+
+    def fold(self, k: int) -> tuple[Correlations | None, Correlations | None]:
+        """``(training, held-out)`` correlations of fold ``k`` (a run of adjacent groups held out)."""
+        key = ("fold", k)
+        if key not in self._cache:
+            held = frozenset().union(*(self.groups[g] for g in self.fold_groups(k)))
+            self._cache[key] = (self.window.correlations(exclude=held), self.window.correlations(include=held))
+        return self._cache[key]
+
+    def fold_groups(self, k: int) -> range:
+        edges = np.linspace(0, self.size, self.folds + 1).round().astype(int)
+        return range(edges[k], edges[k + 1])
+
+
+def jackknife(replicates: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(deviations (K, …), standard deviation (…))`` of delete-one replicates ``(K, …)``."""
+    k = len(replicates)
+    dev = replicates - replicates.mean(axis=0)
+    return dev, np.sqrt((k - 1) / k * np.sum(dev * dev, axis=0))
+
+
+def simultaneous_multiplier(deviations: np.ndarray, level: float, *, seed: int = 20181) -> float:
+    """Multiplier ``c`` such that ``|θ − θ̂| <= c·sd`` holds for all components at once with probability
+    ``level`` (module docstring). ``deviations (K, M)`` are jackknife deviations."""
+    k, m = deviations.shape
+    sd = np.sqrt((k - 1) / k * np.sum(deviations * deviations, axis=0))
+    keep = sd > 0
+    if k < 3 or not keep.any():
+        return float("inf")
+    rng = np.random.default_rng(seed)
+    weights = rng.standard_normal((SIMULATION_DRAWS, k)) * np.sqrt((k - 1) / k)
+    scale = np.sqrt((k - 1) / rng.chisquare(k - 1, size=(SIMULATION_DRAWS, 1)))
+    draws = (weights @ deviations[:, keep]) * scale
+    return float(np.quantile(np.max(np.abs(draws) / sd[keep], axis=1), level))

@@ -1,0 +1,426 @@
+"""Models a user can trust: judged data, structure chosen by held-out prediction, a calibrated band.
+
+:func:`identify_window` is the identifier the CLI and the service call (docs/trust.md):
+
+1. **Groups.** The window's blocks are merged into 8–20 groups, each at least twice the longest
+   lag window tried (:mod:`servoid.core.resample`).
+2. **Data.** Constant signals and ``r`` not reaching ``u`` (``insufficient_excitation``), lags not
+   supported by the segments (``segments_too_short``), too few samples to judge
+   (``insufficient_data``), ``r`` not reaching ``y`` (``output_not_excited``), ``r`` not persistently
+   exciting for any horizon (``not_persistently_exciting``), ``r`` reacting to ``y``
+   (``reference_not_exogenous``) — :mod:`servoid.core.judge`.
+3. **Structure.** Every (horizon, order) candidate is fitted on the other folds' sums and predicts
+   the held-out fold's ``R_yr`` from its ``R_ur`` over one common lag window, with the correlation
+   initial state estimated on the training sums (nothing is re-estimated on held-out data). The
+   score is the held-out relative squared error; the winner is the lowest order whose score is within
+   one standard error (of the per-fold log ratio) of the best, then the best score at that order.
+4. **Model.** One fit at the chosen structure on the whole window.
+5. **Band.** The same fit on each delete-one-group replicate; the jackknife spread of magnitude
+   [dB] and phase [deg] on a log frequency grid, widened to a *simultaneous* 95 % band (it covers the
+   whole response at once, not frequency by frequency); pole spreads by matching replicate poles.
+   Too wide (median half-width > 6 dB or 45° where the gain is within 40 dB of its peak) is
+   ``uncertain``.
+6. **Fit.** ``holdout_fit_pct`` = ``100 (1 − √(Σ‖e‖² / Σ‖R_yr‖²))`` over the held-out folds at the
+   chosen structure; ``correlation_fit_pct`` is the in-sample residual (kept for compatibility).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from .correlation import Correlations
+from .errors import DataShapeError
+from .judge import (Finding, excitation_rank, feedback, feedback_lag_window, lag_support, not_exciting,
+                    output_reach, short_segments, MIN_LAG_SUPPORT)
+from .model import Band, Candidate, Model, Structure
+from .resample import Resampling, group_blocks, jackknife, simultaneous_multiplier
+from .sliding import WindowSums
+from .subspace import Fit, causal_matmul, check_excitation, default_columns, fit_order, observability_powers, project
+
+#: Horizons tried by the automatic structure selection (about ×1.4 apart).
+HORIZONS: tuple[int, ...] = (4, 6, 8, 11, 16, 22, 32, 45)
+
+
+@dataclass(frozen=True, slots=True)
+class TrustConfig:
+    """How :func:`identify_window` judges, selects and bounds (defaults measured: docs/trust.md).
+
+    horizons : candidate horizons when none is fixed; max_order : highest order tried;
+    folds : held-out folds; min_groups / max_groups : groups of blocks for the resampling;
+    level : band level; max_width_db / max_width_deg : widest usable band (median half-width);
+    min_holdout_fit_pct : a model predicting held-out correlations worse than this is ``uncertain``;
+    check_feedback : run the exogeneity test (off only when ``r`` is known to be exogenous).
+    """
+
+    horizons: tuple[int, ...] = HORIZONS
+    max_order: int = 8
+    folds: int = 5
+    min_groups: int = 8
+    max_groups: int = 20
+    level: float = 0.95
+    max_width_db: float = 6.0
+    max_width_deg: float = 45.0
+    min_holdout_fit_pct: float = 20.0
+    check_feedback: bool = True
+    frequencies: int = 60
+
+
+DEFAULT_TRUST = TrustConfig()
+
+
+def window_length(horizon: int, n_r: int, n_u: int, n_y: int) -> int:
+    """Lags ``f + j`` of one horizon's window ``[−f, j − 1]``."""
+    return horizon + default_columns(horizon, n_r, n_u, n_y)
+
+
+def lag_window(n_r: int, n_u: int, n_y: int, horizon: int | None = None,
+               config: TrustConfig = DEFAULT_TRUST) -> tuple[int, int]:
+    """Lags the sums must cover for :func:`identify_window` (every candidate horizon and the judgement)."""
+    horizons = config.horizons if horizon is None else (horizon,)
+    f_max = max(horizons)
+    lo_fb, hi_fb = feedback_lag_window()
+    return min(-f_max, lo_fb), max(max(window_length(f, n_r, n_u, n_y) - f - 1 for f in horizons), hi_fb)
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Verdict:
+    """What :func:`identify_window` found before fitting: usable horizons, groups, test statistics."""
+
+    horizons: tuple[int, ...]
+    resampling: Resampling | None
+    finding: Finding | None
+    stats: dict = field(default_factory=dict)
+
+
+def _plan(window: WindowSums, horizons: tuple[int, ...], config: TrustConfig, need: Literal["auto", "fixed"]):
+    """Horizons the data can judge, and the groups; or the finding that stops everything."""
+    full = window.correlations()
+    n_r, n_u, n_y = window.layout.n_r, window.layout.n_u, window.layout.n_y
+    per_block = sorted(window.samples_per_block().items())
+    total = sum(n for _, n in per_block)
+    supported = [f for f in horizons if lag_support(full, -f, window_length(f, n_r, n_u, n_y) - f - 1)
+                 >= MIN_LAG_SUPPORT]
+    if not supported:
+        f = min(horizons)
+        return full, (), None, short_segments(full, -f, window_length(f, n_r, n_u, n_y) - f - 1)
+    for count in range(len(supported), 0, -1):
+        usable = tuple(supported[:count])
+        longest = window_length(usable[-1], n_r, n_u, n_y)
+        groups = group_blocks(per_block, 2 * longest, config.max_groups)
+        if len(groups) >= config.min_groups:
+            return full, usable, Resampling.of(window, groups, config.folds), None
+    f = supported[0]
+    longest = window_length(f, n_r, n_u, n_y)
+    return full, (), None, Finding(
+        "insufficient_data",
+        f"{total} samples in {len(per_block)} block(s) are too few to judge a model: the lag window of horizon {f} "
+        f"is {longest} lags, and the data must split into >= {config.min_groups} groups of >= {2 * longest} "
+        f"samples ({config.min_groups * 2 * longest} samples{' in blocks shorter than that' if need else ''}); "
+        f"record longer", {"samples": total})
+
+
+def judge(window: WindowSums, horizons: tuple[int, ...], config: TrustConfig = DEFAULT_TRUST,
+          need: Literal["auto", "fixed"] = "auto") -> Verdict:
+    """Steps 1–2 of the module docstring."""
+    full, usable, res, finding = _plan(window, horizons, config, need)
+    if finding is not None:
+        if finding.status != "segments_too_short":
+            why = check_excitation(full)
+            if why:
+                finding = Finding("insufficient_excitation", why)
+        return Verdict((), None, finding)
+    why = check_excitation(full)
+    if why:
+        return Verdict((), res, Finding("insufficient_excitation", why))
+    n_r, n_u, n_y = window.layout.n_r, window.layout.n_u, window.layout.n_y
+    stats: dict = {"groups": res.size}
+    reach = [output_reach(res, -f, window_length(f, n_r, n_u, n_y) - f - 1) for f in usable]
+    snr, finding = max(reach, key=lambda item: item[0])
+    stats["output_snr"] = snr
+    if finding:
+        return Verdict((), res, finding, stats)
+    if config.check_feedback:
+        fb, finding = feedback(res)
+        stats.update(fb)
+        if finding:
+            return Verdict(usable, res, finding, stats)
+    needed = (min(usable) + 1) * n_u + 1
+    rank = excitation_rank(full, needed)
+    stats["excitation_rank"] = rank
+    if rank < needed:
+        return Verdict((), res, not_exciting(rank, needed), stats)
+    return Verdict(usable, res, None, stats)
+
+
+# --- structure selection --------------------------------------------------------------------------
+
+
+def _orders(horizon: int, n_y: int, max_order: int) -> list[int]:
+    return [n for n in range(1, max_order + 1) if n < horizon and n <= horizon * n_y - n_y]
+
+
+def _held_out_errors(fit: Fit, train: tuple, held: tuple) -> np.ndarray:
+    """``‖R_yr − R̂_yr‖²`` per fold: the held-out ``R_yr`` against the model driven by the held-out ``R_ur``,
+    with the correlation initial state estimated on the training sums (step 3)."""
+    s_count, length, n_y, n_r = held[1].shape
+    with np.errstate(all="ignore"):
+        powers = observability_powers(fit.a, fit.c, length)  # (S, L, n_y, n)
+        markov = np.concatenate([fit.d[:, None], powers[:, :-1] @ fit.b[:, None]], axis=1)
+        flat = powers.reshape(s_count, length * n_y, fit.order)
+        resid = train[1] - causal_matmul(markov, train[0])
+        x0 = np.linalg.pinv(flat) @ resid.reshape(s_count, length * n_y, n_r)
+        pred = causal_matmul(markov, held[0]) + (flat @ x0).reshape(s_count, length, n_y, n_r)
+        err = np.sum((held[1] - pred) ** 2, axis=(1, 2, 3))
+    return np.where(fit.valid & np.isfinite(err), err, np.inf)
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Selection:
+    """Held-out scores of every candidate ``(f, n)``: per-fold errors and target energies."""
+
+    errors: dict[tuple[int, int], np.ndarray]
+    targets: np.ndarray
+
+    def score(self, key) -> float:
+        return float(self.errors[key].sum() / self.targets.sum())
+
+    def holdout_fit_pct(self, key) -> float:
+        s = self.score(key)
+        return 100.0 * (1.0 - math.sqrt(s)) if np.isfinite(s) else float("-inf")
+
+
+def cross_validate(res: Resampling, candidates: dict[int, list[int]], estimate_d: bool) -> Selection:
+    """Held-out errors of every ``{horizon: [orders]}`` candidate over the folds (step 3), all folds of a
+    candidate in one stacked fit."""
+    f_max = max(candidates)
+    n_r, n_u, n_y = res.full.channels
+    lags = slice(-f_max - res.full.tau0, window_length(f_max, n_r, n_u, n_y) - f_max - res.full.tau0)
+    folds = [res.fold(k) for k in range(res.folds)]
+    folds = [(t, h) for t, h in folds if t is not None and h is not None]
+    trains = [t for t, _ in folds]
+    train = (np.stack([t.r_ur[lags] for t in trains]), np.stack([t.r_yr[lags] for t in trains]))
+    held = (np.stack([h.r_ur[lags] for _, h in folds]), np.stack([h.r_yr[lags] for _, h in folds]))
+    targets = np.sum(held[1] ** 2, axis=(1, 2, 3))
+    errors = {}
+    for f, orders in candidates.items():
+        try:
+            proj = project(trains, f)
+        except np.linalg.LinAlgError:
+            proj = None
+        for n in orders:
+            fit = None if proj is None else fit_order(proj, n, estimate_d)
+            errors[(f, n)] = np.full(len(folds), np.inf) if fit is None else _held_out_errors(fit, train, held)
+    return Selection(errors, targets)
+
+
+def choose(selection: Selection) -> tuple[tuple[int, int], str, list[tuple[int, int]]]:
+    """The simplest candidate whose held-out error is within one standard error of the best (per-fold log
+    ratios): the lowest order, then the shortest horizon. Also returns all the candidates within one
+    standard error (the data cannot tell them apart: the band spans them)."""
+    finite = {k: v for k, v in selection.errors.items() if np.isfinite(v).all() and (v > 0).all()}
+    if not finite:
+        return min(selection.errors, key=selection.score), "no candidate predicted every fold", []
+    best = min(finite, key=selection.score)
+    ref = np.log(finite[best])
+    close = []
+    for key, err in finite.items():
+        ratio = np.log(err) - ref
+        se = ratio.std(ddof=1) / math.sqrt(len(ratio)) if len(ratio) > 1 else 0.0
+        if ratio.mean() <= se:
+            close.append(key)
+    pick = min(close, key=lambda k: (k[1], k[0]))
+    reason = (f"lowest held-out error: horizon {best[0]}, order {best[1]} (score {selection.score(best):.4g}); "
+              f"horizon {pick[0]}, order {pick[1]} (score {selection.score(pick):.4g}) is the simplest of the "
+              f"{len(close)} candidates within one standard error of it" if pick != best else
+              f"lowest held-out error (score {selection.score(best):.4g}) and the simplest of the {len(close)} "
+              f"candidates within one standard error")
+    return pick, reason, close
+
+
+# --- the band ------------------------------------------------------------------------------------
+
+
+def frequency_grid_log(ts: float, count: int, decades: float = 3.0) -> np.ndarray:
+    """``count`` log-spaced frequencies over the last ``decades`` below Nyquist [Hz]."""
+    nyquist = 0.5 / ts
+    return np.logspace(math.log10(nyquist) - decades, math.log10(nyquist), count)
+
+
+def _response(fit: Fit, ts: float, freqs: np.ndarray) -> np.ndarray:
+    """Frequency responses of a stack of fits: ``(S, F, n_y, n_u)`` complex."""
+    z = np.exp(2j * np.pi * freqs * ts)
+    n = fit.order
+    with np.errstate(all="ignore"):
+        res = z[None, :, None, None] * np.eye(n) - fit.a[:, None]
+        rhs = np.broadcast_to(fit.b[:, None].astype(complex), res.shape[:2] + fit.b.shape[1:])
+        return fit.c[:, None] @ np.linalg.solve(res, rhs) + fit.d[:, None]
+
+
+def _mag_phase(g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    with np.errstate(divide="ignore"):
+        return 20 * np.log10(np.abs(g)), np.degrees(np.angle(g))
+
+
+def _wrap(deg: np.ndarray) -> np.ndarray:
+    return (deg + 180.0) % 360.0 - 180.0
+
+
+def _poles(a: np.ndarray) -> np.ndarray:
+    p = np.linalg.eigvals(a)
+    return p[np.lexsort((np.abs(p), np.abs(np.angle(p))))]
+
+
+def proj_columns(res: Resampling, horizon: int) -> int:
+    n_r, n_u, n_y = res.full.channels
+    return default_columns(horizon, n_r, n_u, n_y)
+
+
+def band(res: Resampling, fit: Fit, horizon: int, estimate_d: bool, ts: float,
+         config: TrustConfig = DEFAULT_TRUST, alternatives=()) -> tuple[Band | None, int]:
+    """The simultaneous band of ``fit`` (a stack of one) from delete-one-group refits (step 5), widened to
+    contain the responses of the ``alternatives`` (structures the held-out data could not tell apart from
+    the chosen one); also how many refits failed."""
+    freqs = frequency_grid_log(ts, config.frequencies)
+    mag0, ph0 = _mag_phase(_response(fit, ts, freqs)[0])
+    p0 = _poles(fit.a[0])
+    reps = [res.replicate(i) for i in range(res.size)]
+    reps = [r for r in reps if r is not None]
+    try:
+        fits = fit_order(project(reps, horizon), fit.order, estimate_d) if reps else None
+    except np.linalg.LinAlgError:
+        fits = None
+    if fits is None:
+        return None, res.size
+    keep = np.flatnonzero(fits.valid)
+    failed = res.size - len(keep)
+    if len(keep) < 3:
+        return None, failed
+    g = _response(fits, ts, freqs)[keep]
+    mag, ph = _mag_phase(g)
+    d_mag, sd_mag = jackknife(mag - mag0)
+    d_ph, sd_ph = jackknife(_wrap(ph - ph0))
+    count = len(keep)
+    dev = np.concatenate([d_mag.reshape(count, -1), d_ph.reshape(count, -1)], axis=1)
+    dev = np.where(np.isfinite(dev), dev, 0.0)
+    c = simultaneous_multiplier(dev, config.level)
+    lo_m, hi_m, lo_p, hi_p = mag0 - c * sd_mag, mag0 + c * sd_mag, -c * sd_ph, c * sd_ph
+    for f_alt, n_alt in alternatives:
+        alt = fit_order(project(res.full, f_alt), n_alt, estimate_d)
+        if alt is None or not alt.valid[0]:
+            continue
+        m_alt, p_alt = _mag_phase(_response(alt, ts, freqs)[0])
+        dp = _wrap(p_alt - ph0)
+        lo_m, hi_m = np.fmin(lo_m, m_alt), np.fmax(hi_m, m_alt)
+        lo_p, hi_p = np.fmin(lo_p, dp), np.fmax(hi_p, dp)
+    lo_p, hi_p = np.maximum(lo_p, -180.0), np.minimum(hi_p, 180.0)
+    half_m, half_p = (hi_m - lo_m) / 2, (hi_p - lo_p) / 2
+    # Judged: where the gain is within 40 dB of its peak, at frequencies the lag window spans a period of.
+    seen = freqs >= 1.0 / ((horizon + proj_columns(res, horizon)) * ts)
+    judged = (mag0 >= np.nanmax(mag0, axis=0, keepdims=True) - 40.0) & seen[:, None, None]
+    poles = []
+    for i in keep:
+        pi = _poles(fits.a[i])
+        rows, cols = linear_sum_assignment(np.abs(p0[:, None] - pi[None, :]))
+        matched = np.empty_like(p0)
+        matched[rows] = pi[cols]
+        poles.append(matched)
+    _, sd_re = jackknife(np.array([p.real for p in poles]))
+    _, sd_im = jackknife(np.array([p.imag for p in poles]))
+    width_db = float(np.median(half_m[judged])) if judged.any() else float("inf")
+    width_deg = float(np.median(half_p[judged])) if judged.any() else float("inf")
+    method = f"block-jackknife, simultaneous ({count} replicates)"
+    if alternatives:
+        method += f", spanning {len(alternatives)} equally good structure(s)"
+    out = Band(config.level, method, freqs, mag0, lo_m, hi_m, ph0, ph0 + lo_p, ph0 + hi_p,
+               np.stack([sd_re, sd_im], axis=1), width_db, width_deg, count)
+    return out, failed
+
+
+# --- the identifier ------------------------------------------------------------------------------
+
+
+def identify_window(window: WindowSums, *, order: int | str = "auto", horizon: int | None = None,
+                    estimate_d: bool = False, config: TrustConfig = DEFAULT_TRUST,
+                    structure: Structure | None = None) -> Model:
+    """Judge, select, fit and bound one window (module docstring). Never raises on weak data.
+
+    ``horizon``/``order`` fix the structure (``None``/``"auto"``: chosen from the data);
+    ``structure`` reuses an earlier selection (the service re-runs the search only now and then).
+    """
+    n_r, n_u, n_y = window.layout.n_r, window.layout.n_u, window.layout.n_y
+    if structure is not None:
+        horizon, order, fixed_how = structure.horizon, structure.order, "reused"
+    else:
+        fixed_how = "fixed"
+    if horizon is not None and (not isinstance(horizon, (int, np.integer)) or horizon < 2):
+        raise DataShapeError(f"horizon must be an integer >= 2, got {horizon!r}")
+    if order != "auto" and (not isinstance(order, (int, np.integer)) or order < 1):
+        raise DataShapeError(f"order must be a positive integer or 'auto', got {order!r}")
+    if order != "auto" and horizon is not None and order >= horizon:
+        raise DataShapeError(f"order ({order}) must be smaller than horizon ({horizon})")
+    horizons = config.horizons if horizon is None else (int(horizon),)
+    if order != "auto":
+        horizons = tuple(f for f in horizons if f > order) or (int(order) + 1,)
+    lo, hi = lag_window(n_r, n_u, n_y, None if horizon is None else int(horizon), config)
+    if window.tau0 > lo or window.tau1 < hi:
+        raise DataShapeError(f"window sums cover lags [{window.tau0}, {window.tau1}], identification needs [{lo}, {hi}]")
+    ts = window.ts
+    verdict = judge(window, horizons, config, "auto" if horizon is None else "fixed")
+    info = dict(verdict.stats)
+    if verdict.resampling is None or not verdict.horizons:
+        full = window.correlations()
+        return Model.failed(verdict.finding.status, verdict.finding.message, ts=ts, n_u=n_u, n_y=n_y, method="corr",
+                            info={**info, "samples": full.samples, "segments": full.segments})
+    res = verdict.resampling
+    candidates = {f: ([int(order)] if order != "auto" else _orders(f, n_y, config.max_order))
+                  for f in verdict.horizons}
+    candidates = {f: ns for f, ns in candidates.items() if ns}
+    if not candidates:
+        return Model.failed("ill_conditioned", f"order {order} does not fit horizon {horizon}", ts=ts, n_u=n_u,
+                            n_y=n_y, method="corr", info=info)
+    selection = cross_validate(res, candidates, estimate_d)
+    alternatives: list = []
+    if horizon is None or order == "auto":
+        (f, n), reason, close = choose(selection)
+        alternatives = [k for k in close if k != (f, n)]
+        how = "holdout"
+    else:
+        f, n = int(horizon), int(order)
+        reason = f"{fixed_how} by the caller"
+        how = fixed_how
+    chosen = Structure(f, n, how, tuple(Candidate(k[0], k[1], selection.score(k)) for k in sorted(selection.errors)),
+                       reason)
+    full = res.full
+    proj = project(full, f)
+    fit = fit_order(proj, n, estimate_d)
+    sv = proj.singular_values[0]
+    hu = proj.hu_singular_values[0]
+    info.update(horizon=f, columns=proj.columns, tau0=proj.tau0, tau1=proj.tau0 + proj.horizon + proj.columns - 1,
+                samples=full.samples, segments=full.segments, hu_condition=float(hu[0] / max(hu[-1], 1e-300)))
+    if fit is None or not fit.valid[0]:
+        return Model.failed("ill_conditioned", f"the fit at horizon {f}, order {n} failed numerically", ts=ts,
+                            n_u=n_u, n_y=n_y, method="corr", singular_values=sv, info=info, structure=chosen)
+    holdout = selection.holdout_fit_pct((f, n))
+    unc, failed = band(res, fit, f, estimate_d, ts, config, alternatives)
+    model = Model(fit.a[0], fit.b[0], fit.c[0], fit.d[0], ts, method="corr", singular_values=sv,
+                  order_selection=how, fit={"correlation_fit_pct": float(fit.fit_pct[0]), "holdout_fit_pct": holdout},
+                  info=info, structure=chosen, uncertainty=unc)
+    if verdict.finding is not None:
+        return model.rejected(verdict.finding.status, verdict.finding.message)
+    if unc is None or failed > res.size // 5:
+        return model.rejected("uncertain", f"{failed} of {res.size} block replicates could not be fitted at horizon "
+                              f"{f}, order {n}: the data do not pin this model down; record longer or excite more")
+    if unc.width_db > config.max_width_db or unc.width_deg > config.max_width_deg:
+        return model.rejected("uncertain", f"the 95 % band is ±{unc.width_db:.1f} dB / ±{unc.width_deg:.0f}° "
+                              f"(median where the gain is within 40 dB of its peak; usable: <= {config.max_width_db:g} "
+                              f"dB and {config.max_width_deg:g}°): too little data or excitation for order {n}; "
+                              f"record longer, excite more, or fix a lower --order")
+    if holdout < config.min_holdout_fit_pct:
+        return model.rejected("uncertain", f"the model predicts held-out data to {holdout:.0f} % only (needs >= "
+                              f"{config.min_holdout_fit_pct:g} %): the data are not consistent with one linear model")
+    return model
