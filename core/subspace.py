@@ -23,6 +23,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
+from scipy import fft as sfft
 
 from .correlation import Correlations
 from .errors import DataShapeError
@@ -133,16 +134,23 @@ def observability_powers(a: np.ndarray, c: np.ndarray, count: int) -> np.ndarray
 
 
 def _rfft_len(length: int) -> int:
-    return 1 << max(2 * length - 1, 1).bit_length()
+    return sfft.next_fast_len(max(2 * length - 1, 1), real=True)
+
+
+def lstsq_stack(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Least squares ``argmin ‖a x − b‖`` per stack member (``a (S, m, n)`` of full column rank, via QR)."""
+    q, r = np.linalg.qr(a)
+    with np.errstate(all="ignore"):
+        return np.linalg.solve(r, np.swapaxes(q, -1, -2) @ b)
 
 
 def causal_matmul(h: np.ndarray, x: np.ndarray) -> np.ndarray:
     """``out[..., i, :, :] = Σ_{k≤i} h[..., i−k, :, :] @ x[..., k, :, :]`` (lags on axis −3; FFT)."""
     length = h.shape[-3]
     nfft = _rfft_len(length)
-    hf = np.fft.rfft(h, nfft, axis=-3)
-    xf = np.fft.rfft(x, nfft, axis=-3)
-    return np.fft.irfft(hf @ xf, nfft, axis=-3)[..., :length, :, :]
+    hf = sfft.rfft(h, nfft, axis=-3)
+    xf = sfft.rfft(x, nfft, axis=-3)
+    return sfft.irfft(hf @ xf, nfft, axis=-3)[..., :length, :, :]
 
 
 def markov_parameters(a, b, c, d, count: int) -> np.ndarray:
@@ -181,9 +189,9 @@ def correlation_regressors(a: np.ndarray, c: np.ndarray, r_ur: np.ndarray, *, wi
         if n_lags > 1:
             length = n_lags - 1
             nfft = _rfft_len(length)
-            hf = np.fft.rfft(powers[:, :-1].reshape(s_count, length, n_y * n), nfft, axis=1)
-            xf = np.fft.rfft(r_ur[:, :-1].reshape(s_count, length, n_u * n_r), nfft, axis=1)
-            prod = np.fft.irfft(hf[:, :, :, None] * xf[:, :, None, :], nfft, axis=1)[:, :length]
+            hf = sfft.rfft(powers[:, :-1].reshape(s_count, length, n_y * n), nfft, axis=1)
+            xf = sfft.rfft(r_ur[:, :-1].reshape(s_count, length, n_u * n_r), nfft, axis=1)
+            prod = sfft.irfft(hf[:, :, :, None] * xf[:, :, None, :], nfft, axis=1)[:, :length]
             conv[:, 1:] = prod.reshape(s_count, length, n_y, n, n_u, n_r)
         blocks.append(conv.transpose(0, 1, 5, 2, 4, 3).reshape(s_count, rows, n_u * n))
     if with_d:
@@ -302,7 +310,7 @@ def fit_order(proj: Projection, order: int, estimate_d: bool = False) -> Fit | N
         return None
     gamma = proj.u_svd[:, :, :n] * np.sqrt(proj.singular_values[:, None, :n])
     c = gamma[:, :n_y]
-    a = np.linalg.pinv(gamma[:, :-n_y]) @ gamma[:, n_y:]
+    a = lstsq_stack(gamma[:, :-n_y], gamma[:, n_y:])
     phi = correlation_regressors(a, c, proj.r_ur, with_b=True, with_d=estimate_d)
     target = vec_yr(proj.r_yr)
     finite = np.isfinite(phi).all(axis=(1, 2))

@@ -40,10 +40,12 @@ from .judge import (Finding, excitation_rank, feedback, feedback_lag_window, lag
 from .model import Band, Candidate, Model, Structure
 from .resample import Resampling, group_blocks, jackknife, simultaneous_multiplier
 from .sliding import WindowSums
-from .subspace import Fit, causal_matmul, check_excitation, default_columns, fit_order, observability_powers, project
+from .subspace import Fit, causal_matmul, lstsq_stack, check_excitation, default_columns, fit_order, observability_powers, project
 
 #: Horizons tried by the automatic structure selection (about ×1.4 apart).
 HORIZONS: tuple[int, ...] = (4, 6, 8, 11, 16, 22, 32, 45)
+#: The persistent-excitation check asks for the directions of this horizon at most.
+PE_HORIZON = 4
 
 
 @dataclass(frozen=True, slots=True)
@@ -71,6 +73,34 @@ class TrustConfig:
 
 
 DEFAULT_TRUST = TrustConfig()
+
+
+@dataclass(frozen=True, slots=True)
+class IdentifyOptions:
+    """What to identify: ``order`` (int or ``"auto"``), ``horizon`` (int, or ``None``: chosen from the
+    data with the order), ``estimate_d`` (feedthrough; default ``D = 0``)."""
+
+    order: int | str = "auto"
+    horizon: int | None = None
+    estimate_d: bool = False
+
+    def __post_init__(self) -> None:
+        _check_structure(self.order, self.horizon)
+
+    def lag_window(self, n_r: int, n_u: int, n_y: int, config: TrustConfig = DEFAULT_TRUST) -> tuple[int, int]:
+        return lag_window(n_r, n_u, n_y, self.horizon, config)
+
+
+def _check_structure(order, horizon) -> None:
+    if horizon is not None and (not isinstance(horizon, (int, np.integer)) or isinstance(horizon, bool) or horizon < 2):
+        raise DataShapeError(f"horizon must be an integer >= 2, got {horizon!r}")
+    if order != "auto" and (not isinstance(order, (int, np.integer)) or isinstance(order, bool) or order < 1):
+        raise DataShapeError(f"order must be a positive integer or 'auto', got {order!r}")
+    if order != "auto" and horizon is not None and order >= horizon:
+        raise DataShapeError(f"order ({order}) must be smaller than horizon ({horizon})")
+    if order != "auto" and horizon is None and order >= max(HORIZONS):
+        raise DataShapeError(f"order ({order}) must be smaller than the largest horizon tried ({max(HORIZONS)}); "
+                             f"give --horizon")
 
 
 def window_length(horizon: int, n_r: int, n_u: int, n_y: int) -> int:
@@ -149,7 +179,9 @@ def judge(window: WindowSums, horizons: tuple[int, ...], config: TrustConfig = D
         stats.update(fb)
         if finding:
             return Verdict(usable, res, finding, stats)
-    needed = (min(usable) + 1) * n_u + 1
+    # Gross poverty only (a few sinusoids): a spectral null of a good excitation (the paper's Butterworth
+    # noise has one at Nyquist) makes large Toeplitz blocks rank-deficient without harming the fit.
+    needed = (min(min(usable), PE_HORIZON) + 1) * n_u + 1
     rank = excitation_rank(full, needed)
     stats["excitation_rank"] = rank
     if rank < needed:
@@ -173,7 +205,7 @@ def _held_out_errors(fit: Fit, train: tuple, held: tuple) -> np.ndarray:
         markov = np.concatenate([fit.d[:, None], powers[:, :-1] @ fit.b[:, None]], axis=1)
         flat = powers.reshape(s_count, length * n_y, fit.order)
         resid = train[1] - causal_matmul(markov, train[0])
-        x0 = np.linalg.pinv(flat) @ resid.reshape(s_count, length * n_y, n_r)
+        x0 = lstsq_stack(flat, resid.reshape(s_count, length * n_y, n_r))
         pred = causal_matmul(markov, held[0]) + (flat @ x0).reshape(s_count, length, n_y, n_r)
         err = np.sum((held[1] - pred) ** 2, axis=(1, 2, 3))
     return np.where(fit.valid & np.isfinite(err), err, np.inf)
@@ -185,6 +217,7 @@ class Selection:
 
     errors: dict[tuple[int, int], np.ndarray]
     targets: np.ndarray
+    noise: float = float("nan")
 
     def score(self, key) -> float:
         return float(self.errors[key].sum() / self.targets.sum())
@@ -192,6 +225,13 @@ class Selection:
     def holdout_fit_pct(self, key) -> float:
         s = self.score(key)
         return 100.0 * (1.0 - math.sqrt(s)) if np.isfinite(s) else float("-inf")
+
+    @property
+    def noise_limit_pct(self) -> float:
+        """The held-out fit a perfect model would reach: the held-out ``R_yr`` carry their own sampling
+        noise (estimated from the jackknife variance of the window's ``R_yr``, scaled to each fold's size)."""
+        ratio = self.noise / float(self.targets.sum())
+        return 100.0 * (1.0 - math.sqrt(min(ratio, 1.0))) if np.isfinite(ratio) else float("nan")
 
 
 def cross_validate(res: Resampling, candidates: dict[int, list[int]], estimate_d: bool) -> Selection:
@@ -215,7 +255,18 @@ def cross_validate(res: Resampling, candidates: dict[int, list[int]], estimate_d
         for n in orders:
             fit = None if proj is None else fit_order(proj, n, estimate_d)
             errors[(f, n)] = np.full(len(folds), np.inf) if fit is None else _held_out_errors(fit, train, held)
-    return Selection(errors, targets)
+    return Selection(errors, targets, _held_out_noise(res, folds, lags))
+
+
+def _held_out_noise(res: Resampling, folds, lags: slice) -> float:
+    """Expected ``Σ_folds ‖noise of the held-out R_yr‖²``: the jackknife variance of the window's ``R_yr``
+    times ``N / N_fold`` (the variance of a correlation estimate scales with the inverse sample size)."""
+    reps = [res.replicate(i) for i in range(res.size)]
+    if any(r is None for r in reps):
+        return float("nan")
+    _, sd = jackknife(np.array([r.r_yr[lags] for r in reps]))
+    var = float(np.sum(sd * sd))
+    return sum(var * res.full.weight / max(h.weight, 1.0) for _, h in folds)
 
 
 def choose(selection: Selection) -> tuple[tuple[int, int], str, list[tuple[int, int]]]:
@@ -346,23 +397,20 @@ def band(res: Resampling, fit: Fit, horizon: int, estimate_d: bool, ts: float,
 
 def identify_window(window: WindowSums, *, order: int | str = "auto", horizon: int | None = None,
                     estimate_d: bool = False, config: TrustConfig = DEFAULT_TRUST,
-                    structure: Structure | None = None) -> Model:
+                    structure: Structure | None = None, point: Correlations | None = None) -> Model:
     """Judge, select, fit and bound one window (module docstring). Never raises on weak data.
 
     ``horizon``/``order`` fix the structure (``None``/``"auto"``: chosen from the data);
-    ``structure`` reuses an earlier selection (the service re-runs the search only now and then).
+    ``structure`` reuses an earlier selection (the service re-runs the search only now and then: its
+    ``reason`` says so); ``point`` are the correlations the final model is fitted on when they are
+    not the window's own (exponential forgetting in the service; the judgement and the band still
+    come from the window's blocks).
     """
     n_r, n_u, n_y = window.layout.n_r, window.layout.n_u, window.layout.n_y
+    fixed_how, fixed_reason = "fixed", "fixed by the caller"
     if structure is not None:
-        horizon, order, fixed_how = structure.horizon, structure.order, "reused"
-    else:
-        fixed_how = "fixed"
-    if horizon is not None and (not isinstance(horizon, (int, np.integer)) or horizon < 2):
-        raise DataShapeError(f"horizon must be an integer >= 2, got {horizon!r}")
-    if order != "auto" and (not isinstance(order, (int, np.integer)) or order < 1):
-        raise DataShapeError(f"order must be a positive integer or 'auto', got {order!r}")
-    if order != "auto" and horizon is not None and order >= horizon:
-        raise DataShapeError(f"order ({order}) must be smaller than horizon ({horizon})")
+        horizon, order, fixed_how, fixed_reason = structure.horizon, structure.order, "reused", structure.reason
+    _check_structure(order, horizon)
     horizons = config.horizons if horizon is None else (int(horizon),)
     if order != "auto":
         horizons = tuple(f for f in horizons if f > order) or (int(order) + 1,)
@@ -391,11 +439,11 @@ def identify_window(window: WindowSums, *, order: int | str = "auto", horizon: i
         how = "holdout"
     else:
         f, n = int(horizon), int(order)
-        reason = f"{fixed_how} by the caller"
-        how = fixed_how
-    chosen = Structure(f, n, how, tuple(Candidate(k[0], k[1], selection.score(k)) for k in sorted(selection.errors)),
-                       reason)
-    full = res.full
+        reason, how = fixed_reason, fixed_how
+    chosen = (Structure(f, n, how, structure.candidates, reason) if structure is not None else
+              Structure(f, n, how, tuple(Candidate(k[0], k[1], selection.score(k)) for k in sorted(selection.errors)),
+                        reason))
+    full = res.full if point is None else point
     proj = project(full, f)
     fit = fit_order(proj, n, estimate_d)
     sv = proj.singular_values[0]
@@ -408,7 +456,8 @@ def identify_window(window: WindowSums, *, order: int | str = "auto", horizon: i
     holdout = selection.holdout_fit_pct((f, n))
     unc, failed = band(res, fit, f, estimate_d, ts, config, alternatives)
     model = Model(fit.a[0], fit.b[0], fit.c[0], fit.d[0], ts, method="corr", singular_values=sv,
-                  order_selection=how, fit={"correlation_fit_pct": float(fit.fit_pct[0]), "holdout_fit_pct": holdout},
+                  order_selection=how, fit={"correlation_fit_pct": float(fit.fit_pct[0]), "holdout_fit_pct": holdout,
+                                            "holdout_noise_limit_pct": selection.noise_limit_pct},
                   info=info, structure=chosen, uncertainty=unc)
     if verdict.finding is not None:
         return model.rejected(verdict.finding.status, verdict.finding.message)
@@ -424,3 +473,15 @@ def identify_window(window: WindowSums, *, order: int | str = "auto", horizon: i
         return model.rejected("uncertain", f"the model predicts held-out data to {holdout:.0f} % only (needs >= "
                               f"{config.min_holdout_fit_pct:g} %): the data are not consistent with one linear model")
     return model
+
+
+def band_coverage(band: Band, truth: Model) -> float:
+    """Fraction of the band's frequencies (where the true gain is within 40 dB of its peak) at which the
+    true response lies inside the band, magnitude and phase both (docs/trust.md, "Calibration")."""
+    g = truth.frequency_response(band.freq_hz)
+    mag, ph = _mag_phase(g)
+    inside = ((mag >= band.mag_db_lo - 1e-9) & (mag <= band.mag_db_hi + 1e-9)
+              & (_wrap(ph - band.phase_deg_lo) <= (band.phase_deg_hi - band.phase_deg_lo) + 1e-9)
+              & (_wrap(ph - band.phase_deg_lo) >= -1e-9))
+    judged = mag >= np.max(mag, axis=0, keepdims=True) - 40.0
+    return float(inside[judged].mean()) if judged.any() else float("nan")

@@ -382,8 +382,10 @@ def _describe_pipeline(cfg: ServeConfig) -> str:
     ident = p.identification
     window = (f"sliding window {p.window_blocks * p.update_s:g} s" if p.forgetting is None
               else f"forgetting factor {p.forgetting:g} per sample")
-    return (f"identification: {window}, update every {p.update_s:g} s of vehicle time, order {ident.order}, "
-            f"horizon {ident.horizon}" + (f", {len(p.overrides)} per-actuator override(s)" if p.overrides else ""))
+    structure = ("order and horizon chosen from the data" if ident.order == "auto" and ident.horizon is None else
+                 f"order {ident.order}, horizon {ident.horizon or 'chosen from the data'}")
+    return (f"identification: {window}, update every {p.update_s:g} s of vehicle time, {structure} (searched every "
+            f"{p.structure_every} updates)" + (f", {len(p.overrides)} per-actuator override(s)" if p.overrides else ""))
 
 
 def run_service(config: ServeConfig, stop: threading.Event, *, ready: threading.Event | None = None,

@@ -13,7 +13,7 @@ TOML (``--config FILE.toml``)::
     vehicle = "uav1"
     name = "roll"
     order = 2                    # per-actuator identification options
-    horizon = 16
+    horizon = 16                 # (default: horizon and order chosen from the data)
 
 Listed actuators appear in the recording's layout from the start.
 """
@@ -31,7 +31,7 @@ from typing import Any
 from urllib.parse import urlparse
 
 from servoid.core.errors import DataShapeError
-from servoid.core.subspace import CorrConfig
+from servoid.core.trust import IdentifyOptions
 from servoid.core.wire import check_name
 from servoid.edge.bus import DEFAULT_ENDPOINT, BusConfigError, check_loopback
 
@@ -94,7 +94,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--update-s", type=float, metavar="S", help="re-identify every S s of vehicle time [1]")
     p.add_argument("--forgetting", type=float, metavar="L", help="forgetting factor per sample, instead of a window")
     p.add_argument("--order", metavar="N|auto", help="model order [auto]")
-    p.add_argument("--horizon", type=int, metavar="F", help="Hankel block rows f [10]")
+    p.add_argument("--horizon", type=int, metavar="F", help="Hankel block rows f [chosen from the data]")
     p.add_argument("--rrd", type=Path, metavar="FILE", help="save the rerun recording to FILE.rrd")
     p.add_argument("--rerun-connect", metavar="URL", help="stream the recording to a viewer, "
                    "e.g. rerun+http://127.0.0.1:9876/proxy")
@@ -148,7 +148,7 @@ def _file_options(doc: dict[str, Any], path: Path) -> dict[str, Any]:
     return out
 
 
-def _actuators(doc: dict[str, Any], path: Path, base: CorrConfig) -> tuple[list, list]:
+def _actuators(doc: dict[str, Any], path: Path, base: IdentifyOptions) -> tuple[list, list]:
     names, overrides = [], []
     entries = doc.get("actuator", [])
     if not isinstance(entries, list):
@@ -163,8 +163,9 @@ def _actuators(doc: dict[str, Any], path: Path, base: CorrConfig) -> tuple[list,
         names.append((vehicle, name))
         if "order" in entry or "horizon" in entry:
             try:
+                horizon = entry.get("horizon", base.horizon)
                 cfg = replace(base, order=_order(entry.get("order", base.order)),
-                              horizon=int(entry.get("horizon", base.horizon)))
+                              horizon=None if horizon in (None, "auto") else int(horizon))
             except (DataShapeError, TypeError, ValueError) as exc:
                 raise ConfigError(f"{where}: {exc}") from None
             overrides.append((vehicle, name, cfg))
@@ -214,7 +215,9 @@ def from_args(argv: list[str] | None = None) -> ServeConfig:
     for name in ("window_s", "update_s", "display_hz", "horizon", "queue_size"):
         _positive(name, opts.get(name))
     try:
-        ident = CorrConfig(horizon=int(opts.get("horizon", 10)), order=_order(opts.get("order", "auto")))
+        horizon = opts.get("horizon")
+        ident = IdentifyOptions(order=_order(opts.get("order", "auto")),
+                                horizon=None if horizon in (None, "auto") else int(horizon))
     except DataShapeError as exc:
         raise ConfigError(str(exc)) from None
     names, overrides = _actuators(doc, args["config"], ident) if doc else ([], [])

@@ -11,6 +11,11 @@ Rules
   driver cut its batches.
 * **Window.** Either sliding (the last ``⌈window_s / update_s⌉`` blocks, exactly — see
   :mod:`servoid.service.sliding`) or exponential forgetting ``λ`` per sample.
+* **Identification** (:func:`servoid.core.trust.identify_window`): the data are judged, and the
+  horizon and order chosen by held-out prediction over the window's blocks, on the first update
+  and then every ``structure_every`` updates or when the last model was not ``ok``; in between the
+  structure is reused (the model's ``structure.selection`` says ``reused``). The band comes from
+  the same blocks at every update.
 * **Segments.** No correlation pair spans missing data. A new segment starts when the driver's
   ``segment_id`` changes, when batches are lost (a ``seq`` jump), when the samples' clock jumps,
   at NaN rows (missing values), and after a clock reset (which also empties the window).
@@ -26,8 +31,8 @@ from typing import Any, Literal
 import numpy as np
 
 from servoid.core.errors import DataShapeError, ServoIdError
-from servoid.core.model import Model
-from servoid.core.subspace import CorrConfig, identify_correlations
+from servoid.core.model import Model, Structure
+from servoid.core.trust import DEFAULT_TRUST, IdentifyOptions, TrustConfig, identify_window
 from servoid.core.wire import SampleBatch
 
 from .sliding import ForgettingWindow, LagWindow, SlidingWindow, Snapshot
@@ -45,16 +50,20 @@ class PipelineConfig:
         ``None`` with ``forgetting``.
     update_s : re-identification period [s of vehicle time] (the block length).
     forgetting : exponential forgetting factor λ per sample in (0, 1); replaces the window.
-    identification : correlation-method options (order fixed or ``"auto"``, horizon, …).
-    overrides : ``((vehicle, actuator, CorrConfig), …)`` per-actuator identification options.
+    identification : what to identify (order and horizon fixed or chosen from the data).
+    overrides : ``((vehicle, actuator, IdentifyOptions), …)`` per-actuator identification options.
+    structure_every : updates between two structure searches (module docstring).
+    trust : how data are judged and models bounded.
     max_streams : streams kept at most (memory bound); batches of further streams are rejected.
     """
 
     window_s: float | None = 20.0
     update_s: float = 1.0
     forgetting: float | None = None
-    identification: CorrConfig = field(default_factory=CorrConfig)
-    overrides: tuple[tuple[str, str, CorrConfig], ...] = ()
+    identification: IdentifyOptions = field(default_factory=IdentifyOptions)
+    overrides: tuple[tuple[str, str, IdentifyOptions], ...] = ()
+    structure_every: int = 10
+    trust: TrustConfig = DEFAULT_TRUST
     max_streams: int = 4096
 
     def __post_init__(self) -> None:
@@ -68,6 +77,8 @@ class PipelineConfig:
             raise DataShapeError(f"forgetting must be in (0, 1), got {self.forgetting!r}")
         if self.max_streams < 1:
             raise DataShapeError(f"max_streams must be >= 1, got {self.max_streams}")
+        if not isinstance(self.structure_every, int) or self.structure_every < 1:
+            raise DataShapeError(f"structure_every must be a positive integer, got {self.structure_every!r}")
 
     @property
     def mode(self) -> Literal["sliding", "forgetting"]:
@@ -83,7 +94,7 @@ class PipelineConfig:
             return 0
         return max(math.ceil(self.window_s / self.update_s - 1e-9), 1)
 
-    def corr_config(self, vehicle: str, actuator: str) -> CorrConfig:
+    def options(self, vehicle: str, actuator: str) -> IdentifyOptions:
         for v, a, cfg in self.overrides:
             if (v, a) == (vehicle, actuator):
                 return cfg
@@ -189,13 +200,14 @@ class BatchResult:
     accepted: bool = True
 
 
-def _identify(snapshot: Snapshot, config: CorrConfig) -> Model:
-    corr = snapshot.correlations
+def _identify(snapshot: Snapshot, options: IdentifyOptions, trust: TrustConfig, structure: Structure | None) -> Model:
+    window = snapshot.window
     try:
-        return identify_correlations(corr, config)
+        return identify_window(window, order=options.order, horizon=options.horizon, estimate_d=options.estimate_d,
+                               config=trust, structure=structure, point=snapshot.point)
     except (ServoIdError, np.linalg.LinAlgError) as exc:
-        return Model.failed("error", f"identification failed: {exc}", ts=corr.ts, n_u=corr.r_ur.shape[1],
-                            n_y=corr.r_yr.shape[1], method="corr")
+        return Model.failed("error", f"identification failed: {exc}", ts=window.ts, n_u=window.layout.n_u,
+                            n_y=window.layout.n_y, method="corr")
 
 
 class _Stream:
@@ -208,11 +220,13 @@ class _Stream:
         self.ts_us = 1e6 / batch.rate_hz
         self.config = config
         self.update_us = config.update_us
-        self.ident = config.corr_config(batch.vehicle, batch.actuator)
-        tau0, tau1 = self.ident.lag_window(*self.shape)
+        self.options = config.options(batch.vehicle, batch.actuator)
+        tau0, tau1 = self.options.lag_window(*self.shape, config.trust)
         self.lw = LagWindow(tau0, tau1, *self.shape, ts=1.0 / batch.rate_hz)
         self.window = (SlidingWindow(self.lw, config.window_blocks) if config.forgetting is None
-                       else ForgettingWindow(self.lw, config.forgetting))
+                       else ForgettingWindow(self.lw, config.forgetting, config.update_s))
+        self.structure: Structure | None = None  # the last searched structure, reused in between
+        self.since_search = 0
         self.counters = StreamCounters()
         self.last_seq: int | None = None
         self.last_segment_id: int | None = None
@@ -331,13 +345,28 @@ class _Stream:
         snap = self.window.snapshot(self.block)
         if snap is None:
             return []
-        model = _identify(snap, self.ident)
+        model = self._identify(snap)
         info = WindowInfo(snap.start_us / 1e6, (snap.end_us + self.ts_us) / 1e6, snap.samples, snap.segments,
                           snap.effective_samples, self.config.mode)
         self.counters.models += 1
         update = ModelUpdate(self.vehicle, self.actuator, model, info, self.block, now)
         self.last_update = update
         return [update]
+
+    def _identify(self, snap: Snapshot) -> Model:
+        """Search the structure now and then (module docstring), reuse it in between."""
+        searching = (self.structure is None or self.since_search + 1 >= self.config.structure_every
+                     or self.last_update is None or not self.last_update.model.ok)
+        if searching:
+            model = _identify(snap, self.options, self.config.trust, None)
+            self.since_search = 0
+            if model.structure is not None and model.structure.selection == "holdout":
+                self.structure = Structure(model.structure.horizon, model.structure.order, "holdout",
+                                           model.structure.candidates,
+                                           f"{model.structure.reason} (searched at block {self.block})")
+            return model
+        self.since_search += 1
+        return _identify(snap, self.options, self.config.trust, self.structure)
 
     # --- reporting -----------------------------------------------------------------------------
     def status(self) -> StreamStatus:

@@ -7,8 +7,9 @@ actuator, under ``/<vehicle>/<actuator>/`` (design.md):
 ``signals/{r,u,y}``                 samples decimated for display (:func:`display_rows`; identification
                                     always uses every sample), ``send_columns`` per model update
 ``model/poles``                     z-plane poles (``Points2D``), with ``model/poles/unit_circle``
-``model/bode/magnitude_db``         ``|G|`` [dB] over frequency [Hz] (``BarChart`` with abscissa, on the
-``model/bode/phase_deg``            frequency grid of the error metric; MIMO: ``σ_max`` and per-pair children)
+``model/bode/magnitude_db``         Bode curves (``LineStrips2D``, x = 20·log10 of the frequency [Hz], y = dB /
+``model/bode/phase_deg``            degrees): the model and its 95 % band (``…/band``, two dimmer curves);
+                                    MIMO: one child per input/output pair ``y<i>_u<j>``
 ``model/singular_values``           all singular values of the order selection (``BarChart``)
 ``model/fit``                       correlation fit [%] (``Scalars``)
 ``model/status``                    status and message of each identification (``TextLog``)
@@ -37,7 +38,8 @@ import numpy as np  # noqa: E402
 import rerun as rr  # noqa: E402
 import rerun.blueprint as rrb  # noqa: E402
 
-from servoid.core.lti import frequency_grid, pole_summary  # noqa: E402
+from servoid.core.lti import pole_summary  # noqa: E402
+from servoid.core.trust import frequency_grid_log  # noqa: E402
 from servoid.core.wire import SampleBatch  # noqa: E402
 
 from .pipeline import ModelUpdate  # noqa: E402
@@ -95,8 +97,10 @@ def actuator_layout(vehicle: str, actuator: str) -> rrb.Container:
         rrb.Horizontal(
             rrb.Spatial2DView(origin=model_path(vehicle, actuator, "poles"), name="poles (z-plane)",
                               visual_bounds=unit),
-            rrb.BarChartView(origin=model_path(vehicle, actuator, "bode/magnitude_db"), name="|G| [dB] vs Hz"),
-            rrb.BarChartView(origin=model_path(vehicle, actuator, "bode/phase_deg"), name="phase [deg] vs Hz"),
+            rrb.Spatial2DView(origin=model_path(vehicle, actuator, "bode/magnitude_db"),
+                              name="|G| [dB] vs 20·log10 f (0 = 1 Hz, 20 = 10 Hz), 95 % band"),
+            rrb.Spatial2DView(origin=model_path(vehicle, actuator, "bode/phase_deg"),
+                              name="phase [deg] vs 20·log10 f (0 = 1 Hz, 20 = 10 Hz), 95 % band"),
             rrb.BarChartView(origin=model_path(vehicle, actuator, "singular_values"), name="singular values"),
         ),
         name=f"{vehicle}/{actuator}",
@@ -156,9 +160,19 @@ def dominant_pole(update: ModelUpdate):
     return max(pole_summary(update.model), key=lambda p: abs(p.z))
 
 
-def _bode(update: ModelUpdate) -> tuple[np.ndarray, np.ndarray]:
-    freqs = frequency_grid(update.model.ts, BODE_POINTS)
-    return freqs, update.model.frequency_response(freqs)  # (n_freq, n_y, n_u)
+def bode_curves(model) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple | None]:
+    """``(freqs [Hz], magnitude [dB], phase [deg], band)`` of a model, each ``(F, n_y, n_u)``; ``band`` is
+    ``(mag_lo, mag_hi, phase_lo, phase_hi)`` when the model carries one (its log grid is used then)."""
+    unc = model.uncertainty
+    freqs = unc.freq_hz if unc is not None else frequency_grid_log(model.ts, BODE_POINTS)
+    g = model.frequency_response(freqs)
+    tiny = np.finfo(float).tiny
+    mag = 20 * np.log10(np.maximum(np.abs(g), tiny))
+    phase = np.degrees(np.unwrap(np.angle(g), axis=0))
+    if unc is None:
+        return freqs, mag, phase, None
+    shift = phase - unc.phase_deg  # the band's phase follows the unwrapped curve
+    return freqs, mag, phase, (unc.mag_db_lo, unc.mag_db_hi, unc.phase_deg_lo + shift, unc.phase_deg_hi + shift)
 
 
 def log_model(rec: rr.RecordingStream, update: ModelUpdate, *, detail: bool = True) -> None:
@@ -172,15 +186,16 @@ def log_model(rec: rr.RecordingStream, update: ModelUpdate, *, detail: bool = Tr
                                                    level=level))
     if detail and len(model.singular_values):
         rec.log(model_path(v, a, "singular_values"), rr.BarChart(model.singular_values))
-    if not model.ok:
+    if model.order == 0:
         rec.log(model_path(v, a, "poles"), rr.Points2D(np.zeros((0, 2))))
         return
     poles = model.poles()
     rec.log(model_path(v, a, "poles"), rr.Points2D(np.column_stack([poles.real, poles.imag]), radii=0.025,
-                                                   colors=[(230, 60, 60)]))
+                                                   colors=[(230, 60, 60) if model.ok else (150, 150, 150)]))
     if detail:
-        freqs, g = _bode(update)
-        _log_bode(rec, v, a, freqs, g)
+        _log_bode(rec, v, a, model)
+    if not model.ok:
+        return
     fit = model.fit.get("correlation_fit_pct")
     if fit is not None and np.isfinite(fit):
         rec.log(model_path(v, a, "fit"), rr.Scalars(fit))
@@ -193,24 +208,23 @@ def log_model(rec: rr.RecordingStream, update: ModelUpdate, *, detail: bool = Tr
                 rec.log(param_path(v, a, name), rr.Scalars(value))
 
 
-def _log_bode(rec: rr.RecordingStream, v: str, a: str, freqs: np.ndarray, g: np.ndarray) -> None:
-    tiny = np.finfo(float).tiny
-    if g.shape[1:] == (1, 1):
-        mag = 20 * np.log10(np.maximum(np.abs(g[:, 0, 0]), tiny))
-        phase = np.degrees(np.unwrap(np.angle(g[:, 0, 0])))
-        rec.log(model_path(v, a, "bode/magnitude_db"), rr.BarChart(mag, abscissa=freqs))
-        rec.log(model_path(v, a, "bode/phase_deg"), rr.BarChart(phase, abscissa=freqs))
-        return
-    sigma_max = np.linalg.svd(g, compute_uv=False)[:, 0]
-    rec.log(model_path(v, a, "bode/magnitude_db"),
-            rr.BarChart(20 * np.log10(np.maximum(sigma_max, tiny)), abscissa=freqs))
-    for i in range(g.shape[1]):
-        for j in range(g.shape[2]):
-            pair = f"y{i + 1}_u{j + 1}"
-            rec.log(model_path(v, a, f"bode/magnitude_db/{pair}"),
-                    rr.BarChart(20 * np.log10(np.maximum(np.abs(g[:, i, j]), tiny)), abscissa=freqs))
-            rec.log(model_path(v, a, f"bode/phase_deg/{pair}"),
-                    rr.BarChart(np.degrees(np.unwrap(np.angle(g[:, i, j]))), abscissa=freqs))
+def _log_bode(rec: rr.RecordingStream, v: str, a: str, model) -> None:
+    freqs, mag, phase, band = bode_curves(model)
+    x = 20 * np.log10(freqs)  # a decade spans as much as 20 dB: the curves keep their shape in a 2-D view
+    colour = (40, 120, 230) if model.ok else (150, 150, 150)
+    dim = tuple(int(0.45 * c + 0.55 * 255) for c in colour)
+    siso = mag.shape[1:] == (1, 1)
+    for i in range(mag.shape[1]):
+        for j in range(mag.shape[2]):
+            child = "" if siso else f"/y{i + 1}_u{j + 1}"
+            for part, curve, lo_hi in (("magnitude_db", mag, (0, 1)), ("phase_deg", phase, (2, 3))):
+                path = model_path(v, a, f"bode/{part}{child}")
+                rec.log(path, rr.LineStrips2D([np.column_stack([x, curve[:, i, j]])], colors=[colour], radii=0.6))
+                if band is not None:
+                    strips = [np.column_stack([x, band[k][:, i, j]]) for k in lo_hi]
+                    rec.log(f"{path}/band", rr.LineStrips2D(strips, colors=[dim], radii=0.4))
+                else:
+                    rec.log(f"{path}/band", rr.Clear(recursive=False))
 
 
 # --- the recorder used by the service -------------------------------------------------------------

@@ -17,6 +17,7 @@ import time
 from dataclasses import dataclass
 from typing import Any, TextIO
 
+import numpy as np
 import zenoh
 
 from servoid.core.errors import DataShapeError
@@ -26,7 +27,8 @@ from servoid.core.wire import parse_stream_key
 from servoid.edge.bus import BusConfigError, add_bus_arguments, config_from_args
 
 PROG = "servoid watch"
-COLUMNS = ("ACTUATOR", "STATUS", "ORDER", "DOMINANT POLES", "FIT %", "WINDOW [s]", "AGE [s]", "LOST")
+COLUMNS = ("ACTUATOR", "STATUS", "ORDER", "DOMINANT POLES", "95 % BAND", "HELD-OUT FIT %", "WINDOW [s]", "AGE [s]",
+           "LOST")
 #: Poles shown per actuator, slowest first.
 SHOWN_POLES = 2
 
@@ -84,14 +86,22 @@ def dominant_poles(model: Model) -> str:
     return ", ".join(describe_pole(p) for p in poles[:SHOWN_POLES])
 
 
+def band_text(model: Model) -> str:
+    """The 95 % band as ``±dB/±°`` (median where the gain is within 40 dB of its peak), or ``-``."""
+    band = model.uncertainty
+    if band is None or not (np.isfinite(band.width_db) and np.isfinite(band.width_deg)):
+        return "-"
+    return f"±{band.width_db:.1f} dB/±{band.width_deg:.0f}°"
+
+
 def row(obj: dict[str, Any], status: dict[str, Any] | None, now: float) -> tuple[str, ...]:
     """One table row from a model object (and the stream's latest status, if any)."""
     try:
         model = Model.from_dict(obj)
-        poles, order = dominant_poles(model), str(model.order)
-    except DataShapeError:
-        poles, order = "(unreadable model)", "-"
-    fit = obj.get("fit", {}).get("correlation_fit_pct")
+        poles, order, band = dominant_poles(model), str(model.order), band_text(model)
+    except (DataShapeError, KeyError, TypeError, ValueError):
+        poles, order, band = "(unreadable model)", "-", "-"
+    fit = obj.get("fit", {}).get("holdout_fit_pct")
     window = obj.get("window") or {}
     span = f"{window['start']:.1f}–{window['end']:.1f}" if {"start", "end"} <= set(window) else "-"
     made = obj.get("identified_at")
@@ -100,7 +110,7 @@ def row(obj: dict[str, Any], status: dict[str, Any] | None, now: float) -> tuple
     if status:
         lost = str(int(status.get("lost_batches", 0)) + int(status.get("queue_drops", 0) or 0))
     return (f"{obj.get('vehicle', '?')}/{obj.get('actuator', '?')}", str(obj.get("status", "?")), order, poles,
-            "-" if fit is None else f"{fit:.1f}", span, age, lost)
+            band, "-" if not isinstance(fit, (int, float)) else f"{fit:.1f}", span, age, lost)
 
 
 def render(models: dict[str, dict], statuses: dict[str, dict], now: float) -> str:

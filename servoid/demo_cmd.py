@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from servoid.core import Model, frequency_response_error, identify
+from servoid.core.trust import band_coverage
 from servoid.core.lti import pole_summary
 
 SERVICE_START_TIMEOUT_S = 30.0
@@ -69,7 +70,16 @@ class DemoArgs:
 
 
 def _pole_lines(model: Model) -> list[str]:
-    return [f"    {ps.z.real:+.4f}{ps.z.imag:+.4f}j   {ps.describe()}" for ps in pole_summary(model)]
+    poles = model.poles()
+    std = model.uncertainty.poles_std if model.uncertainty is not None else None
+    lines = []
+    for ps in pole_summary(model):
+        spread = ""
+        if std is not None and len(std) == len(poles):
+            sd = std[int(np.argmin(np.abs(poles - ps.z)))]
+            spread = f" ±{2 * max(sd[0], sd[1]):.4f}"
+        lines.append(f"    {ps.z.real:+.4f}{ps.z.imag:+.4f}j{spread}   {ps.describe()}")
+    return lines
 
 
 def _free_port(kind: int) -> int:
@@ -241,10 +251,17 @@ def _report(models: dict[str, tuple[Model, dict]], truths: dict[str, Path]) -> i
             print("  identified poles:")
             print("\n".join(_pole_lines(model)))
             window = obj.get("window") or {}
-            fit = model.fit.get("correlation_fit_pct")
+            if model.structure is not None:
+                print(f"  structure: horizon {model.structure.horizon}, order {model.structure.order} "
+                      f"({model.structure.selection})")
+            held = model.fit.get("holdout_fit_pct")
             print(f"  frequency-response error vs truth: {frequency_response_error(model, truth):.3f}"
-                  + (f", correlation fit {fit:.1f} %" if fit is not None else "")
+                  + (f", held-out fit {held:.1f} %" if held is not None else "")
                   + (f", window {window.get('samples')} samples" if window else ""))
+            band = model.uncertainty
+            if band is not None:
+                print(f"  95 % band ±{band.width_db:.2f} dB / ±{band.width_deg:.1f}°: the true response lies inside it "
+                      f"at {100 * band_coverage(band, truth):.0f} % of its frequencies")
     return status
 
 
@@ -257,9 +274,7 @@ def run_online(args: DemoArgs) -> int:
         zport = _free_port(socket.SOCK_STREAM)
         hub = f"tcp/127.0.0.1:{zport}"
         try:
-            window = min(30.0, args.duration)
             service = procs.start("serve", "serve", "--listen", hub, "--rrd", str(args.rrd.resolve()),
-                                  "--window-s", str(window), "--update-s", "2", "--order", "2", "--horizon", "20",
                                   "--state-dir", str(work / "state"))
             session = _wait_for_service(hub, service, procs)
             _print(t0, f"servoid serve listening on {hub}, recording to {args.rrd}")
@@ -297,7 +312,9 @@ def run_offline(args: DemoArgs) -> int:
     labels = {"corr": "correlation method (closed-loop consistent)", "moesp": "PO-MOESP (open-loop, biased)"}
     for method in ("corr", "moesp"):
         t = time.perf_counter()
-        model = identify(data.signals, order=spec.truth.order, method=method)
+        # corr with its defaults (structure from the data); MOESP at the true order, to show the bias alone.
+        model = identify(data.signals) if method == "corr" else identify(data.signals, order=spec.truth.order,
+                                                                            method=method)
         elapsed = time.perf_counter() - t
         print(f"{method}: {labels[method]} — {elapsed * 1e3:.0f} ms, status {model.status}")
         if not model.ok:

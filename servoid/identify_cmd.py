@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import argparse
 import json
+
+import numpy as np
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -15,6 +17,7 @@ from pathlib import Path
 from servoid.core import METHODS, DataShapeError, Model, Signals, frequency_response_error, identify
 from servoid.core.identify import correlation_fit
 from servoid.core.lti import pole_distance, pole_summary
+from servoid.core.trust import band_coverage
 
 from .datafile import DataFileError, load_signals
 
@@ -55,6 +58,16 @@ def _window(text: str) -> tuple[float, float]:
     return start, end
 
 
+def _horizon(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"horizon must be an integer >= 2, got {text!r}") from None
+    if value < 2:
+        raise argparse.ArgumentTypeError(f"horizon must be an integer >= 2, got {value}")
+    return value
+
+
 def _fraction(text: str) -> float:
     value = float(text)
     if not 0 <= value < 1:
@@ -70,7 +83,7 @@ class IdentifyArgs:
     y: list[str]
     ts: float | None
     order: int | str
-    horizon: int
+    horizon: int | None
     method: str
     mapping: Path | None
     json: bool
@@ -89,7 +102,8 @@ class IdentifyArgs:
         p.add_argument("--y", type=_names, default=["y"], help="plant output column(s) [y]")
         p.add_argument("--ts", type=float, default=None, help="sample period [s] (default: from column t)")
         p.add_argument("--order", type=_order, default="auto", help="model order or 'auto' [auto]")
-        p.add_argument("--horizon", type=int, default=10, help="Hankel block rows f [10]")
+        p.add_argument("--horizon", type=_horizon, default=None,
+                       help="Hankel block rows f [chosen from the data with the order, by held-out prediction]")
         p.add_argument("--method", choices=METHODS, default="corr", help="identification method [corr]")
         p.add_argument("--mapping", type=Path, default=None, help="mapping TOML (for recorded logs)")
         p.add_argument("--json", action="store_true", help="print exactly one servoid.model/1 JSON object")
@@ -139,36 +153,64 @@ def run(args: IdentifyArgs) -> tuple[Model, dict]:
     estimation, validation = signals.split(1 - args.holdout) if args.holdout else (signals, None)
     model = identify(estimation, order=args.order, method=args.method, horizon=args.horizon,
                      estimate_d=args.estimate_d)
-    if model.ok and validation is not None and args.method == "corr":
+    if model.order and validation is not None and args.method == "corr":
         fit = dict(model.fit, holdout_correlation_fit_pct=correlation_fit(model, validation))
         model = model.with_(fit=fit)
     comparison = {}
     if args.truth is not None:
         truth = _read_truth(args.truth)
+        if (truth.n_y, truth.n_u) != (model.n_y, model.n_u):
+            raise DataFileError(f"{args.truth}: the true model has {truth.n_y}x{truth.n_u} channels, the data "
+                                f"{model.n_y}x{model.n_u}")
         comparison = {"truth_poles": [[p.real, p.imag] for p in truth.poles()]}
-        if model.ok:
-            comparison["frequency_response_error"] = frequency_response_error(model, truth)
-            comparison["pole_distance"] = pole_distance(model, truth)
+        if model.order:
+            comparison["frequency_response_error"] = frequency_response_error(model.with_(status="ok"), truth)
+            comparison["pole_distance"] = pole_distance(model.with_(status="ok"), truth)
+        if model.uncertainty is not None:
+            comparison["band_coverage"] = band_coverage(model.uncertainty, truth)
     return model, comparison
 
 
 def _report(model: Model, comparison: dict, args: IdentifyArgs) -> str:
-    lines = [f"{args.file}: method {model.method}, status {model.status}"
-             + (f" ({model.message})" if model.message else "")]
+    lines = [f"{args.file}: method {model.method}, status {model.status}"]
+    if model.message:
+        lines.append(f"  {model.message}")
+    if not model.ok and model.order:
+        lines.append("  (the model below is for inspection only: do not use it)")
     sv = ", ".join(f"{s:.3g}" for s in model.singular_values[:12])
-    lines.append(f"singular values: {sv}{' …' if len(model.singular_values) > 12 else ''}")
-    if model.ok:
-        lines.append(f"order {model.order} ({model.order_selection}), ts {model.ts:g} s")
+    if sv:
+        lines.append(f"singular values: {sv}{' …' if len(model.singular_values) > 12 else ''}")
+    st = model.structure
+    if st is not None:
+        lines.append(f"structure: horizon {st.horizon}, order {st.order} ({st.selection}: {st.reason})")
+    if model.order:
+        lines.append(f"order {model.order}, ts {model.ts:g} s")
+        poles = model.poles()
+        std = model.uncertainty.poles_std if model.uncertainty is not None else None
         for ps in pole_summary(model):
-            lines.append(f"  pole {ps.z.real:+.5f}{ps.z.imag:+.5f}j  {ps.describe()}")
+            spread = ""
+            if std is not None and len(std) == len(poles):
+                sd = std[int(np.argmin(np.abs(poles - ps.z)))]
+                spread = f" ± {2 * sd[0]:.5f}{'' if ps.z.imag == 0 else f' ± {2 * sd[1]:.5f}j'}"
+            lines.append(f"  pole {ps.z.real:+.5f}{ps.z.imag:+.5f}j{spread}  {ps.describe()}")
         for name, value in model.fit.items():
-            lines.append(f"{name}: {value:.1f}")
+            label = {"correlation_fit_pct": "correlation_fit_pct (in-sample)",
+                     "holdout_fit_pct": "holdout_fit_pct (held-out blocks)",
+                     "holdout_noise_limit_pct": "holdout_noise_limit_pct (a perfect model's, given the noise)"}.get(name, name)
+            lines.append(f"{label}: {value:.1f}")
+        band = model.uncertainty
+        if band is not None:
+            lines.append(f"95 % band: ±{band.width_db:.2f} dB, ±{band.width_deg:.1f}° (median over "
+                         f"{band.freq_hz[0]:.3g}–{band.freq_hz[-1]:.3g} Hz where the gain is within 40 dB of its peak; "
+                         f"{band.method})")
     if comparison:
         for p in comparison["truth_poles"]:
             if p[1] >= 0:
                 lines.append(f"  true pole {p[0]:+.5f}{p[1]:+.5f}j")
         if "frequency_response_error" in comparison:
             lines.append(f"frequency-response error vs truth: {comparison['frequency_response_error']:.4f}")
+        if "band_coverage" in comparison:
+            lines.append(f"truth inside the 95 % band at {100 * comparison['band_coverage']:.0f} % of its frequencies")
     return "\n".join(lines)
 
 

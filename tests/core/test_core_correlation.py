@@ -1,11 +1,12 @@
 """Correlation estimates: batch :func:`correlations` against the definition (direct O(N·L) loop),
 and the streaming :class:`CorrelationAccumulator` against the batch, block split by block split.
 
-Definition (method.md step 1 and the ``correlation`` module docstring)::
+Definition (docs/method.md §1 and the ``correlation`` module docstring)::
 
-    R_sr(τ) = (1/W) Σ_t w(max(t, t+τ)) s(t+τ) r(t)ᵀ,   W = Σ_k w(k),   w(k) = λ^(N-1-k)  (1 without forgetting)
+    R_sq(τ) = Σ_pairs w(max(t, t+τ)) s(t+τ) q(t)ᵀ / n(τ),   n(τ) = Σ_pairs w(max(t, t+τ)),   w(k) = λ^(N-1-k)
 
-with each segment's (weighted) mean removed from ``s`` and ``r`` and no pair spanning two segments.
+(1 without forgetting) over the pairs ``τ`` apart inside each segment, with each segment's (weighted)
+mean removed: every lag is normalised by its own pairs. ``s ∈ {u, y, r}``, ``q ∈ {r, y}``.
 """
 
 from __future__ import annotations
@@ -54,28 +55,36 @@ def correlated_data(seed: int, n: int, n_r: int, n_u: int, n_y: int, segment_len
 
 
 def direct_correlations(r, u, y, seg, lags, forgetting=None):
-    """The definition, literally: loops over segments, lags and samples."""
+    """The definition, literally: loops over segments, lags and samples.
+
+    Returns ``r_ur, r_yr, r_rr, r_yy, pairs, var_r, var_u, var_y, weight``.
+    """
     n = len(r)
     w = np.ones(n) if forgetting is None else forgetting ** (n - 1 - np.arange(n, dtype=float))
-    s_all = np.hstack([u, y])
+    s_all, q_all = np.hstack([u, y, r]), np.hstack([r, y])
     total = w.sum()
-    out = np.zeros((len(lags), s_all.shape[1], r.shape[1]))
-    sq_s, sq_r = np.zeros(s_all.shape[1]), np.zeros(r.shape[1])
+    out = np.zeros((len(lags), s_all.shape[1], q_all.shape[1]))
+    pairs = np.zeros(len(lags))
+    sq_s = np.zeros(s_all.shape[1])
     for sid in np.unique(seg):
         idx = np.flatnonzero(seg == sid)
         a, b = idx[0], idx[-1] + 1
         ws = w[a:b]
         s = s_all[a:b] - (ws[:, None] * s_all[a:b]).sum(0) / ws.sum()
-        q = r[a:b] - (ws[:, None] * r[a:b]).sum(0) / ws.sum()
+        q = q_all[a:b] - (ws[:, None] * q_all[a:b]).sum(0) / ws.sum()
         sq_s += (ws[:, None] * s * s).sum(0)
-        sq_r += (ws[:, None] * q * q).sum(0)
         m = b - a
         for li, tau in enumerate(lags):
             for t in range(m):
                 if 0 <= t + tau < m:
                     out[li] += ws[max(t, t + tau)] * np.outer(s[t + tau], q[t])
-    n_u = u.shape[1]
-    return out[:, :n_u] / total, out[:, n_u:] / total, sq_r / total, sq_s[:n_u] / total, sq_s[n_u:] / total, total
+                    pairs[li] += ws[max(t, t + tau)]
+    out /= np.where(pairs > 0, pairs, 1.0)[:, None, None]
+    n_u, n_y, n_r = u.shape[1], y.shape[1], r.shape[1]
+    su, sy, sr = slice(0, n_u), slice(n_u, n_u + n_y), slice(n_u + n_y, None)
+    qr, qy = slice(0, n_r), slice(n_r, None)
+    return (out[:, su, qr], out[:, sy, qr], out[:, sr, qr], out[:, sy, qy], pairs,
+            sq_s[sr] / total, sq_s[su] / total, sq_s[sy] / total, total)
 
 
 def assert_same_correlations(got, want, *, rtol=1e-9):
@@ -85,6 +94,9 @@ def assert_same_correlations(got, want, *, rtol=1e-9):
     np.testing.assert_array_equal(got.lags, want.lags)
     assert np.all(np.abs(got.r_ur - want.r_ur) <= rtol * scale_ur)
     assert np.all(np.abs(got.r_yr - want.r_yr) <= rtol * scale_yr)
+    assert np.all(np.abs(got.r_rr - want.r_rr) <= rtol * np.sqrt(np.outer(want.var_r, want.var_r))[None])
+    assert np.all(np.abs(got.r_yy - want.r_yy) <= rtol * np.sqrt(np.outer(want.var_y, want.var_y))[None])
+    np.testing.assert_allclose(got.pairs, want.pairs, rtol=1e-12)
     for name in ("var_r", "var_u", "var_y"):
         np.testing.assert_allclose(getattr(got, name), getattr(want, name), rtol=rtol, atol=0)
     assert got.weight == pytest.approx(want.weight, rel=1e-12)
@@ -102,10 +114,11 @@ def test_batch_matches_direct_definition(forgetting, channels):
     r, u, y, seg = correlated_data(1, 80, n_r, n_u, n_y, segment_lengths=[30, 4, 46])
     lags = np.arange(-9, 13)
     got = correlations(Signals(r=r, u=u, y=y, ts=TS, segments=seg), -9, 12, forgetting=forgetting)
-    r_ur, r_yr, var_r, var_u, var_y, weight = direct_correlations(r, u, y, seg, lags, forgetting)
+    r_ur, r_yr, r_rr, r_yy, pairs, var_r, var_u, var_y, weight = direct_correlations(r, u, y, seg, lags, forgetting)
     np.testing.assert_array_equal(got.lags, lags)
-    np.testing.assert_allclose(got.r_ur, r_ur, rtol=1e-10, atol=1e-12)
-    np.testing.assert_allclose(got.r_yr, r_yr, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(got.pairs, pairs, rtol=1e-12)
+    for name, want in (("r_ur", r_ur), ("r_yr", r_yr), ("r_rr", r_rr), ("r_yy", r_yy)):
+        np.testing.assert_allclose(getattr(got, name), want, rtol=1e-10, atol=1e-12, err_msg=name)
     np.testing.assert_allclose(got.var_r, var_r, rtol=1e-12)
     np.testing.assert_allclose(got.var_u, var_u, rtol=1e-12)
     np.testing.assert_allclose(got.var_y, var_y, rtol=1e-12)
@@ -121,8 +134,9 @@ def test_batch_never_pairs_across_segments():
     seg = np.repeat([0, 1], [120, 80])
     split = correlations(Signals(r=r, u=u, y=y, ts=TS, segments=seg), -5, 5)
     parts = [correlations(Signals(r=r[a:b], u=u[a:b], y=y[a:b], ts=TS), -5, 5) for a, b in ((0, 120), (120, 200))]
-    pooled = sum(p.r_yr * p.weight for p in parts) / 200
+    pooled = sum(p.r_yr * p.pairs[:, None, None] for p in parts) / sum(p.pairs for p in parts)[:, None, None]
     np.testing.assert_allclose(split.r_yr, pooled, rtol=1e-12, atol=1e-15)
+    np.testing.assert_array_equal(split.pairs, 200 - 2 * np.abs(np.arange(-5, 6)))
     whole = correlations(Signals(r=r, u=u, y=y, ts=TS), -5, 5)
     assert not np.allclose(whole.r_yr, split.r_yr, rtol=1e-6)
 
@@ -326,3 +340,21 @@ def test_stream_rejects_malformed_blocks():
         CorrelationAccumulator(-3, 3, n_r=0, n_u=1, n_y=1, ts=TS)
     with pytest.raises(DataShapeError, match="tau1 >= tau0"):
         CorrelationAccumulator(3, -3, n_r=1, n_u=1, n_y=1, ts=TS)
+
+
+@pytest.mark.parametrize("offset", [1e3, 1e6, 1e7, 1e9])
+def test_large_operating_points_cost_no_precision(offset):
+    """A servo angle of 1500 µs, an rpm of 20 000: the streaming sums are taken about each segment's
+    first sample, so the estimate stays exact to rounding of the *signal*, not of the offset
+    (before the shift, R_yr was 0.5 % off at 1e6 and 36 % at 1e7)."""
+    r, u, y, seg = correlated_data(11, 6000, 1, 1, 1, segment_lengths=[2500, 3500], offset_scale=0.0)
+    r, u, y = r + 0.5 * offset, u - offset, y + offset
+    acc = CorrelationAccumulator(-20, 60, n_r=1, n_u=1, n_y=1, ts=TS)
+    edges = sorted({*range(0, 6000, 700), 2500, 6000})  # blocks never span the segment change
+    for a, b in zip(edges[:-1], edges[1:]):
+        acc.push(r[a:b], u[a:b], y[a:b], segment_id=int(seg[a]))
+    exact = correlations(Signals(r=r - 0.5 * offset, u=u + offset, y=y - offset, ts=TS, segments=seg), -20, 60)
+    got = acc.correlations()
+    rel = np.abs(got.r_yr - exact.r_yr).max() / np.abs(exact.r_yr).max()
+    assert rel < 1e-9, rel
+    np.testing.assert_allclose(got.mean_y, exact.mean_y + offset, rtol=1e-12)

@@ -46,7 +46,8 @@ def test_true_model_basis_change_keeps_poles_and_frequency_response(name, rng):
 @pytest.mark.parametrize("name, order, seeds", [("servo", 2, (0, 1, 2)), ("mimo2x2", 4, (0, 1))])
 def test_identification_does_not_depend_on_the_plant_realisation(name, order, seeds, rng):
     """Closed loops simulated from ``truth`` and from ``T truth T⁻¹`` (same seeds) are the same
-    system, so the identified poles and FR agree to rounding.
+    system, so the verdict, the structure, the identified poles and FR agree to rounding (mimo2x2 at
+    N = 2e4 is ``uncertain``: the same ``uncertain`` from both, with the same matrices).
 
     Measured (N = 2e4, cond T ≈ 1.3 / 31): data differ by 6e-13 / 1.5e-10 relative, identified FR
     by 3e-13 / 4e-11, poles by 2e-14 / 1e-11. Asserted: 1e-8.
@@ -57,11 +58,12 @@ def test_identification_does_not_depend_on_the_plant_realisation(name, order, se
     for seed in seeds:
         m1 = identify(simulate_closed_loop(spec, 20_000, np.random.default_rng(seed)).signals, order=order)
         m2 = identify(simulate_closed_loop(spec2, 20_000, np.random.default_rng(seed)).signals, order=order)
-        assert m1.ok and m2.ok
+        pick = [(m.status, m.order, m.structure.horizon, m.structure.selection) for m in (m1, m2)]
+        assert pick[0] == pick[1] and m1.order == order, pick
         assert rel(m2.frequency_response(f), m1.frequency_response(f)) < 1e-8
         np.testing.assert_allclose(m2.poles(), m1.poles(), rtol=1e-8)
         # Sanity: the identified model is actually close to the plant, not just self-consistent.
-        assert frequency_response_error(m1, spec.truth) < 0.3
+        assert frequency_response_error(m1.with_(status="ok"), spec.truth) < 0.3
 
 
 def test_identified_model_basis_change_keeps_poles_and_frequency_response(rng):

@@ -3,7 +3,8 @@
 Every dataset (8 seeds x N in {5e3, 2e4, 8e4}) is simulated once per module and every model is
 identified once; the tests below only read the shared results.
 
-Measured on this code (seeds 0..7, order 2, default horizon f = 10):
+The plain fit (``trust=None``) at method.md's benchmark structure (order 2, horizon f = 10): the
+consistency of the method itself, seeds 0..7. Measured:
 
 =========  ====================  ==========================
 N          corr median FR error  moesp median (min .. max)
@@ -42,7 +43,7 @@ def data(spec):
 
 @pytest.fixture(scope="module")
 def corr_models(data):
-    return {n: [identify(sig, order=2) for sig in sigs] for n, sigs in data.items()}
+    return {n: [identify(sig, order=2, horizon=10, trust=None) for sig in sigs] for n, sigs in data.items()}
 
 
 @pytest.fixture(scope="module")
@@ -99,7 +100,7 @@ def test_estimated_d_on_a_strictly_proper_plant_stays_near_zero(data, spec):
 def test_correlation_fit_on_held_out_data(data, spec):
     """Correlation fit (method.md step 7) on the second half of each N = 8e4 record.
 
-    Identified on the first half (4e4 samples). Measured: corr model median 88.4 % (min 82.5 %),
+    Identified (plain fit, f = 10) on the first half (4e4 samples). Measured: corr model median 88.4 % (min 82.5 %),
     the *true* model scores 87.9 % median on the same held-out halves (the held-out correlations
     are themselves noisy), so the identified model is as good as the truth (median gap 0.9
     points, worst seed 5.3 points below); the MOESP model scores median -8.8 % (all <= -5.5 %).
@@ -107,7 +108,7 @@ def test_correlation_fit_on_held_out_data(data, spec):
     fits, truth_fits, moesp_fits = [], [], []
     for sig in data[80_000]:
         est, val = sig.split(0.5)
-        model = identify(est, order=2)
+        model = identify(est, order=2, horizon=10, trust=None)
         fits.append(correlation_fit(model, val))
         truth = spec.truth.with_(info={"tau0": model.info["tau0"], "tau1": model.info["tau1"]})
         truth_fits.append(correlation_fit(truth, val))

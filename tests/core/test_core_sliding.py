@@ -1,4 +1,5 @@
-"""Exact window correlations: the ring of per-block raw sums against batch ``correlations``."""
+"""Exact window correlations: the ring of per-block raw sums against batch ``correlations``, and the
+correlations of any subset of a window's blocks against batch correlations with those blocks as gaps."""
 
 from __future__ import annotations
 
@@ -7,7 +8,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from servoid.core import CorrelationAccumulator, RawSums, Signals, SlidingCorrelations, correlations
+from servoid.core import CorrelationAccumulator, Correlations, RawSums, Signals, SlidingCorrelations, correlations
+from servoid.core.correlation import Layout
+from servoid.core.sliding import crossing, window_sums
 
 TS = 0.01
 TAU0, TAU1, N_R, N_U, N_Y = -6, 17, 1, 1, 2  # reach 17
@@ -20,22 +23,27 @@ def split(rows):
     return rows[:, :N_R], rows[:, N_R:N_R + N_U], rows[:, N_R + N_U:]
 
 
+LAYOUT = Layout(N_R, N_U, N_Y)
+
+
 def direct_raw(rows: np.ndarray, weights: np.ndarray | None = None) -> RawSums:
-    """The definition: ``Σ w[later] s(t+τ) r(t)ᵀ`` over pairs inside ``rows``, constant-one channels last."""
+    """The definition: ``Σ w[later] s(t+τ) q(t)ᵀ`` over pairs inside ``rows``, ``s = [u, y, r, 1]``,
+    ``q = [r, y, 1]``."""
     m = len(rows)
     w = np.ones(m) if weights is None else weights
-    r = np.hstack([rows[:, :N_R], np.ones((m, 1))])
-    s = np.hstack([rows[:, N_R:], np.ones((m, 1))])
-    pairs = np.zeros((len(LAGS), s.shape[1], r.shape[1]))
+    r, u, y = split(rows)
+    s = np.hstack([u, y, r, np.ones((m, 1))])
+    q = np.hstack([r, y, np.ones((m, 1))])
+    pairs = np.zeros((len(LAGS), s.shape[1], q.shape[1]))
     for i, tau in enumerate(LAGS):
         for t in range(max(0, -tau), min(m, m - tau)):
-            pairs[i] += w[max(t, t + tau)] * np.outer(s[t + tau], r[t])
-    return RawSums(pairs, w @ s[:, :-1] ** 2, w @ r[:, :-1] ** 2)
+            pairs[i] += w[max(t, t + tau)] * np.outer(s[t + tau], q[t])
+    return RawSums(pairs, w @ s[:, :-1] ** 2)
 
 
 def accumulated_raw(rows: np.ndarray, block: int = 7, forgetting: float | None = None) -> RawSums:
     acc = CorrelationAccumulator(TAU0, TAU1, n_r=N_R, n_u=N_U, n_y=N_Y, ts=TS, forgetting=forgetting,
-                                 min_block=1)
+                                 min_block=1, shift=None)
     for k in range(0, len(rows), block):
         acc.push(*split(rows[k:k + block]))
     return acc.raw_sums()
@@ -55,26 +63,7 @@ def test_accumulator_raw_sums_equal_the_definition(m, forgetting):
     w = None if forgetting is None else forgetting ** np.arange(m - 1, -1, -1.0)
     got, want = accumulated_raw(rows, forgetting=forgetting), direct_raw(rows, w)
     np.testing.assert_allclose(got.pairs, want.pairs, rtol=1e-10, atol=1e-9)
-    np.testing.assert_allclose(got.sq_s, want.sq_s, rtol=1e-12)
-    np.testing.assert_allclose(got.sq_r, want.sq_r, rtol=1e-12)
-
-
-def test_raw_sums_centred_equal_the_accumulator():
-    """One centring: a segment's raw sums centred give the accumulator's own estimate."""
-    rows = stream(3, 60)
-    raw = accumulated_raw(rows)
-    c, sq_s, sq_r, weight = raw.centred(ZERO)
-    sum_s, sum_r = raw.sums(ZERO)
-    want = correlations(Signals(r=rows[:, :1], u=rows[:, 1:2], y=rows[:, 2:], ts=TS), TAU0, TAU1)
-    k = slice(TAU0 - LAGS[0], TAU1 - LAGS[0] + 1)
-    np.testing.assert_allclose(c[k, :N_U] / weight, want.r_ur, rtol=1e-10, atol=1e-12)
-    np.testing.assert_allclose(c[k, N_U:] / weight, want.r_yr, rtol=1e-10, atol=1e-12)
-    np.testing.assert_allclose(sq_s / weight, np.concatenate([want.var_u, want.var_y]), rtol=1e-10)
-    np.testing.assert_allclose(sq_r / weight, want.var_r, rtol=1e-10)
-    np.testing.assert_allclose(sum_s / weight, np.concatenate([want.mean_u, want.mean_y]), rtol=1e-12)
-    np.testing.assert_allclose(sum_r / weight, want.mean_r, rtol=1e-12)
-    assert weight == pytest.approx(60, rel=1e-14)
-    assert (raw - raw).centred(ZERO)[3] == 0.0 and not (raw - raw).centred(ZERO)[0].any()
+    np.testing.assert_allclose(got.sq, want.sq, rtol=1e-12)
 
 
 def make_window(blocks: int) -> SlidingCorrelations:
@@ -105,7 +94,8 @@ def check_window(x: np.ndarray, segments: np.ndarray, block_len: int, blocks: in
             want = correlations(sig, TAU0, TAU1)
             assert (got.samples, got.segments, got.weight) == (want.samples, want.segments, want.weight)
             np.testing.assert_array_equal(got.lags, want.lags)
-            for name in ("r_ur", "r_yr", "var_r", "var_u", "var_y", "mean_r", "mean_u", "mean_y"):
+            np.testing.assert_allclose(got.pairs, want.pairs, rtol=1e-12)
+            for name in ("r_ur", "r_yr", "r_rr", "r_yy", "var_r", "var_u", "var_y", "mean_r", "mean_u", "mean_y"):
                 np.testing.assert_allclose(getattr(got, name), getattr(want, name), rtol=1e-9, atol=1e-11,
                                            err_msg=name)
         i = j
@@ -146,6 +136,40 @@ def test_blocks_must_be_positive():
 def test_crossing_sums_are_the_pairs_between_two_runs(nb, na):
     rows = stream(2, nb + na)
     want = direct_raw(rows) - direct_raw(rows[:nb]) - direct_raw(rows[nb:])
-    got = make_window(1)._crossing(rows[:nb], rows[nb:])
+    got = crossing(rows[:nb], rows[nb:], int(LAGS[0]), int(LAGS[-1]), LAYOUT)
     np.testing.assert_allclose(got.pairs, want.pairs, rtol=1e-9, atol=1e-9)
-    assert not got.pairs[ZERO].any() and not got.sq_s.any() and not got.sq_r.any()
+    assert np.abs(got.pairs[ZERO]).max() < 1e-9 and not got.sq.any()
+
+
+def batch_without(x: np.ndarray, segments: np.ndarray, edges: np.ndarray, keep: set[int]) -> Correlations:
+    """Batch correlations of the kept blocks, each run of kept blocks of one segment a segment of its own."""
+    block = np.searchsorted(edges, np.arange(len(x)), side="right") - 1
+    kept = np.isin(block, sorted(keep))
+    run = np.cumsum(np.r_[True, (np.diff(kept.astype(int)) != 0) | (np.diff(segments) != 0)])
+    return correlations(Signals(r=x[kept, :1], u=x[kept, 1:2], y=x[kept, 2:], ts=TS, segments=run[kept]), TAU0, TAU1)
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 10_000), blocks=st.integers(2, 12), cuts=st.lists(st.integers(1, 399), max_size=4),
+       drop=st.sets(st.integers(0, 11), min_size=1, max_size=4))
+def test_any_subset_of_blocks_equals_batch_with_gaps(seed, blocks, cuts, drop):
+    """Left-out blocks are exact gaps: no pair touches a left-out sample (blocks shorter than the reach included)."""
+    n = 400
+    x = stream(seed, n)
+    segments = np.zeros(n, dtype=int)
+    for c in sorted(set(cuts)):
+        segments[c:] += 1
+    sig = Signals(r=x[:, :1], u=x[:, 1:2], y=x[:, 2:], ts=TS, segments=segments)
+    window = window_sums(sig, TAU0, TAU1, blocks=blocks)
+    edges = np.linspace(0, n, blocks + 1).round().astype(int)
+    drop = {d for d in drop if d < blocks}
+    keep = set(range(blocks)) - drop
+    for got, want in ((window.correlations(exclude=drop), batch_without(x, segments, edges, keep) if keep else None),
+                      (window.correlations(include=drop), batch_without(x, segments, edges, drop) if drop else None)):
+        if want is None:
+            assert got is None
+            continue
+        assert (got.samples, got.segments) == (want.samples, want.segments)
+        np.testing.assert_allclose(got.pairs, want.pairs, rtol=1e-12)
+        for name in ("r_ur", "r_yr", "r_rr", "r_yy", "mean_y", "var_u"):
+            np.testing.assert_allclose(getattr(got, name), getattr(want, name), rtol=1e-9, atol=1e-11, err_msg=name)

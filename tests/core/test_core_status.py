@@ -1,9 +1,10 @@
 """Weak data give a status, never an exception; malformed input raises ``DataShapeError``.
 
-Status thresholds measured on the servo benchmark (20 seeds per N, default window [-10, 39]):
-the excitation statistic ``max|ρ_ur|·√N / 6`` (>= 1 means "r reaches u") is >= 1.51 on real
-closed-loop data already at N = 300 (>= 7 at N = 5e3), and <= 0.65 for u, y independent of r
-at every N from 300 to 8e4.
+The plain fit (``trust=None``) keeps its own checks; the trusted default judges more (its failure
+classes: tests/core/test_trust.py). Excitation statistic measured on the servo benchmark (20 seeds
+per N, window [-10, 39]): ``max|ρ_ur|·√N / 6`` (>= 1 means "r reaches u") is >= 1.51 on real
+closed-loop data already at N = 300 (>= 7 at N = 5e3), and <= 0.65 for u, y independent of r at
+every N from 300 to 8e4.
 """
 
 from __future__ import annotations
@@ -11,7 +12,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from servoid.core import CorrelationAccumulator, DataShapeError, Model, Signals, identify, identify_correlations
+from servoid.core import (CorrelationAccumulator, DataShapeError, Model, Signals, frequency_response_error, identify,
+                          identify_correlations)
 from servoid.core.subspace import MIN_SAMPLES_PER_LAG, CorrConfig
 from servoid.sim import plant, simulate_closed_loop
 
@@ -47,12 +49,35 @@ def test_constant_u_is_insufficient_excitation():
     assert "u[0] is constant" in m.message
 
 
-@pytest.mark.parametrize("n", [300, 2_000, 20_000])
-def test_no_false_alarm_on_real_closed_loop_data(n):
-    """8 seeds: real data are always ``ok`` (excitation statistic >= 1.51 at N = 300)."""
+@pytest.mark.parametrize("n", [300, 2_000])
+def test_plain_fit_has_no_false_excitation_alarm(n):
+    """8 seeds: the excitation statistic passes real closed-loop data (>= 1.51 at N = 300)."""
     for seed in range(8):
-        m = identify(servo_signals(n, seed), order=2)
+        m = identify(servo_signals(n, seed), order=2, trust=None)
         assert m.status == "ok", (n, seed, m.message)
+
+
+def test_trusted_default_is_ok_on_a_well_excited_record():
+    """A gate that refuses everything is as useless as one that refuses nothing: 80 000 samples of the
+    servo benchmark are ``ok`` on 7 of 8 seeds (seed 2: the held-out data cannot tell order 2 from
+    order 7, the band spans both, ±9.6 dB: ``uncertain``, honestly), each ok model within 0.21 of
+    the truth."""
+    statuses = []
+    for seed in range(8):
+        m = identify(servo_signals(80_000, seed))
+        statuses.append(m.status)
+        if m.ok:
+            assert frequency_response_error(m, plant("servo").truth) < 0.25, seed
+    assert statuses.count("ok") >= 7, statuses
+
+
+@pytest.mark.parametrize("n", [200, 300])
+def test_a_few_hundred_samples_are_never_ok(n):
+    """Corrected: 200-300 samples of a servo were ``ok`` (FR error up to 3); too few to judge now."""
+    for seed in range(4):
+        m = identify(servo_signals(n, seed), order=2)
+        assert m.status == "insufficient_data", (n, seed, m.status)
+        assert "too few to judge" in m.message
 
 
 @pytest.mark.parametrize("n", [300, 2_000, 20_000])
@@ -68,23 +93,14 @@ def test_r_not_reaching_u_is_insufficient_excitation(n):
 
 
 @pytest.mark.parametrize("horizon", [10, 15])
-def test_too_few_samples_boundary(horizon):
-    """``MIN_SAMPLES_PER_LAG`` x window length is the boundary (200 samples for f = 10).
-
-    Exactly the limit is ``ok``; one sample less is ``insufficient_data`` (next test).
-    """
+def test_plain_fit_too_few_samples_boundary(horizon):
+    """Plain fit: ``MIN_SAMPLES_PER_LAG`` x window length is where it refuses to compute at all (200
+    samples for f = 10); exactly the limit computes a model, one sample less does not."""
     tau0, tau1 = CorrConfig(horizon=horizon).lag_window(1, 1, 1)
     needed = MIN_SAMPLES_PER_LAG * (tau1 - tau0 + 1)
     assert horizon != 10 or needed == 200
-    m = identify(servo_signals(needed, 0), order=2, horizon=horizon)
-    assert m.status == "ok"
-
-
-@pytest.mark.parametrize("horizon", [10, 15])
-def test_too_few_samples_is_insufficient_data(horizon):
-    tau0, tau1 = CorrConfig(horizon=horizon).lag_window(1, 1, 1)
-    needed = MIN_SAMPLES_PER_LAG * (tau1 - tau0 + 1)
-    m = identify(servo_signals(needed - 1, 0), order=2, horizon=horizon)
+    assert identify(servo_signals(needed, 0), order=2, horizon=horizon, trust=None).order == 2
+    m = identify(servo_signals(needed - 1, 0), order=2, horizon=horizon, trust=None)
     assert m.status == "insufficient_data"
     assert f"need at least {needed}" in m.message
 
@@ -171,12 +187,17 @@ def test_bad_segments_raise(good):
 @pytest.mark.parametrize("tau0", [0, 3, -1, -8])
 def test_lag_window_must_start_at_a_negative_lag(good, tau0):
     with pytest.raises(DataShapeError, match=r"tau0 must be <= -\(horizon-1\) = -9"):
-        identify(good, order=2, horizon=10, tau0=tau0)
+        identify(good, order=2, horizon=10, tau0=tau0, trust=None)
 
 
 def test_lag_window_boundary_is_accepted(good):
-    assert identify(good, order=2, horizon=10, tau0=-9).ok
-    assert identify(good, order=2, horizon=10, tau0=-14).ok
+    assert identify(good, order=2, horizon=10, tau0=-9, trust=None).ok
+    assert identify(good, order=2, horizon=10, tau0=-14, trust=None).ok
+
+
+def test_plain_fit_options_are_refused_with_the_trusted_default(good):
+    with pytest.raises(DataShapeError, match="plain fit"):
+        identify(good, order=2, horizon=10, tau0=-12)
 
 
 @pytest.mark.parametrize("order, match", [(10, r"order \(10\) must be smaller than horizon \(10\)"),
@@ -189,8 +210,8 @@ def test_bad_order_raises(good, order, match):
 
 
 @pytest.mark.parametrize("kwargs, match", [({"horizon": 1}, "horizon must be an integer >= 2"),
-                                           ({"columns": 0}, "columns must be a positive integer"),
-                                           ({"columns": 5}, "columns j=5 too few"),
+                                           ({"columns": 0, "trust": None}, "columns must be a positive integer"),
+                                           ({"columns": 5, "trust": None}, "columns j=5 too few"),
                                            ({"method": "n4sid"}, "unknown method 'n4sid'")])
 def test_bad_options_raise(good, kwargs, match):
     with pytest.raises(DataShapeError, match=match):

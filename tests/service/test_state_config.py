@@ -68,8 +68,9 @@ def test_options_from_command_line_and_file(tmp_path):
                     '[[actuator]]\nvehicle = "uav1"\nname = "roll"\nrate_hz = 100\nhorizon = 16\n')
     cfg = from_args(["--config", str(toml), "--update-s", "3", "--keys", "servoid/fleet-a/**"])
     p = cfg.pipeline
-    assert (p.window_s, p.update_s, p.identification.order, p.identification.horizon) == (30, 3, 2, 10)
-    assert p.corr_config("uav1", "roll").horizon == 16 and p.corr_config("uav1", "roll").order == 2
+    # No horizon anywhere: chosen from the data; the actuator's own table fixes it.
+    assert (p.window_s, p.update_s, p.identification.order, p.identification.horizon) == (30, 3, 2, None)
+    assert p.options("uav1", "roll").horizon == 16 and p.options("uav1", "roll").order == 2
     assert cfg.state_dir == tmp_path / "st" and cfg.actuators == (("uav1", "roll"),)
     assert cfg.listen == ("tcp/127.0.0.1:7447",) and cfg.keys == "servoid/fleet-a/**"
     assert from_args(["--forgetting", "0.999"]).pipeline.mode == "forgetting"
@@ -79,7 +80,8 @@ def test_options_from_command_line_and_file(tmp_path):
     (["--listen", "tcp/0.0.0.0:7447"], "refused"),
     (["--window-s", "10", "--forgetting", "0.99"], "exclude each other"),
     (["--order", "two"], "order must be"),
-    (["--order", "12"], "smaller than horizon"),
+    (["--order", "12", "--horizon", "10"], "smaller than horizon"),
+    (["--order", "60"], "smaller than the largest horizon"),
     (["--window-s", "-1"], "must be positive"),
     (["--keys", "servoid/*/*/model"], "matches no sample stream"),
     (["--rerun-connect", "rerun+http://10.1.2.3:9876/proxy"], "loopback"),
