@@ -99,8 +99,8 @@ def correlation_fit(model: Model, data: Signals | Correlations) -> float:
     ``R̂_yr`` is the model's response to the data's ``R_ur`` over the model's lag window, with the
     correlation initial state ``R_xr(τ0)`` fitted by least squares (it depends on the data).
     """
-    if not model.ok:
-        raise DataShapeError(f"model status is {model.status!r}, nothing to validate")
+    if model.order == 0:
+        raise DataShapeError(f"model status is {model.status!r} and it has no matrices, nothing to validate")
     tau0 = int(model.info.get("tau0", -10))
     tau1 = int(model.info.get("tau1", tau0 + 40))
     corr = data if isinstance(data, Correlations) else correlations(data, tau0, tau1)

@@ -124,7 +124,7 @@ def excitation_rank(corr: Correlations, directions: int) -> int:
 def not_exciting(rank: int, needed: int) -> Finding:
     return Finding("not_persistently_exciting",
                    f"r is not rich enough: it excites {rank} independent direction(s) where even a short horizon "
-                   f"needs {needed} ((f+1)·n_u + 1); one sinusoid excites 2, k sinusoids 2k. Use broadband "
+                   f"needs {needed} ((f+1)·n_u + 1 for f = 4); one sinusoid excites 2, k sinusoids 2k. Use broadband "
                    f"excitation (noise, a chirp over the band of interest, a square wave, PRBS)",
                    {"excitation_rank": rank, "needed": needed})
 

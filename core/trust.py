@@ -55,7 +55,9 @@ class TrustConfig:
     horizons : candidate horizons when none is fixed; max_order : highest order tried;
     folds : held-out folds; min_groups / max_groups : groups of blocks for the resampling;
     level : band level; max_width_db / max_width_deg : widest usable band (median half-width);
-    min_holdout_fit_pct : a model predicting held-out correlations worse than this is ``uncertain``;
+    min_holdout_fit_pct : a model predicting held-out correlations worse than this is ``uncertain`` (0: no
+        better than predicting zero; held-out blocks carry their own noise, so even the true model
+        scores well below 100 % on short records);
     check_feedback : run the exogeneity test (off only when ``r`` is known to be exogenous).
     """
 
@@ -67,7 +69,7 @@ class TrustConfig:
     level: float = 0.95
     max_width_db: float = 6.0
     max_width_deg: float = 45.0
-    min_holdout_fit_pct: float = 20.0
+    min_holdout_fit_pct: float = 0.0
     check_feedback: bool = True
     frequencies: int = 60
 
@@ -135,7 +137,7 @@ def _plan(window: WindowSums, horizons: tuple[int, ...], config: TrustConfig, ne
     total = sum(n for _, n in per_block)
     supported = [f for f in horizons if lag_support(full, -f, window_length(f, n_r, n_u, n_y) - f - 1)
                  >= MIN_LAG_SUPPORT]
-    if not supported:
+    if not supported and full.segments > 1:
         f = min(horizons)
         return full, (), None, short_segments(full, -f, window_length(f, n_r, n_u, n_y) - f - 1)
     for count in range(len(supported), 0, -1):
@@ -144,7 +146,7 @@ def _plan(window: WindowSums, horizons: tuple[int, ...], config: TrustConfig, ne
         groups = group_blocks(per_block, 2 * longest, config.max_groups)
         if len(groups) >= config.min_groups:
             return full, usable, Resampling.of(window, groups, config.folds), None
-    f = supported[0]
+    f = supported[0] if supported else min(horizons)
     longest = window_length(f, n_r, n_u, n_y)
     return full, (), None, Finding(
         "insufficient_data",
@@ -179,10 +181,11 @@ def judge(window: WindowSums, horizons: tuple[int, ...], config: TrustConfig = D
         stats.update(fb)
         if finding:
             return Verdict(usable, res, finding, stats)
-    # Gross poverty only (a few sinusoids): a spectral null of a good excitation (the paper's Butterworth
-    # noise has one at Nyquist) makes large Toeplitz blocks rank-deficient without harming the fit.
-    needed = (min(min(usable), PE_HORIZON) + 1) * n_u + 1
-    rank = excitation_rank(full, needed)
+    # Gross poverty only (a few sinusoids), counted over the longest lag span tried, so that a slow but
+    # broadband excitation counts all it excites: full rank at every size is too much to ask (the paper's
+    # Butterworth noise has a spectral null at Nyquist that costs a few directions without harming the fit).
+    needed = (PE_HORIZON + 1) * n_u + 1
+    rank = excitation_rank(full, max(needed, (max(usable) + 1) * n_u + 1))
     stats["excitation_rank"] = rank
     if rank < needed:
         return Verdict((), res, not_exciting(rank, needed), stats)
@@ -217,7 +220,6 @@ class Selection:
 
     errors: dict[tuple[int, int], np.ndarray]
     targets: np.ndarray
-    noise: float = float("nan")
 
     def score(self, key) -> float:
         return float(self.errors[key].sum() / self.targets.sum())
@@ -225,13 +227,6 @@ class Selection:
     def holdout_fit_pct(self, key) -> float:
         s = self.score(key)
         return 100.0 * (1.0 - math.sqrt(s)) if np.isfinite(s) else float("-inf")
-
-    @property
-    def noise_limit_pct(self) -> float:
-        """The held-out fit a perfect model would reach: the held-out ``R_yr`` carry their own sampling
-        noise (estimated from the jackknife variance of the window's ``R_yr``, scaled to each fold's size)."""
-        ratio = self.noise / float(self.targets.sum())
-        return 100.0 * (1.0 - math.sqrt(min(ratio, 1.0))) if np.isfinite(ratio) else float("nan")
 
 
 def cross_validate(res: Resampling, candidates: dict[int, list[int]], estimate_d: bool) -> Selection:
@@ -255,18 +250,7 @@ def cross_validate(res: Resampling, candidates: dict[int, list[int]], estimate_d
         for n in orders:
             fit = None if proj is None else fit_order(proj, n, estimate_d)
             errors[(f, n)] = np.full(len(folds), np.inf) if fit is None else _held_out_errors(fit, train, held)
-    return Selection(errors, targets, _held_out_noise(res, folds, lags))
-
-
-def _held_out_noise(res: Resampling, folds, lags: slice) -> float:
-    """Expected ``Σ_folds ‖noise of the held-out R_yr‖²``: the jackknife variance of the window's ``R_yr``
-    times ``N / N_fold`` (the variance of a correlation estimate scales with the inverse sample size)."""
-    reps = [res.replicate(i) for i in range(res.size)]
-    if any(r is None for r in reps):
-        return float("nan")
-    _, sd = jackknife(np.array([r.r_yr[lags] for r in reps]))
-    var = float(np.sum(sd * sd))
-    return sum(var * res.full.weight / max(h.weight, 1.0) for _, h in folds)
+    return Selection(errors, targets)
 
 
 def choose(selection: Selection) -> tuple[tuple[int, int], str, list[tuple[int, int]]]:
@@ -288,8 +272,9 @@ def choose(selection: Selection) -> tuple[tuple[int, int], str, list[tuple[int, 
     reason = (f"lowest held-out error: horizon {best[0]}, order {best[1]} (score {selection.score(best):.4g}); "
               f"horizon {pick[0]}, order {pick[1]} (score {selection.score(pick):.4g}) is the simplest of the "
               f"{len(close)} candidates within one standard error of it" if pick != best else
-              f"lowest held-out error (score {selection.score(best):.4g}) and the simplest of the {len(close)} "
-              f"candidates within one standard error")
+              f"lowest held-out error (score {selection.score(best):.4g}); "
+              + ("no other candidate is within one standard error" if len(close) == 1 else
+                 f"the simplest of the {len(close)} candidates within one standard error"))
     return pick, reason, close
 
 
@@ -322,7 +307,7 @@ def _wrap(deg: np.ndarray) -> np.ndarray:
 
 
 def _poles(a: np.ndarray) -> np.ndarray:
-    p = np.linalg.eigvals(a)
+    p = np.linalg.eigvals(a).astype(complex)
     return p[np.lexsort((np.abs(p), np.abs(np.angle(p))))]
 
 
@@ -456,8 +441,7 @@ def identify_window(window: WindowSums, *, order: int | str = "auto", horizon: i
     holdout = selection.holdout_fit_pct((f, n))
     unc, failed = band(res, fit, f, estimate_d, ts, config, alternatives)
     model = Model(fit.a[0], fit.b[0], fit.c[0], fit.d[0], ts, method="corr", singular_values=sv,
-                  order_selection=how, fit={"correlation_fit_pct": float(fit.fit_pct[0]), "holdout_fit_pct": holdout,
-                                            "holdout_noise_limit_pct": selection.noise_limit_pct},
+                  order_selection=how, fit={"correlation_fit_pct": float(fit.fit_pct[0]), "holdout_fit_pct": holdout},
                   info=info, structure=chosen, uncertainty=unc)
     if verdict.finding is not None:
         return model.rejected(verdict.finding.status, verdict.finding.message)
@@ -469,9 +453,10 @@ def identify_window(window: WindowSums, *, order: int | str = "auto", horizon: i
                               f"(median where the gain is within 40 dB of its peak; usable: <= {config.max_width_db:g} "
                               f"dB and {config.max_width_deg:g}°): too little data or excitation for order {n}; "
                               f"record longer, excite more, or fix a lower --order")
-    if holdout < config.min_holdout_fit_pct:
-        return model.rejected("uncertain", f"the model predicts held-out data to {holdout:.0f} % only (needs >= "
-                              f"{config.min_holdout_fit_pct:g} %): the data are not consistent with one linear model")
+    if not holdout > config.min_holdout_fit_pct:
+        return model.rejected("uncertain", f"the model predicts held-out data to {holdout:.0f} % (needs > "
+                              f"{config.min_holdout_fit_pct:g} %): the data are not consistent with one linear model "
+                              f"of this structure")
     return model
 
 

@@ -10,7 +10,8 @@ Rules
   is re-identified on the window that ends with that block, so windows do not depend on how the
   driver cut its batches.
 * **Window.** Either sliding (the last ``⌈window_s / update_s⌉`` blocks, exactly — see
-  :mod:`servoid.service.sliding`) or exponential forgetting ``λ`` per sample.
+  :mod:`servoid.service.sliding`) or exponential forgetting ``λ`` per sample. The sums are kept per
+  sub-block (at least 20 per window) for the block resampling of the judgement and the band.
 * **Identification** (:func:`servoid.core.trust.identify_window`): the data are judged, and the
   horizon and order chosen by held-out prediction over the window's blocks, on the first update
   and then every ``structure_every`` updates or when the last model was not ``ok``; in between the
@@ -35,7 +36,7 @@ from servoid.core.model import Model, Structure
 from servoid.core.trust import DEFAULT_TRUST, IdentifyOptions, TrustConfig, identify_window
 from servoid.core.wire import SampleBatch
 
-from .sliding import ForgettingWindow, LagWindow, SlidingWindow, Snapshot
+from .sliding import ForgettingWindow, LagWindow, SlidingWindow, Snapshot, sub_blocks
 
 STATUS_SCHEMA = "servoid.status/1"
 #: Samples whose spacing differs from ``1/rate_hz`` by more than this fraction of it are a gap.
@@ -223,7 +224,8 @@ class _Stream:
         self.options = config.options(batch.vehicle, batch.actuator)
         tau0, tau1 = self.options.lag_window(*self.shape, config.trust)
         self.lw = LagWindow(tau0, tau1, *self.shape, ts=1.0 / batch.rate_hz)
-        self.window = (SlidingWindow(self.lw, config.window_blocks) if config.forgetting is None
+        self.window = (SlidingWindow(self.lw, config.window_blocks, block_us=config.update_us,
+                                     sub=sub_blocks(config.window_blocks)) if config.forgetting is None
                        else ForgettingWindow(self.lw, config.forgetting, config.update_s))
         self.structure: Structure | None = None  # the last searched structure, reused in between
         self.since_search = 0

@@ -56,14 +56,33 @@ class Snapshot:
     effective_samples: float
 
 
-class SlidingWindow:
-    """The last ``blocks`` update blocks of a stream, exact (no forgetting)."""
+#: Pieces a window is cut into at least, for the block resampling of the trust pipeline: update
+#: blocks are split into equal sub-blocks of vehicle time when a window holds fewer.
+MIN_PIECES = 20
 
-    def __init__(self, lw: LagWindow, blocks: int):
-        self.lw, self.blocks = lw, int(blocks)
+
+def sub_blocks(window_blocks: int) -> int:
+    """Sub-blocks per update block so that a window of ``window_blocks`` holds >= :data:`MIN_PIECES`."""
+    return max(1, math.ceil(MIN_PIECES / max(window_blocks, 1)))
+
+
+def sub_block_of(t_us: np.ndarray, block_us: int, sub: int) -> np.ndarray:
+    """Sub-block index of each sample time: ``⌊t · sub / U⌋`` (the update block is that ``// sub``)."""
+    return (t_us.astype(np.int64) * sub) // block_us
+
+
+class SlidingWindow:
+    """The last ``blocks`` update blocks of a stream, exact (no forgetting).
+
+    The sums are kept per sub-block (``sub`` per update block of ``block_us`` µs, see :func:`sub_blocks`);
+    the window and its eviction go by update blocks.
+    """
+
+    def __init__(self, lw: LagWindow, blocks: int, *, block_us: int = 1_000_000, sub: int = 1):
+        self.lw, self.blocks, self.block_us, self.sub = lw, int(blocks), int(block_us), int(sub)
         self._sums = SlidingCorrelations(lw.tau0, lw.tau1, n_r=lw.n_r, n_u=lw.n_u, n_y=lw.n_y, ts=lw.ts,
-                                         blocks=blocks)
-        self._times: dict[int, list[int]] = {}  # block → [first, last] sample time [µs]
+                                         blocks=blocks * self.sub)
+        self._times: dict[int, list[int]] = {}  # update block → [first, last] sample time [µs]
 
     def reset(self) -> None:
         """Forget everything (e.g. after a clock reset)."""
@@ -74,7 +93,13 @@ class SlidingWindow:
         """Append contiguous rows ``(n, width)`` of one segment inside one block, in time order."""
         if len(rows) == 0:
             return
-        self._sums.push_rows(rows, block=block, segment=segment)
+        if self.sub == 1:
+            self._sums.push_rows(rows, block=block, segment=segment)
+        else:
+            pieces = sub_block_of(t_us, self.block_us, self.sub)
+            cuts = np.flatnonzero(np.diff(pieces)) + 1
+            for a, b in zip([0, *cuts], [*cuts, len(rows)]):
+                self._sums.push_rows(rows[a:b], block=int(pieces[a]), segment=segment)
         span = self._times.get(block)
         if span is None:
             self._times[block] = [int(t_us[0]), int(t_us[-1])]
@@ -83,7 +108,7 @@ class SlidingWindow:
 
     def snapshot(self, block: int) -> Snapshot | None:
         """Close the open piece, evict blocks older than the window ending at ``block``, and freeze it."""
-        window = self._sums.window(block)
+        window = self._sums.window((block + 1) * self.sub - 1)
         first_block = block - self.blocks + 1
         self._times = {b: span for b, span in self._times.items() if b >= first_block}
         if window is None:
@@ -103,7 +128,9 @@ class ForgettingWindow:
         self._acc = CorrelationAccumulator(lw.tau0, lw.tau1, n_r=lw.n_r, n_u=lw.n_u, n_y=lw.n_y, ts=lw.ts,
                                            forgetting=self.forgetting)
         memory_s = lw.ts / (1.0 - self.forgetting)
-        self._recent = SlidingWindow(lw, max(1, math.ceil(memory_s / self.update_s - 1e-9)))
+        blocks = max(1, math.ceil(memory_s / self.update_s - 1e-9))
+        self._recent = SlidingWindow(lw, blocks, block_us=max(int(round(self.update_s * 1e6)), 1),
+                                     sub=sub_blocks(blocks))
         self._t_first: int | None = None
 
     def reset(self) -> None:

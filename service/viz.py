@@ -11,7 +11,7 @@ actuator, under ``/<vehicle>/<actuator>/`` (design.md):
 ``model/bode/phase_deg``            degrees): the model and its 95 % band (``…/band``, two dimmer curves);
                                     MIMO: one child per input/output pair ``y<i>_u<j>``
 ``model/singular_values``           all singular values of the order selection (``BarChart``)
-``model/fit``                       correlation fit [%] (``Scalars``)
+``model/fit``                       held-out fit [%] of every model with matrices (``Scalars``)
 ``model/status``                    status and message of each identification (``TextLog``)
 ``params/<name>``                   dominant pole (slowest, largest ``|z|``): ``natural_frequency_hz``,
                                     ``damping``, ``time_constant_s``; and ``order`` (``Scalars``)
@@ -91,7 +91,7 @@ def actuator_layout(vehicle: str, actuator: str) -> rrb.Container:
         rrb.Horizontal(
             rrb.TimeSeriesView(origin=f"{base_path(vehicle, actuator)}/signals", name="signals r, u, y"),
             rrb.Vertical(*params, name="dominant pole"),
-            rrb.TimeSeriesView(origin=model_path(vehicle, actuator, "fit"), name="correlation fit [%]"),
+            rrb.TimeSeriesView(origin=model_path(vehicle, actuator, "fit"), name="held-out fit [%]"),
             column_shares=[3, 2, 1],
         ),
         rrb.Horizontal(
@@ -139,7 +139,7 @@ def log_stream_styles(rec: rr.RecordingStream, vehicle: str, actuator: str, chan
     axes = [np.array([[-1.1, 0.0], [1.1, 0.0]]), np.array([[0.0, -1.1], [0.0, 1.1]])]
     rec.log(model_path(vehicle, actuator, "poles/unit_circle"),
             rr.LineStrips2D([circle, *axes], colors=[(150, 150, 150)], radii=0.003), static=True)
-    rec.log(model_path(vehicle, actuator, "fit"), rr.SeriesLines(names="correlation fit [%]"), static=True)
+    rec.log(model_path(vehicle, actuator, "fit"), rr.SeriesLines(names="held-out fit [%]"), static=True)
 
 
 def log_signals(rec: rr.RecordingStream, vehicle: str, actuator: str, t_us: np.ndarray,
@@ -194,11 +194,11 @@ def log_model(rec: rr.RecordingStream, update: ModelUpdate, *, detail: bool = Tr
                                                    colors=[(230, 60, 60) if model.ok else (150, 150, 150)]))
     if detail:
         _log_bode(rec, v, a, model)
-    if not model.ok:
-        return
-    fit = model.fit.get("correlation_fit_pct")
+    fit = model.fit.get("holdout_fit_pct", model.fit.get("correlation_fit_pct"))
     if fit is not None and np.isfinite(fit):
         rec.log(model_path(v, a, "fit"), rr.Scalars(fit))
+    if not model.ok:
+        return
     rec.log(param_path(v, a, "order"), rr.Scalars(float(model.order)))
     pole = dominant_pole(update)
     if pole is not None:

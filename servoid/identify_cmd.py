@@ -195,8 +195,7 @@ def _report(model: Model, comparison: dict, args: IdentifyArgs) -> str:
             lines.append(f"  pole {ps.z.real:+.5f}{ps.z.imag:+.5f}j{spread}  {ps.describe()}")
         for name, value in model.fit.items():
             label = {"correlation_fit_pct": "correlation_fit_pct (in-sample)",
-                     "holdout_fit_pct": "holdout_fit_pct (held-out blocks)",
-                     "holdout_noise_limit_pct": "holdout_noise_limit_pct (a perfect model's, given the noise)"}.get(name, name)
+                     "holdout_fit_pct": "holdout_fit_pct (held-out blocks)"}.get(name, name)
             lines.append(f"{label}: {value:.1f}")
         band = model.uncertainty
         if band is not None:

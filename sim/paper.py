@@ -116,7 +116,8 @@ def identify_method(signals: Signals, method: str, order: int = MC_ORDER, settin
     s = dict(METHOD_SETTINGS.get(method, {}) if settings is None else settings)
     horizon = int(s.get("horizon", 10))
     if method == "corr":
-        return identify(signals, order=order, horizon=horizon, columns=s.get("columns"))
+        # The paper's method at the study's fixed structure (the plain fit, as every baseline is).
+        return identify(signals, order=order, horizon=horizon, columns=s.get("columns"), trust=None)
     if method == "sopim":
         return identify_sopim(signals, order=order, horizon=horizon, past=s.get("past"))
     if method == "simpca":

@@ -50,11 +50,12 @@ def test_truth_file_is_the_registered_plant(servo_csv):
 
 def test_human_report_with_truth_and_holdout(servo_csv, capsys):
     csv_path, truth_path = servo_csv
-    assert cli_main(["identify", str(csv_path), "--order", "auto", "--holdout", "0.25",
+    assert cli_main(["identify", str(csv_path), "--order", "2", "--holdout", "0.25",
                      "--truth", str(truth_path)]) == 0
     out = capsys.readouterr().out
     assert re.search(r"wn=(7\.[6-9]|8\.[0-4])\d* Hz, zeta=0\.[23]", out), out
     assert "true pole" in out and "holdout_correlation_fit_pct" in out
+    assert "structure: horizon" in out and "95 % band" in out and "truth inside the 95 % band" in out
     err = float(out.split("frequency-response error vs truth:")[1].split()[0])
     assert err < 0.2
 

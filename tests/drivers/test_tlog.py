@@ -217,36 +217,26 @@ def identify_json(capsys, *args: str) -> tuple[int, dict | None, str]:
     return rc, (json.loads(out) if out.strip() else None), err
 
 
-def test_real_flight_identifies_a_stable_model(capsys):
-    rc, model, err = identify_json(capsys, str(FLIGHT), "--mapping", str(FLIGHT_MAPPING), "--holdout", "0.3")
-    assert rc == 0, err
-    assert model["status"] == "ok" and model["ts"] == pytest.approx(0.01)
-    poles = np.array([complex(re, im) for re, im in model["poles"]])
-    assert len(poles) == model["order"] >= 1
-    assert np.all(np.abs(poles) < 1)
-    assert math.isfinite(model["fit"]["holdout_correlation_fit_pct"])
-
-
-def test_real_flight_worked_example_of_the_readme(capsys):
-    """The README's example: the 4.5 s excited burst, first half identifies, second half validates.
-
-    Measured: poles 0.663 (tau 24 ms, motor lag) and 0.9988 (near-integrator), held-out fit 95.4 %.
-    """
-    rc, model, err = identify_json(capsys, str(FLIGHT), "--mapping", str(FLIGHT_MAPPING), "--window", "2:6.5",
-                                   "--order", "2", "--horizon", "5", "--holdout", "0.5")
-    assert rc == 0, err
-    poles = np.array([complex(re, im) for re, im in model["poles"]])
-    assert np.all(np.abs(poles) < 1) and np.all(np.abs(poles.imag) < 1e-9)
-    tau = -model["ts"] / np.log(np.sort(poles.real))
-    assert 0.01 < tau[0] < 0.06 and tau[1] > 1.0
-    assert model["fit"]["holdout_correlation_fit_pct"] > 85
+def test_real_flight_is_judged_and_never_labelled_ok(capsys):
+    """The real PX4 flight does not support a usable roll model, and ``identify`` says why instead of
+    printing one (it used to: ``ok`` with a lag + integrator on the burst and a damped 2.6 Hz pair on
+    the whole burst, depending on the settings). Measured: over the whole 69 s log the rate setpoint
+    reaches the measured rate only 1.0x above its noise floor (the vehicle sits still after 6.5 s);
+    on the 4.5 s excited burst (2–6.5 s) the setpoint — the attitude loop's smooth output — excites 2
+    independent directions where the shortest horizon the burst can judge needs 6."""
+    rc, model, err = identify_json(capsys, str(FLIGHT), "--mapping", str(FLIGHT_MAPPING))
+    assert rc == 2 and model["status"] == "output_not_excited" and model["ts"] == pytest.approx(0.01)
+    assert err.count("\n") == 1 and "r does not reach y" in err
+    rc, model, err = identify_json(capsys, str(FLIGHT), "--mapping", str(FLIGHT_MAPPING), "--window", "2:6.5")
+    assert rc == 2 and model["status"] == "not_persistently_exciting", model["message"]
+    assert "excites 2 independent direction" in model["message"]
 
 
 def test_identify_actuator_option(capsys, tmp_path):
     _, default, _ = identify_json(capsys, str(FLIGHT), "--mapping", str(FLIGHT_MAPPING))
     for name in ("auav1/roll", "roll"):
         rc, model, _ = identify_json(capsys, str(FLIGHT), "--mapping", str(FLIGHT_MAPPING), "--actuator", name)
-        assert rc == 0 and model["a"] == default["a"]
+        assert (model["status"], model["message"], model["a"]) == (default["status"], default["message"], default["a"])
     rc, model, err = identify_json(capsys, str(FLIGHT), "--mapping", str(FLIGHT_MAPPING), "--actuator", "auav1/yaw")
     assert rc == 2 and model is None
     assert err.count("\n") == 1 and "auav1/yaw" in err and "mapped: auav1/roll" in err

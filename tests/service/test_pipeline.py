@@ -8,9 +8,11 @@ import pytest
 from servoid.core import DataShapeError, Signals, frequency_response_error, identify
 from servoid.core.correlation import correlations
 from servoid.core.lti import from_continuous, pole_summary
-from servoid.core.subspace import CorrConfig, identify_correlations
+from servoid.core.sliding import window_sums
+from servoid.core.trust import IdentifyOptions, identify_window
 from servoid.core.wire import SampleBatch
 from servoid.service.pipeline import Pipeline, PipelineConfig
+from servoid.service.sliding import sub_block_of, sub_blocks
 from servoid.sim import Controller, PlantSpec, plant, simulate_closed_loop
 
 from service_helpers import to_batches
@@ -38,33 +40,56 @@ def run(pipeline: Pipeline, batches: list[SampleBatch]):
 
 
 def window_signals(signals: Signals, t_us: np.ndarray, update, segments: np.ndarray | None = None,
-                   keep: np.ndarray | None = None) -> Signals:
-    """The samples of a model's window, as a batch ``Signals`` (with the segment labels given)."""
+                   keep: np.ndarray | None = None) -> tuple[Signals, np.ndarray]:
+    """The samples of a model's window, as a batch ``Signals`` (with the segment labels given), and their times."""
     ts_us = signals.ts * 1e6
     inside = (t_us >= round(update.window.start * 1e6)) & (t_us < round(update.window.end * 1e6) - ts_us / 2)
     if keep is not None:
         inside &= keep
     seg = None if segments is None else segments[inside]
-    return Signals(r=signals.r[inside], u=signals.u[inside], y=signals.y[inside], ts=signals.ts, segments=seg)
+    return (Signals(r=signals.r[inside], u=signals.u[inside], y=signals.y[inside], ts=signals.ts, segments=seg),
+            t_us[inside])
 
 
-def assert_same_model(streamed, batch_model):
-    assert streamed.status == batch_model.status == "ok"
+def batch_identify(window: tuple[Signals, np.ndarray], config: PipelineConfig, options=IdentifyOptions(), point=None):
+    """What ``servoid identify`` computes on the same samples cut at the same blocks of vehicle time."""
+    sig, t = window
+    sub = sub_blocks(config.window_blocks)
+    piece = sub_block_of(t, config.update_us, sub)
+    edges = np.r_[0, np.flatnonzero(np.diff(piece)) + 1, len(t)]
+    lo, hi = options.lag_window(sig.r.shape[1], sig.u.shape[1], sig.y.shape[1])
+    return identify_window(window_sums(sig, lo, hi, edges=edges), order=options.order, horizon=options.horizon,
+                           point=point)
+
+
+def assert_same_model(streamed, batch_model, status: str | None = "ok"):
+    """Same verdict, structure and (when there is one) model, band and fit, to rounding."""
+    assert streamed.status == batch_model.status and (status is None or streamed.status == status), \
+        (streamed.status, batch_model.status, streamed.message)
     assert streamed.order == batch_model.order
-    np.testing.assert_allclose(streamed.poles(), batch_model.poles(), rtol=0, atol=EXACT)
-    assert frequency_response_error(streamed, batch_model) < EXACT
+    if streamed.structure is not None:
+        assert (streamed.structure.horizon, streamed.structure.order) == (batch_model.structure.horizon,
+                                                                          batch_model.structure.order)
+    if streamed.order:
+        np.testing.assert_allclose(streamed.poles(), batch_model.poles(), rtol=0, atol=EXACT)
+        assert frequency_response_error(streamed.with_(status="ok"), batch_model.with_(status="ok")) < EXACT
+        np.testing.assert_allclose(streamed.uncertainty.mag_db_hi, batch_model.uncertainty.mag_db_hi, atol=1e-6)
+        assert streamed.fit["holdout_fit_pct"] == pytest.approx(batch_model.fit["holdout_fit_pct"], abs=1e-6)
 
 
 def test_sliding_windows_equal_batch_identify_on_the_same_samples(rng):
     data = servo_data(12_000, seed=1)
     sizes = rng.integers(1, 300, size=400)
     batches = to_batches(data, "uav1", "roll", sizes)
-    updates, status = run(Pipeline(PipelineConfig(window_s=20.0, update_s=4.0)), batches)
+    config = PipelineConfig(window_s=20.0, update_s=4.0, structure_every=1)
+    updates, status = run(Pipeline(config), batches)
     t_us = 5000 * np.arange(data.n_samples)
     assert [u.block for u in updates] == list(range(15))
     assert updates[-1].window.samples == 4000 and status.counters["models"] == 15
     for u in updates[2:]:
-        assert_same_model(u.model, identify(window_signals(data, t_us, u), order="auto"))
+        assert_same_model(u.model, batch_identify(window_signals(data, t_us, u), config), status=None)
+    # 20 s of this servo (4000 samples) are too few for a usable model; the full window says so.
+    assert updates[-1].model.status == "uncertain"
 
 
 def test_windows_do_not_depend_on_how_batches_are_cut(rng):
@@ -74,18 +99,19 @@ def test_windows_do_not_depend_on_how_batches_are_cut(rng):
                to_batches(data, "v", "a", rng.integers(1, 700, size=200)))
     assert [u.window for u in a] == [u.window for u in b]
     for ua, ub in zip(a[1:], b[1:]):
-        assert_same_model(ua.model, ub.model)
+        assert_same_model(ua.model, ub.model, status=None)
 
 
 def test_mimo_window_equals_batch():
     spec = plant("mimo2x2")
     data = servo_data(8000, seed=3, spec=spec)
-    config = PipelineConfig(window_s=20.0, update_s=10.0, identification=CorrConfig(order=4))
+    options = IdentifyOptions(order=4)
+    config = PipelineConfig(window_s=20.0, update_s=10.0, identification=options)
     updates, _ = run(Pipeline(config), to_batches(data, "uav1", "pair", 333))
     t_us = 5000 * np.arange(data.n_samples)
     last = updates[-1]
     assert last.window.samples == 4000
-    assert_same_model(last.model, identify(window_signals(data, t_us, last), order=4))
+    assert_same_model(last.model, batch_identify(window_signals(data, t_us, last), config, options), status=None)
 
 
 def dominant_hz(model) -> float:
@@ -97,10 +123,11 @@ def test_sliding_window_forgets_the_old_plant():
     first, second = servo_data(32_000, seed=4, spec=slow), servo_data(32_000, seed=5, spec=fast)
     both = Signals(r=np.vstack([first.r, second.r]), u=np.vstack([first.u, second.u]),
                    y=np.vstack([first.y, second.y]), ts=first.ts)
-    updates, _ = run(Pipeline(PipelineConfig(window_s=80.0, update_s=20.0, identification=CorrConfig(order=2))),
+    updates, _ = run(Pipeline(PipelineConfig(window_s=80.0, update_s=20.0, identification=IdentifyOptions(order=2))),
                      to_batches(both, "uav1", "roll", 500))
     by_end = {round(u.window.end): u.model for u in updates}
     before, after = by_end[160], by_end[320]  # the switch is at 160 s; a window holds 80 s
+    assert before.ok and after.ok, (before.message, after.message)
     assert frequency_response_error(before, slow.truth) < 0.3 < 0.5 < frequency_response_error(before, fast.truth)
     assert frequency_response_error(after, fast.truth) < 0.3 < 0.5 < frequency_response_error(after, slow.truth)
     assert dominant_hz(before) == pytest.approx(8.0, rel=0.1) and dominant_hz(after) == pytest.approx(15.0, rel=0.1)
@@ -111,7 +138,8 @@ def test_lost_batch_starts_a_new_segment_and_is_counted():
     batches = to_batches(data, "uav1", "roll", 100)
     lost = 37
     kept = [b for b in batches if b.seq != lost]
-    updates, status = run(Pipeline(PipelineConfig(window_s=40.0, update_s=40.0)), kept)
+    config = PipelineConfig(window_s=40.0, update_s=40.0)
+    updates, status = run(Pipeline(config), kept)
     assert status.counters["lost_batches"] == 1 and status.counters["seq_gaps"] == 1
     assert status.counters["segments"] == 2
     (update,) = updates
@@ -119,11 +147,11 @@ def test_lost_batch_starts_a_new_segment_and_is_counted():
     t_us = 5000 * np.arange(data.n_samples)
     segments = (np.arange(data.n_samples) >= (lost + 1) * 100).astype(int)
     keep = (np.arange(data.n_samples) // 100) != lost
-    expected = identify(window_signals(data, t_us, update, segments, keep), order="auto")
-    assert_same_model(update.model, expected)
+    expected = batch_identify(window_signals(data, t_us, update, segments, keep), config)
+    assert_same_model(update.model, expected, status=None)
     # A window that spanned the gap as if it were not there would differ.
-    spanning = identify(window_signals(data, t_us, update, None, keep), order="auto")
-    assert np.abs(update.model.poles() - spanning.poles()).max() > 1e-6
+    spanning = batch_identify(window_signals(data, t_us, update, None, keep), config)
+    assert update.model.order == 0 or np.abs(update.model.poles() - spanning.poles()).max() > 1e-6
 
 
 def test_forgetting_equals_weighted_batch_correlations():
@@ -135,14 +163,21 @@ def test_forgetting_equals_weighted_batch_correlations():
                for b in batches]  # the driver's segment id changes at batch 40
     updates, status = run(Pipeline(config), batches)
     assert status.counters["segment_changes"] == 1 and updates[-1].window.mode == "forgetting"
-    cfg = CorrConfig()
-    tau0, tau1 = cfg.lag_window(1, 1, 1)
+    tau0, tau1 = IdentifyOptions().lag_window(1, 1, 1)
     segments = (np.arange(data.n_samples) >= 40 * 123).astype(int)
-    for u in updates[1:]:
+    t_us = 5000 * np.arange(data.n_samples)
+    memory = config.update_s * np.ceil(data.ts / (1 - lam) / config.update_s - 1e-9)  # judged blocks: 1/(1 − λ)
+    for u in updates[2:]:
         n = u.window.samples
         sig = Signals(r=data.r[:n], u=data.u[:n], y=data.y[:n], ts=data.ts, segments=segments[:n])
-        expected = identify_correlations(correlations(sig, tau0, tau1, forgetting=lam), cfg)
-        assert_same_model(u.model, expected)
+        point = correlations(sig, tau0, tau1, forgetting=lam)
+        recent = t_us[:n] >= round((u.window.end - memory) * 1e6)
+        window = (Signals(r=sig.r[recent], u=sig.u[recent], y=sig.y[recent], ts=sig.ts, segments=segments[:n][recent]),
+                  t_us[:n][recent])
+        blocks = int(round(memory / config.update_s))
+        expected = batch_identify(window, PipelineConfig(window_s=blocks * config.update_s, update_s=config.update_s),
+                                  point=point)
+        assert_same_model(u.model, expected, status=None)
         assert u.window.effective_samples == pytest.approx((1 - lam ** n) / (1 - lam), rel=1e-9)
 
 
@@ -151,7 +186,7 @@ def test_forgetting_follows_a_plant_change():
     first, second = servo_data(16_000, seed=8, spec=slow), servo_data(32_000, seed=9, spec=fast)
     both = Signals(r=np.vstack([first.r, second.r]), u=np.vstack([first.u, second.u]),
                    y=np.vstack([first.y, second.y]), ts=first.ts)
-    config = PipelineConfig(window_s=None, forgetting=0.9999, update_s=20.0, identification=CorrConfig(order=2))
+    config = PipelineConfig(window_s=None, forgetting=0.9999, update_s=20.0, identification=IdentifyOptions(order=2))
     updates, _ = run(Pipeline(config), to_batches(both, "uav1", "roll", 400))
     by_end = {round(u.window.end): u.model for u in updates}
     assert dominant_hz(by_end[80]) == pytest.approx(8.0, rel=0.1)
@@ -167,14 +202,16 @@ def test_nan_rows_are_missing_data_and_split_segments():
     holed = Signals(r=data.r, u=data.u, y=np.nan_to_num(y, nan=0.0), ts=data.ts)
     batches = [SampleBatch(b.vehicle, b.actuator, 0, b.seq, b.rate_hz, b.t_us, b.r, b.u,
                            y[b.t_us // 5000]) for b in to_batches(holed, "v", "a", 256)]
-    updates, status = run(Pipeline(PipelineConfig(window_s=20.0, update_s=20.0)), batches)
+    config = PipelineConfig(window_s=20.0, update_s=20.0)
+    updates, status = run(Pipeline(config), batches)
     assert status.counters["missing_samples"] == 10 and status.counters["segments"] == 2
     (update,) = updates
     assert update.window.samples == 3990 and update.window.segments == 2
     t_us = 5000 * np.arange(data.n_samples)
     keep = np.isfinite(y[:, 0])
     segments = (np.arange(data.n_samples) >= 1010).astype(int)
-    assert_same_model(update.model, identify(window_signals(data, t_us, update, segments, keep), order="auto"))
+    assert_same_model(update.model, batch_identify(window_signals(data, t_us, update, segments, keep), config),
+                      status=None)
 
 
 def test_clock_gaps_duplicates_restarts_and_resets_are_counted():
@@ -208,7 +245,7 @@ def test_memory_stays_bounded_on_a_long_stream():
         for b in to_batches(data, "v", "a", 100, t0_us=k * 10_000_000, seq0=k * 20):
             pipeline.on_batch(b, now=0.0)
     window = pipeline._streams[("v", "a")].window
-    assert len(window._sums._pieces) <= window.blocks + 1 and len(window._times) <= window.blocks + 1
+    assert len(window._sums._pieces) <= window.blocks * window.sub + 1 and len(window._times) <= window.blocks + 1
 
 
 def test_streams_are_independent_and_limited():

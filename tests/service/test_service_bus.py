@@ -3,6 +3,8 @@ keys, status and liveliness, restart after SIGKILL, clean stop on SIGINT/SIGTERM
 
 from __future__ import annotations
 
+import dataclasses
+
 import io
 import json
 import signal
@@ -23,7 +25,8 @@ from service_helpers import TIMEOUT_S, free_port, get_models, publish, to_batche
 
 pytestmark = pytest.mark.bus
 
-SERVO = plant("servo")
+#: The servo benchmark with quiet sensors: windows of 10 s (2 000 samples) give ``ok`` models.
+SERVO = dataclasses.replace(plant("servo"), output_noise_std=0.02, input_noise_std=0.01)
 
 
 def servo_batches(vehicle: str, actuator: str, n: int, seed: int, **kw):

@@ -12,11 +12,12 @@ from servoid.service.sliding import LagWindow, SlidingWindow
 
 TS = 0.01
 LW = LagWindow(-6, 17, n_r=1, n_u=1, n_y=2, ts=TS)  # reach 17
+WIDTH = 4
 
 
 def stream(seed: int, n: int) -> np.ndarray:
     rng = np.random.default_rng(seed)
-    x = rng.standard_normal((n, LW.width))
+    x = rng.standard_normal((n, WIDTH))
     x[:, 1:] += 0.8 * np.roll(x[:, :1], 3, axis=0) + 0.3 * np.cumsum(rng.standard_normal((n, 3)), axis=0) / 10
     return x + np.array([2.0, -1.0, 30.0, 0.5])
 
@@ -44,12 +45,13 @@ def check_window(x: np.ndarray, segments: np.ndarray, block_len: int, blocks: in
             lo = max(0, (bk - blocks + 1) * block_len)
             sig = Signals(r=x[lo:j, :1], u=x[lo:j, 1:2], y=x[lo:j, 2:], ts=TS, segments=segments[lo:j])
             want = correlations(sig, LW.tau0, LW.tau1)
-            got = snap.correlations
+            got = snap.window.correlations()
             assert (got.samples, got.segments) == (want.samples, want.segments)
             assert (snap.samples, snap.segments, snap.effective_samples) == (want.samples, want.segments,
                                                                              float(want.samples))
             assert (snap.start_us, snap.end_us) == (t_us[lo], t_us[j - 1])
-            for name in ("r_ur", "r_yr", "var_r", "var_u", "var_y", "mean_r", "mean_u", "mean_y"):
+            for name in ("r_ur", "r_yr", "r_rr", "r_yy", "pairs", "var_r", "var_u", "var_y", "mean_r", "mean_u",
+                         "mean_y"):
                 np.testing.assert_allclose(getattr(got, name), getattr(want, name), rtol=1e-9, atol=1e-11,
                                            err_msg=name)
         i = j

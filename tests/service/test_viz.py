@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pyarrow as pa
 import pytest
@@ -14,7 +16,8 @@ from service_helpers import to_batches
 from rerun.chunk import RrdReader  # noqa: E402  (after servoid.service.viz set CI / telemetry off)
 
 DESIGN_PATHS = ["signals/r", "signals/u", "signals/y", "model/poles", "model/poles/unit_circle",
-                "model/bode/magnitude_db", "model/bode/phase_deg", "model/singular_values", "model/fit",
+                "model/bode/magnitude_db", "model/bode/phase_deg", "model/bode/magnitude_db/band",
+                "model/bode/phase_deg/band", "model/singular_values", "model/fit",
                 "params/natural_frequency_hz", "params/damping", "params/time_constant_s"]
 
 
@@ -23,7 +26,9 @@ def record(path, streams: dict[tuple[str, str], str], *, display_hz: float = 50.
     rec = viz.open_recording(rrd=path, connect_url=None, recording_id="test-run")
     recorder = viz.Recorder(rec, display_hz=display_hz)
     for k, ((vehicle, actuator), plant_name) in enumerate(streams.items()):
-        data = simulate_closed_loop(plant(plant_name), samples, np.random.default_rng(k)).signals
+        # Quiet sensors: 10 s windows (2000 samples) give ``ok`` models whose band is drawn.
+        spec = dataclasses.replace(plant(plant_name), output_noise_std=0.02, input_noise_std=0.01)
+        data = simulate_closed_loop(spec, samples, np.random.default_rng(k)).signals
         for b in to_batches(data, vehicle, actuator, 137):
             recorder.on_batch(b)
             for update in pipeline.on_batch(b, now=0.0).models:
@@ -59,7 +64,7 @@ def test_recording_holds_the_design_entity_paths(recording):
     for part in DESIGN_PATHS:
         assert f"/uav1/roll/{part}" in paths, part
     # MIMO: the largest singular value as magnitude, and magnitude and phase of every channel pair.
-    mimo = [p.replace("bode/phase_deg", "bode/phase_deg/y2_u1") for p in DESIGN_PATHS]
+    mimo = [p.replace("bode/phase_deg", "bode/phase_deg/y2_u1") for p in DESIGN_PATHS if "magnitude_db" not in p]
     mimo.append("model/bode/magnitude_db/y1_u2")
     for part in mimo:
         assert f"/uav2/pair/{part}" in paths, part
@@ -79,10 +84,26 @@ def test_signals_are_decimated_on_the_vehicle_clock(recording):
 
 
 def test_models_are_logged_at_their_window_end(recording):
-    tab = table(chunks_by_path(recording)["/uav1/roll/model/fit"])
+    """Every model's status and the held-out fit of every model that has matrices, at its window's end."""
+    paths = chunks_by_path(recording)
+    status = table(paths["/uav1/roll/model/status"])
+    assert sorted(np.round(seconds(status), 6)) == [5.0, 10.0, 15.0, 20.0]
+    tab = table(paths["/uav1/roll/model/fit"])
     assert sorted(np.round(seconds(tab), 6)) == [5.0, 10.0, 15.0, 20.0]
     fits = np.array([v[0] for v in tab["Scalars:scalars"].to_pylist()])
     assert np.all((fits > 0) & (fits <= 100))
+
+
+def test_bode_band_brackets_the_model_curve(recording):
+    """The band is two curves, below and above the model's on the same log-frequency abscissa."""
+    paths = chunks_by_path(recording)
+    curve = table(paths["/uav1/roll/model/bode/magnitude_db"])
+    band = table(paths["/uav1/roll/model/bode/magnitude_db/band"])
+    model = np.array(curve["LineStrips2D:strips"].to_pylist()[-1][0])
+    lo, hi = (np.array(s) for s in band["LineStrips2D:strips"].to_pylist()[-1])
+    np.testing.assert_allclose(lo[:, 0], model[:, 0]) and np.testing.assert_allclose(hi[:, 0], model[:, 0])
+    assert np.all(lo[:, 1] <= model[:, 1] + 1e-9) and np.all(hi[:, 1] >= model[:, 1] - 1e-9)
+    assert np.all(np.diff(model[:, 0]) > 0) and model[-1, 0] - model[0, 0] == pytest.approx(60.0)  # 3 decades
 
 
 def test_display_rows_do_not_depend_on_batch_boundaries():

@@ -26,11 +26,28 @@ def test_table_has_one_sorted_row_per_actuator():
     now = 1000.0
     models = {
         "uav2/yaw": {**servo_model(12.0, 0.5).to_dict(vehicle="uav2", actuator="yaw"), "identified_at": now - 3.0,
-                     "window": {"start": 0.0, "end": 20.0, "samples": 4000}, "fit": {"correlation_fit_pct": 91.23}},
+                     "window": {"start": 0.0, "end": 20.0, "samples": 4000},
+                     "fit": {"correlation_fit_pct": 99.0, "holdout_fit_pct": 91.23}},
         "uav1/roll": {**Model.failed("insufficient_excitation", "r does not reach u", ts=0.005, n_u=1, n_y=1,
                                      method="corr").to_dict(vehicle="uav1", actuator="roll")},
     }
     lines = render(models, {"uav2/yaw": {"lost_batches": 2, "queue_drops": 1}}, now).splitlines()
     assert lines[0].split()[:2] == ["ACTUATOR", "STATUS"]
     assert lines[1].startswith("uav1/roll") and "insufficient_excitation" in lines[1]
-    assert lines[2].split() == ["uav2/yaw", "ok", "2", "12", "Hz", "ζ0.50", "91.2", "0.0–20.0", "3.0", "3"]
+    # No band in this model object: "-"; the fit shown is the held-out one.
+    assert lines[2].split() == ["uav2/yaw", "ok", "2", "12", "Hz", "ζ0.50", "-", "91.2", "0.0–20.0", "3.0", "3"]
+
+
+def test_the_band_of_a_served_model_is_shown():
+    import dataclasses
+
+    from servoid.core import identify
+    from servoid.sim import plant, simulate_closed_loop
+
+    spec = dataclasses.replace(plant("servo"), output_noise_std=0.02, input_noise_std=0.01)
+    model = identify(simulate_closed_loop(spec, 4000, np.random.default_rng(0)).signals)
+    assert model.ok
+    obj = {**model.to_dict(vehicle="uav1", actuator="servo"), "identified_at": 10.0}
+    row = render({"uav1/servo": obj}, {}, 10.0).splitlines()[1]
+    band = model.uncertainty
+    assert f"±{band.width_db:.1f} dB/±{band.width_deg:.0f}°" in row

@@ -1,0 +1,175 @@
+"""The trust pipeline (docs/trust.md): every failure class gets its status and never ``ok``, well-excited
+records stay ``ok``, the band covers the truth at its rate, the structure is found.
+
+Seeded and deterministic; the data are the loops of :mod:`servoid.sim.validation` and the benchmark
+plants. Each failure-class test fails if the status says ``ok``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from servoid.core import DataShapeError, Signals, frequency_response_error, identify
+from servoid.core.trust import band_coverage
+from servoid.sim import plant, simulate_closed_loop
+from servoid.sim.excitation import log_chirp, square_wave
+from servoid.sim.flight_plants import quad_roll_rate
+from servoid.sim.validation import HELD_OUT, TUNING, case_data, outer_loop
+
+SERVO = plant("servo")
+
+
+def servo(n: int, seed: int, excitation=None) -> Signals:
+    return simulate_closed_loop(SERVO, n, np.random.default_rng(seed), excitation=excitation).signals
+
+
+# --- failure classes ------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("seed", [0, 1])
+@pytest.mark.parametrize("tones", [1, 2])
+def test_a_few_sinusoids_are_not_persistently_exciting(seed, tones):
+    """One sinusoid excites 2 directions, two excite 4: the model would fit any G that matches at the
+    tone (it was ``ok`` with a 99.99 % fit and FR error 0.8–7)."""
+    t = np.arange(20_000) * SERVO.ts
+    r = sum(np.sin(2 * np.pi * f * t) for f in (3.0, 11.0)[:tones])[:, None]
+    m = identify(servo(20_000, seed, excitation=r))
+    assert m.status == "not_persistently_exciting", (m.status, m.message)
+    assert f"excites {2 * tones} independent direction" in m.message or "excites" in m.message
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_an_output_that_r_does_not_reach_is_output_not_excited(seed):
+    """A dead or mis-mapped sensor: y from another run (r reaches u, not y). Measured SNR 0.9–2.4
+    (threshold 4; real records: 5–500)."""
+    sig = servo(20_000, seed)
+    other = servo(20_000, 100 + seed).y
+    m = identify(Signals(r=sig.r, u=sig.u, y=other, ts=sig.ts))
+    assert m.status == "output_not_excited", (m.status, m.message)
+    assert "r does not reach y" in m.message
+
+
+def test_too_little_data_for_a_fourth_order_servo():
+    """300 samples cannot be judged at all (they used to be ``ok``, FR errors 0.4–3). 3 000 can, and
+    the model's own band decides: measured on seeds 0–5, 4 are ``uncertain`` (±7.6–13.9 dB, FR errors
+    0.2–0.5) and 2 ``ok`` (±4.0 / ±4.5 dB, FR errors 0.15 / 0.30, the truth inside the band at 100 /
+    98 % of its frequencies): never ``ok`` with a band that misses the truth."""
+    spec = plant("servo-resonant")
+    for seed in range(3):
+        m = identify(simulate_closed_loop(spec, 300, np.random.default_rng(seed)).signals)
+        assert m.status == "insufficient_data", (seed, m.status, m.message)
+    statuses = []
+    for seed in range(6):
+        m = identify(simulate_closed_loop(spec, 3000, np.random.default_rng(seed)).signals)
+        statuses.append(m.status)
+        if m.ok:
+            assert band_coverage(m.uncertainty, spec.truth) >= 0.9, seed
+    assert statuses.count("uncertain") >= 3, statuses
+
+
+@pytest.mark.parametrize("horizon", [None, 10])
+def test_a_record_in_25_sample_pieces_is_segments_too_short(horizon):
+    """A lossy link: no pair spans more than 24 lags, yet the lag window reaches 39 (or more)."""
+    sig = servo(20_000, 0)
+    pieces = Signals(r=sig.r, u=sig.u, y=sig.y, ts=sig.ts, segments=np.arange(20_000) // 25)
+    m = identify(pieces, horizon=horizon)
+    assert m.status == "segments_too_short", (m.status, m.message)
+    assert "800 segments of 25 samples" in m.message
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+@pytest.mark.parametrize("inner", [0.0, 0.3])
+def test_a_reference_that_reacts_to_the_output_is_not_exogenous(seed, inner):
+    """The rate setpoint of an attitude loop (hover: all of r is feedback of the noise; with a small
+    extra excitation, part of it is). The model is biased (FR error 0.5–1.1 measured)."""
+    m = identify(outer_loop(20_000, seed, inner_excitation=inner))
+    assert m.status == "reference_not_exogenous", (m.status, m.message)
+    assert "r reacts to the measured output" in m.message
+    assert m.order > 0  # kept for inspection, not for use
+
+
+@pytest.mark.parametrize("kind", ["square", "noise", "chirp"])
+def test_exogenous_excitations_are_not_flagged_as_feedback(kind):
+    """No false alarm of the feedback test on the quadrotor rate loop with each flight-stack
+    excitation (square wave: PX4 autotune, chirp: ArduPilot SystemID)."""
+    spec = quad_roll_rate().spec
+    n = 20_000
+    exc = {"square": square_wave(n, spec.ts, period_s=1.0, amplitude=0.7),
+           "chirp": log_chirp(n, spec.ts, f_start_hz=0.5, f_stop_hz=40, amplitude=0.7), "noise": None}[kind]
+    for seed in range(3):
+        m = identify(simulate_closed_loop(spec, n, np.random.default_rng(seed), excitation=exc).signals)
+        assert m.status != "reference_not_exogenous", (seed, m.message)
+        assert m.info["feedback_z"] < m.info["feedback_z_limit"] or abs(m.info["feedback_correlation"]) < 0.03
+
+
+# --- what stays ok, and how good it is -------------------------------------------------------------
+
+def test_well_excited_unseen_loops_are_ok_and_within_their_band():
+    """Held-out loops (not used to tune anything) at 80 000 samples: ``ok``, close to the truth, the
+    truth inside the band at most frequencies."""
+    for name in ("tilt-servo", "esc-2khz"):
+        spec = HELD_OUT[name]()
+        m = identify(case_data(spec, 80_000, 0).signals)
+        assert m.ok, (name, m.message)
+        assert frequency_response_error(m, spec.truth) < 0.2, name  # measured 0.13 / 0.01
+        assert band_coverage(m.uncertainty, spec.truth) >= 0.9, name
+
+
+def test_band_coverage_is_calibrated_and_not_vacuous():
+    """The simultaneous 95 % band (docs/trust.md, "Calibration"): on 6 seeded records of a resonant
+    servo (tuning set), each ok model's band holds the truth at >= 80 % of its frequencies and on
+    average >= 90 % (measured: mean 0.95, min 0.82 over 10 seeds); the band is bounded (median
+    half-width <= 4 dB) and not vacuous (a plant 40 % stronger falls outside it)."""
+    spec = TUNING["resonant-2ms"]()
+    covers, widths, stronger = [], [], []
+    louder = dataclasses.replace(spec.truth, b=spec.truth.b * 1.4)
+    for seed in range(6):
+        m = identify(case_data(spec, 20_000, seed).signals)
+        if not m.ok:
+            continue
+        covers.append(band_coverage(m.uncertainty, spec.truth))
+        widths.append(m.uncertainty.width_db)
+        stronger.append(band_coverage(m.uncertainty, louder))
+    assert len(covers) >= 5, covers
+    assert min(covers) >= 0.8 and np.mean(covers) >= 0.9, covers
+    assert np.median(widths) <= 4.0, widths
+    assert max(stronger) <= 0.5, stronger
+
+
+def test_automatic_structure_is_close_to_the_best_fixed_one():
+    """A fast-sampled resonant servo (4 states at 500 Hz: the old default f = 10 spans 20 ms and fails,
+    FR error 0.6): the chosen structure's median error over 4 seeds is within 1.3x of the best fixed
+    (horizon, order) of the sweep on the same seeds (benchmarks/bench_trust.py covers all loops)."""
+    from servoid.core.model import Model
+    from servoid.core.sliding import window_sums
+    from servoid.core.subspace import fit_order, project
+    from servoid.core.trust import HORIZONS, lag_window
+
+    spec = TUNING["resonant-2ms"]()
+    auto, sweeps, old = [], [], []
+    for seed in range(4):
+        sig = case_data(spec, 20_000, seed).signals
+        auto.append(frequency_response_error(identify(sig).with_(status="ok"), spec.truth))
+        old.append(frequency_response_error(identify(sig, trust=None), spec.truth))
+        full = window_sums(sig, *lag_window(1, 1, 1), blocks=1).correlations()
+        errors = {}
+        for f in HORIZONS:
+            proj = project(full, f)
+            for n in range(1, min(f, 9)):
+                fit = fit_order(proj, n)
+                errors[(f, n)] = frequency_response_error(Model(fit.a[0], fit.b[0], fit.c[0], fit.d[0], sig.ts),
+                                                          spec.truth)
+        sweeps.append(errors)
+    best = min(np.median([s[k] for s in sweeps]) for k in sweeps[0])
+    assert np.median(auto) <= 1.3 * best, (np.median(auto), best)
+    assert np.median(old) > 3 * np.median(auto)
+
+
+def test_identify_options_are_checked():
+    sig = servo(5000, 0)
+    with pytest.raises(DataShapeError, match="smaller than the largest horizon"):
+        identify(sig, order=50)
+    with pytest.raises(DataShapeError, match="horizon must be an integer >= 2"):
+        identify(sig, horizon=1)
