@@ -119,7 +119,7 @@ def bench_identify(spec, signals: Signals, repeats: int) -> dict:
     progress(f"1/4 identify: {repeats} repeats each, lags [{tau0}, {tau1}]")
     corr_t = timed(lambda: correlations(signals, tau0, tau1), repeats)
     only = timed(lambda: identify_correlations(corr_t["result"], config), repeats)
-    full = timed(lambda: identify(signals, order=ORDER, horizon=HORIZON), repeats)
+    full = timed(lambda: identify(signals, order=ORDER, horizon=HORIZON, trust=None), repeats)
     return {
         "lags": [tau0, tau1],
         "correlations": strip_result(corr_t),
@@ -178,7 +178,7 @@ def sippy_identify(method: str, y: np.ndarray, u: np.ndarray, ts: float) -> tupl
 def bench_peers(spec, signals: Signals, repeats: int, ours: dict) -> dict:
     out = {"sippy": sippy_version(), "rows": []}
     progress(f"3/4 peers: our moesp x {repeats}")
-    moesp = timed(lambda: identify(signals, order=ORDER, horizon=HORIZON, method="moesp"), repeats)
+    moesp = timed(lambda: identify(signals, order=ORDER, horizon=HORIZON, method="moesp", trust=None), repeats)
     out["rows"].append({"method": "servoid corr (identify)", **strip_result(ours["identify"])})
     out["rows"].append({"method": "servoid moesp", **strip_result(moesp),
                         "error": frequency_response_error(moesp["result"], spec.truth)})
@@ -218,7 +218,7 @@ def bench_error_vs_n(spec, seed: int, seeds: int) -> list[dict]:
         for k in range(seeds):
             data = simulate_closed_loop(spec, n, np.random.default_rng(seed + k)).signals
             for method in errs:
-                model = identify(data, order=ORDER, horizon=HORIZON, method=method)
+                model = identify(data, order=ORDER, horizon=HORIZON, method=method, trust=None)
                 errs[method].append(frequency_response_error(model, spec.truth))
         rows.append({"n": n, "seeds": seeds, **{f"{m}_median": statistics.median(e) for m, e in errs.items()},
                      **{f"{m}_all": e for m, e in errs.items()}})

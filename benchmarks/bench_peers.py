@@ -76,7 +76,7 @@ def nfoursid_available() -> bool:
 
 
 def run_ours(method: str, signals) -> Model:
-    return identify(signals, order=ORDER, horizon=HORIZON, method=method)
+    return identify(signals, order=ORDER, horizon=HORIZON, method=method, trust=None)
 
 
 def run_sippy(method: str, signals) -> Model:

@@ -139,20 +139,38 @@ class Layout:
         """Row indices of ``[r, y]`` in ``[r | u | y]``."""
         return np.r_[0:self.n_r, self.n_r + self.n_u:self.width]
 
+    @property
+    def needed(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(s index, q index)`` of the products the sums use: everything with ``r`` or the constant on the
+        ``q`` side, ``y·y`` and the constant against ``y``; not ``u·y``, ``r·y`` (unused) nor ``1·1`` (the pair
+        counts are set exactly)."""
+        s_idx, q_idx = np.meshgrid(np.arange(self.n_s + 1), np.arange(self.n_q + 1), indexing="ij")
+        s_kind = np.r_[np.zeros(self.n_u, int), np.ones(self.n_y, int), np.full(self.n_r, 2), [3]]  # u y r 1
+        q_kind = np.r_[np.full(self.n_r, 2), np.ones(self.n_y, int), [3]]  # r y 1
+        sk, qk = s_kind[s_idx], q_kind[q_idx]
+        keep = ((qk == 2) | ((qk == 3) & (sk != 3)) | ((qk == 1) & ((sk == 1) | (sk == 3))))
+        return s_idx[keep], q_idx[keep]
 
-def _xcorr(p_spec: np.ndarray, q_spec: np.ndarray, n: int, lags: np.ndarray) -> np.ndarray:
-    """``c[τ, i, j] = Σ_t p_i(t+τ) q_j(t)`` from spectra ``(n_p, n_freq)``, ``(n_q, n_freq)``."""
-    cross = p_spec[:, None, :] * np.conj(q_spec[None, :, :])
-    return sfft.irfft(cross, n, axis=-1)[:, :, lags % n].transpose(2, 0, 1)
+
+def _xcorr(p_spec: np.ndarray, q_spec: np.ndarray, n: int, lags: np.ndarray, which=None) -> np.ndarray:
+    """``c[τ, i, j] = Σ_t p_i(t+τ) q_j(t)`` from spectra ``(n_p, n_freq)``, ``(n_q, n_freq)``; with ``which =
+    (i, j)`` index arrays only those products are computed (the others are zero)."""
+    if which is None:
+        cross = p_spec[:, None, :] * np.conj(q_spec[None, :, :])
+        return sfft.irfft(cross, n, axis=-1)[:, :, lags % n].transpose(2, 0, 1)
+    i, j = which
+    out = np.zeros((len(lags), p_spec.shape[0], q_spec.shape[0]))
+    out[:, i, j] = sfft.irfft(p_spec[i] * np.conj(q_spec)[j], n, axis=-1)[:, lags % n].T
+    return out
 
 
 def _pair_sums(s: np.ndarray, q: np.ndarray, lags: np.ndarray, hist: int,
-               weights: np.ndarray | None, workers: int | None = None) -> np.ndarray:
+               weights: np.ndarray | None, workers: int | None = None, which=None) -> np.ndarray:
     """Sums over pairs whose later sample index is ``>= hist`` of ``w[later] s(t+τ) q(t)ᵀ``.
 
     Channel-first (contiguous rows make the FFTs several times faster): ``s (n_s, M)``,
     ``q (n_q, M)``; returns ``(L, n_s, n_q)``. ``weights (M,)`` (zero before ``hist``) or ``None``
-    for weight 1.
+    for weight 1; ``which``: the products to compute (:attr:`Layout.needed`; default all).
     """
     m = s.shape[1]
     reach = int(max(lags[-1], -lags[0], 0))
@@ -162,16 +180,16 @@ def _pair_sums(s: np.ndarray, q: np.ndarray, lags: np.ndarray, hist: int,
         return sfft.rfft(x, n, axis=-1, workers=workers)
 
     if weights is None:
-        out = _xcorr(spec(s), spec(q), n, lags)
+        out = _xcorr(spec(s), spec(q), n, lags, which)
         if hist:
-            out -= _pair_sums(s[:, :hist], q[:, :hist], lags, 0, None)
+            out -= _pair_sums(s[:, :hist], q[:, :hist], lags, 0, None, which=which)
         return out
     later_s = lags >= 0
     out = np.empty((len(lags), s.shape[0], q.shape[0]))
     if later_s.any():
-        out[later_s] = _xcorr(spec(weights * s), spec(q), n, lags[later_s])
+        out[later_s] = _xcorr(spec(weights * s), spec(q), n, lags[later_s], which)
     if (~later_s).any():
-        out[~later_s] = _xcorr(spec(s), spec(weights * q), n, lags[~later_s])
+        out[~later_s] = _xcorr(spec(s), spec(weights * q), n, lags[~later_s], which)
     return out
 
 
@@ -320,7 +338,7 @@ def correlations(signals: Signals, tau0: int, tau1: int, *, forgetting: float | 
             continue
         shift = (rows.sum(axis=1) if w is None else rows @ w) / wsum  # the exact mean: centring is trivial
         s, q = _extended(rows - shift[:, None], layout)
-        pairs = _pair_sums(s, q, lags, 0, w, workers=workers)
+        pairs = _pair_sums(s, q, lags, 0, w, workers=workers, which=layout.needed)
         pairs[:, -1, -1] = _pair_weights(stop - start, lags, w)
         sq = np.einsum("ik,ik->i", s[:-1], s[:-1]) if w is None else np.einsum("k,ik,ik->i", w, s[:-1], s[:-1])
         totals.add_run(RawSums(pairs, sq), shift[layout.s_rows], stop - start)
@@ -443,6 +461,7 @@ class CorrelationAccumulator:
         self._reach = max(hi, -lo)
         self.n_r, self.n_u, self.n_y, self.ts, self.forgetting = n_r, n_u, n_y, float(ts), forgetting
         self.layout = Layout(n_r, n_u, n_y)
+        self._needed = self.layout.needed
         self.min_block = int(min_block)
         self._auto_shift = shift == "first"
         self._closed = Totals(len(self._lags), self.layout, self._zero)
@@ -515,11 +534,14 @@ class CorrelationAccumulator:
             self._closed.scale(decay)
             w_block = _forgetting_weights(b, self.forgetting)
             weights = np.concatenate([np.zeros(hist), w_block])
-        pairs = _pair_sums(s_ext, q_ext, self._lags, hist, weights)
+        pairs = _pair_sums(s_ext, q_ext, self._lags, hist, weights, which=self._needed)
+        # The pair counts (weights) are known exactly (and the FFT would leave them rounded).
+        gap = np.abs(self._lags)
         if weights is None:
-            # Pair counts are integers: set them exactly (the FFT leaves them rounded).
-            gap = np.abs(self._lags)
             pairs[:, -1, -1] = np.maximum(seg.samples + b - gap, 0) - np.maximum(seg.samples - gap, 0)
+        else:
+            pairs[:, -1, -1] = _pair_weights(hist + b, self._lags, weights) - _pair_weights(hist, self._lags,
+                                                                                             weights[:hist])
         seg.pairs += pairs
         s0 = s_new[:-1]
         seg.sq += np.einsum("ik,ik->i", s0, s0) if w_block is None else np.einsum("k,ik,ik->i", w_block, s0, s0)

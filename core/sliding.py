@@ -151,7 +151,8 @@ def crossing(before: np.ndarray, after: np.ndarray, lo: int, hi: int, layout: La
         return RawSums.zeros(hi - lo + 1, layout)
     lags = np.arange(lo, hi + 1, dtype=np.int64)
     s, q = _extended(np.vstack([before, after]).T, layout)
-    pairs = _pair_sums(s, q, lags, nb, None) - _pair_sums(s[:, nb:], q[:, nb:], lags, 0, None)
+    which = layout.needed
+    pairs = _pair_sums(s, q, lags, nb, None, which=which) - _pair_sums(s[:, nb:], q[:, nb:], lags, 0, None, which=which)
     gap = np.abs(lags)
     pairs[:, -1, -1] = np.maximum(nb + na - gap, 0) - np.maximum(nb - gap, 0) - np.maximum(na - gap, 0)
     return RawSums(pairs, np.zeros(layout.n_s))

@@ -28,8 +28,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Literal
-
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
@@ -129,7 +127,7 @@ class Verdict:
     stats: dict = field(default_factory=dict)
 
 
-def _plan(window: WindowSums, horizons: tuple[int, ...], config: TrustConfig, need: Literal["auto", "fixed"]):
+def _plan(window: WindowSums, horizons: tuple[int, ...], config: TrustConfig):
     """Horizons the data can judge, and the groups; or the finding that stops everything."""
     full = window.correlations()
     n_r, n_u, n_y = window.layout.n_r, window.layout.n_u, window.layout.n_y
@@ -150,16 +148,14 @@ def _plan(window: WindowSums, horizons: tuple[int, ...], config: TrustConfig, ne
     longest = window_length(f, n_r, n_u, n_y)
     return full, (), None, Finding(
         "insufficient_data",
-        f"{total} samples in {len(per_block)} block(s) are too few to judge a model: the lag window of horizon {f} "
-        f"is {longest} lags, and the data must split into >= {config.min_groups} groups of >= {2 * longest} "
-        f"samples ({config.min_groups * 2 * longest} samples{' in blocks shorter than that' if need else ''}); "
-        f"record longer", {"samples": total})
+        f"{total} samples are too few to judge a model: the lag window of horizon {f} is {longest} lags, and the "
+        f"data must split into >= {config.min_groups} groups of >= {2 * longest} samples (>= "
+        f"{config.min_groups * 2 * longest} samples in all); record longer", {"samples": total})
 
 
-def judge(window: WindowSums, horizons: tuple[int, ...], config: TrustConfig = DEFAULT_TRUST,
-          need: Literal["auto", "fixed"] = "auto") -> Verdict:
+def judge(window: WindowSums, horizons: tuple[int, ...], config: TrustConfig = DEFAULT_TRUST) -> Verdict:
     """Steps 1–2 of the module docstring."""
-    full, usable, res, finding = _plan(window, horizons, config, need)
+    full, usable, res, finding = _plan(window, horizons, config)
     if finding is not None:
         if finding.status != "segments_too_short":
             why = check_excitation(full)
@@ -403,7 +399,7 @@ def identify_window(window: WindowSums, *, order: int | str = "auto", horizon: i
     if window.tau0 > lo or window.tau1 < hi:
         raise DataShapeError(f"window sums cover lags [{window.tau0}, {window.tau1}], identification needs [{lo}, {hi}]")
     ts = window.ts
-    verdict = judge(window, horizons, config, "auto" if horizon is None else "fixed")
+    verdict = judge(window, horizons, config)
     info = dict(verdict.stats)
     if verdict.resampling is None or not verdict.horizons:
         full = window.correlations()

@@ -7,9 +7,10 @@ actuator, under ``/<vehicle>/<actuator>/`` (design.md):
 ``signals/{r,u,y}``                 samples decimated for display (:func:`display_rows`; identification
                                     always uses every sample), ``send_columns`` per model update
 ``model/poles``                     z-plane poles (``Points2D``), with ``model/poles/unit_circle``
-``model/bode/magnitude_db``         Bode curves (``LineStrips2D``, x = 20·log10 of the frequency [Hz], y = dB /
-``model/bode/phase_deg``            degrees): the model and its 95 % band (``…/band``, two dimmer curves);
-                                    MIMO: one child per input/output pair ``y<i>_u<j>``
+``model/bode/magnitude_db``         Bode curves (``LineStrips2D`` in a 2-D view, x = 20·log10 of the
+``model/bode/phase_deg``            frequency [Hz], y = −dB / −degrees·2/9 since the view's y points down): the
+                                    model, its 95 % band (``…/band``, two dimmer curves) and a labelled grid
+                                    (``…/grid``: decades, 20 dB, 90°); MIMO: one child per pair ``y<i>_u<j>``
 ``model/singular_values``           all singular values of the order selection (``BarChart``)
 ``model/fit``                       held-out fit [%] of every model with matrices (``Scalars``)
 ``model/status``                    status and message of each identification (``TextLog``)
@@ -111,7 +112,9 @@ def blueprint(streams: list[tuple[str, str]]) -> rrb.Blueprint:
     """The default layout: one tab per actuator (auto layout while none is known)."""
     if not streams:
         return rrb.Blueprint(auto_views=True)
-    return rrb.Blueprint(rrb.Tabs(*(actuator_layout(v, a) for v, a in streams)), collapse_panels=False)
+    # "Following": a finished recording opens on its latest models, a live one follows them.
+    return rrb.Blueprint(rrb.Tabs(*(actuator_layout(v, a) for v, a in streams)),
+                         rrb.TimePanel(timeline=TIMELINE, play_state="following"), collapse_panels=False)
 
 
 # --- pure logging functions ---------------------------------------------------------------------
@@ -196,7 +199,7 @@ def log_model(rec: rr.RecordingStream, update: ModelUpdate, *, detail: bool = Tr
         _log_bode(rec, v, a, model)
     fit = model.fit.get("holdout_fit_pct", model.fit.get("correlation_fit_pct"))
     if fit is not None and np.isfinite(fit):
-        rec.log(model_path(v, a, "fit"), rr.Scalars(fit))
+        rec.log(model_path(v, a, "fit"), rr.Scalars(max(fit, -100.0)))  # a garbage fold must not flatten the plot
     if not model.ok:
         return
     rec.log(param_path(v, a, "order"), rr.Scalars(float(model.order)))
@@ -208,6 +211,33 @@ def log_model(rec: rr.RecordingStream, update: ModelUpdate, *, detail: bool = Tr
                 rec.log(param_path(v, a, name), rr.Scalars(value))
 
 
+#: Bode views: magnitude shown down to this many dB below the curve's peak; phase scaled so that 90°
+#: span 20 view units (the 2-D view keeps its aspect: a decade is 20 units wide).
+BODE_DEPTH_DB = 60.0
+PHASE_SCALE = 20.0 / 90.0
+
+
+def bode_grid(x_range: tuple[float, float], y_range: tuple[float, float], y_step: float, y_unit: str,
+              y_scale: float = 1.0) -> tuple[list[np.ndarray], np.ndarray, list[str]]:
+    """Grid lines and labels of a Bode plot in the view's coordinates (x = 20·log10 f, y = −value·scale: a
+    2-D view's y axis points down): a vertical line per decade, a horizontal one every ``y_step``."""
+    x0, x1 = x_range
+    y0, y1 = y_range
+    strips, points, labels = [], [], []
+    for decade in range(math.floor(x0 / 20), math.ceil(x1 / 20) + 1):
+        x = 20.0 * decade
+        if x0 - 1e-9 <= x <= x1 + 1e-9:
+            strips.append(np.array([[x, -y1 * y_scale], [x, -y0 * y_scale]]))
+            points.append([x, -y0 * y_scale])
+            labels.append(f"{10.0 ** decade:g} Hz")
+    for k in range(math.ceil(y0 / y_step), math.floor(y1 / y_step) + 1):
+        y = k * y_step
+        strips.append(np.array([[x0, -y * y_scale], [x1, -y * y_scale]]))
+        points.append([x0, -y * y_scale])
+        labels.append(f"{y:g} {y_unit}")
+    return strips, np.array(points, dtype=float).reshape(-1, 2), labels
+
+
 def _log_bode(rec: rr.RecordingStream, v: str, a: str, model) -> None:
     freqs, mag, phase, band = bode_curves(model)
     x = 20 * np.log10(freqs)  # a decade spans as much as 20 dB: the curves keep their shape in a 2-D view
@@ -217,11 +247,27 @@ def _log_bode(rec: rr.RecordingStream, v: str, a: str, model) -> None:
     for i in range(mag.shape[1]):
         for j in range(mag.shape[2]):
             child = "" if siso else f"/y{i + 1}_u{j + 1}"
-            for part, curve, lo_hi in (("magnitude_db", mag, (0, 1)), ("phase_deg", phase, (2, 3))):
+            for part, curve, lo_hi, step, unit, scale in (("magnitude_db", mag, (0, 1), 20.0, "dB", 1.0),
+                                                          ("phase_deg", phase, (2, 3), 90.0, "°", PHASE_SCALE)):
                 path = model_path(v, a, f"bode/{part}{child}")
-                rec.log(path, rr.LineStrips2D([np.column_stack([x, curve[:, i, j]])], colors=[colour], radii=0.6))
+                c = curve[:, i, j]
+                finite = c[np.isfinite(c)]
+                if part == "magnitude_db":  # from the peak down to BODE_DEPTH_DB below it (the roll-off is bias)
+                    top = float(finite.max()) if finite.size else 0.0
+                    y_range = (top - BODE_DEPTH_DB, top + 10.0)
+                else:
+                    y_range = (float(finite.min()) - 20.0, float(finite.max()) + 20.0) if finite.size else (-180, 0)
+
+                def clip(values):
+                    return -np.clip(values, *y_range) * scale
+
+                strips, points, labels = bode_grid((float(x[0]), float(x[-1])), y_range, step, unit, scale)
+                rec.log(f"{path}/grid", rr.LineStrips2D(strips, colors=[(70, 70, 70)], radii=0.15))
+                rec.log(f"{path}/grid/labels", rr.Points2D(points, labels=labels, radii=0.0, colors=[(160, 160, 160)],
+                                                          show_labels=True))
+                rec.log(path, rr.LineStrips2D([np.column_stack([x, clip(c)])], colors=[colour], radii=0.6))
                 if band is not None:
-                    strips = [np.column_stack([x, band[k][:, i, j]]) for k in lo_hi]
+                    strips = [np.column_stack([x, clip(band[k][:, i, j])]) for k in lo_hi]
                     rec.log(f"{path}/band", rr.LineStrips2D(strips, colors=[dim], radii=0.4))
                 else:
                     rec.log(f"{path}/band", rr.Clear(recursive=False))

@@ -38,7 +38,10 @@ def direct_raw(rows: np.ndarray, weights: np.ndarray | None = None) -> RawSums:
     for i, tau in enumerate(LAGS):
         for t in range(max(0, -tau), min(m, m - tau)):
             pairs[i] += w[max(t, t + tau)] * np.outer(s[t + tau], q[t])
-    return RawSums(pairs, w @ s[:, :-1] ** 2)
+    keep = np.zeros(pairs.shape[1:], dtype=bool)
+    keep[LAYOUT.needed] = True
+    keep[-1, -1] = True  # the pair counts
+    return RawSums(np.where(keep, pairs, 0.0), w @ s[:, :-1] ** 2)
 
 
 def accumulated_raw(rows: np.ndarray, block: int = 7, forgetting: float | None = None) -> RawSums:

@@ -95,14 +95,16 @@ def test_models_are_logged_at_their_window_end(recording):
 
 
 def test_bode_band_brackets_the_model_curve(recording):
-    """The band is two curves, below and above the model's on the same log-frequency abscissa."""
+    """The band is two curves, below and above the model's on the same log-frequency abscissa (the view's
+    y axis points down: the curves are logged as −dB)."""
     paths = chunks_by_path(recording)
     curve = table(paths["/uav1/roll/model/bode/magnitude_db"])
     band = table(paths["/uav1/roll/model/bode/magnitude_db/band"])
     model = np.array(curve["LineStrips2D:strips"].to_pylist()[-1][0])
     lo, hi = (np.array(s) for s in band["LineStrips2D:strips"].to_pylist()[-1])
     np.testing.assert_allclose(lo[:, 0], model[:, 0]) and np.testing.assert_allclose(hi[:, 0], model[:, 0])
-    assert np.all(lo[:, 1] <= model[:, 1] + 1e-9) and np.all(hi[:, 1] >= model[:, 1] - 1e-9)
+    assert np.all(-lo[:, 1] <= -model[:, 1] + 1e-9) and np.all(-hi[:, 1] >= -model[:, 1] - 1e-9)
+    assert "/uav1/roll/model/bode/magnitude_db/grid/labels" in paths
     assert np.all(np.diff(model[:, 0]) > 0) and model[-1, 0] - model[0, 0] == pytest.approx(60.0)  # 3 decades
 
 
