@@ -103,6 +103,21 @@ def pole_summary(model: Model) -> list[PoleSummary]:
     return out
 
 
+def pole_spreads(model: Model) -> list[tuple[PoleSummary, tuple[float, float] | None]]:
+    """:func:`pole_summary` with each pole's standard deviations ``(real, imaginary)`` from the model's
+    band, when it carries one."""
+    poles = model.poles()
+    std = model.uncertainty.poles_std if model.uncertainty is not None else None
+    out = []
+    for ps in pole_summary(model):
+        sd = None
+        if std is not None and len(std) == len(poles):
+            row = std[int(np.argmin(np.abs(poles - ps.z)))]
+            sd = (float(row[0]), float(row[1]))
+        out.append((ps, sd))
+    return out
+
+
 def simulate(model: Model, u, x0=None) -> np.ndarray:
     """Output ``(n_samples, n_y)`` of the model driven by ``u (n_samples, n_u)`` from state ``x0``."""
     u = np.asarray(u, dtype=float).reshape(len(u), -1)

@@ -29,7 +29,7 @@ import numpy as np
 
 from servoid.core import Model, frequency_response_error, identify
 from servoid.core.trust import band_coverage
-from servoid.core.lti import pole_summary
+from servoid.core.lti import pole_spreads
 
 SERVICE_START_TIMEOUT_S = 30.0
 
@@ -70,16 +70,8 @@ class DemoArgs:
 
 
 def _pole_lines(model: Model) -> list[str]:
-    poles = model.poles()
-    std = model.uncertainty.poles_std if model.uncertainty is not None else None
-    lines = []
-    for ps in pole_summary(model):
-        spread = ""
-        if std is not None and len(std) == len(poles):
-            sd = std[int(np.argmin(np.abs(poles - ps.z)))]
-            spread = f" ±{2 * max(sd[0], sd[1]):.4f}"
-        lines.append(f"    {ps.z.real:+.4f}{ps.z.imag:+.4f}j{spread}   {ps.describe()}")
-    return lines
+    return [f"    {ps.z.real:+.4f}{ps.z.imag:+.4f}j{'' if sd is None else f' ±{2 * max(sd):.4f}'}   {ps.describe()}"
+            for ps, sd in pole_spreads(model)]
 
 
 def _free_port(kind: int) -> int:

@@ -8,15 +8,13 @@ from __future__ import annotations
 
 import argparse
 import json
-
-import numpy as np
 import sys
 from dataclasses import dataclass
 from pathlib import Path
 
 from servoid.core import METHODS, DataShapeError, Model, Signals, frequency_response_error, identify
 from servoid.core.identify import correlation_fit
-from servoid.core.lti import pole_distance, pole_summary
+from servoid.core.lti import pole_distance, pole_spreads
 from servoid.core.trust import band_coverage
 
 from .datafile import DataFileError, load_signals
@@ -36,16 +34,18 @@ def _names(text: str) -> list[str]:
     return names
 
 
-def _order(text: str) -> int | str:
-    if text == "auto":
-        return text
+def _int_at_least(text: str, least: int, what: str) -> int:
     try:
         value = int(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"order must be a positive integer or 'auto', got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"order must be >= 1, got {value}")
+        raise argparse.ArgumentTypeError(f"{what}, got {text!r}") from None
+    if value < least:
+        raise argparse.ArgumentTypeError(f"{what}, got {value}")
     return value
+
+
+def _order(text: str) -> int | str:
+    return text if text == "auto" else _int_at_least(text, 1, "order must be a positive integer or 'auto'")
 
 
 def _window(text: str) -> tuple[float, float]:
@@ -59,13 +59,7 @@ def _window(text: str) -> tuple[float, float]:
 
 
 def _horizon(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"horizon must be an integer >= 2, got {text!r}") from None
-    if value < 2:
-        raise argparse.ArgumentTypeError(f"horizon must be an integer >= 2, got {value}")
-    return value
+    return _int_at_least(text, 2, "horizon must be an integer >= 2")
 
 
 def _fraction(text: str) -> float:
@@ -185,13 +179,8 @@ def _report(model: Model, comparison: dict, args: IdentifyArgs) -> str:
         lines.append(f"structure: horizon {st.horizon}, order {st.order} ({st.selection}: {st.reason})")
     if model.order:
         lines.append(f"order {model.order}, ts {model.ts:g} s")
-        poles = model.poles()
-        std = model.uncertainty.poles_std if model.uncertainty is not None else None
-        for ps in pole_summary(model):
-            spread = ""
-            if std is not None and len(std) == len(poles):
-                sd = std[int(np.argmin(np.abs(poles - ps.z)))]
-                spread = f" ± {2 * sd[0]:.5f}{'' if ps.z.imag == 0 else f' ± {2 * sd[1]:.5f}j'}"
+        for ps, sd in pole_spreads(model):
+            spread = "" if sd is None else f" ± {2 * sd[0]:.5f}{'' if ps.z.imag == 0 else f' ± {2 * sd[1]:.5f}j'}"
             lines.append(f"  pole {ps.z.real:+.5f}{ps.z.imag:+.5f}j{spread}  {ps.describe()}")
         for name, value in model.fit.items():
             label = {"correlation_fit_pct": "correlation_fit_pct (in-sample)",
