@@ -47,7 +47,7 @@ import zenoh
 from servoid.core.wire import ENCODING, MAGIC, VERSION, SampleBatch, samples_key
 from servoid.edge.bus import make_config
 from servoid.sim import simulate_closed_loop
-from servoid.sim.plants import servo
+from servoid.sim.plants.specs import servo
 
 #: The sample-batch header as documented in servoid.core.wire (payloads are built here without the
 #: per-batch validation of SampleBatch, so that the publisher is not the bottleneck; checked by decode).

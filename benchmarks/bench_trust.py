@@ -2,8 +2,8 @@
 
     python benchmarks/bench_trust.py [--seeds 8] [--samples 20000,80000] [--json out.json] [--quick]
 
-For every closed loop of :mod:`servoid.sim.validation` (tuning and held-out sets, reported apart) and
-the benchmark plants of :mod:`servoid.sim.plants`, on seeded data:
+For every closed loop of :mod:`servoid.sim.plants.validation` (tuning and held-out sets, reported apart) and
+the benchmark plants of :mod:`servoid.sim.plants.specs`, on seeded data:
 
 * **structure** — median relative frequency-response error over the seeds of ``identify`` with its
   defaults (horizon and order chosen from the data) against the best *fixed* (horizon, order) of a
@@ -37,7 +37,7 @@ from servoid.core.sliding import window_sums
 from servoid.core.subspace import fit_order, project
 from servoid.core.trust import HORIZONS, band_coverage, cross_validate, identify_window, judge, lag_window
 from servoid.sim import plant as sim_plant
-from servoid.sim.validation import FEEDTHROUGH, HELD_OUT, TUNING, case_data
+from servoid.sim.plants.validation import FEEDTHROUGH, HELD_OUT, TUNING, case_data
 
 BENCHMARK_PLANTS = ("servo", "servo-resonant", "mimo2x2", "feedthrough")
 

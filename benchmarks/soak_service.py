@@ -53,7 +53,7 @@ from bench_service import (
 )
 from servoid.core.wire import SampleBatch, model_key
 from servoid.sim import simulate_closed_loop
-from servoid.sim.plants import servo
+from servoid.sim.plants.specs import servo
 
 from servoid.edge.bus import make_config
 

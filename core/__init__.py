@@ -1,20 +1,32 @@
 """servoid.core — pure numerics: closed-loop subspace identification from correlation functions.
 
+What lives here: identifier input (:mod:`.signals`), the correlation sums and their windows
+(:mod:`.correlation`, :mod:`.sliding`, :mod:`.windows`), the method (:mod:`.subspace`, :mod:`.identify`),
+trust: judging, resampling, structure selection (:mod:`.judge`, :mod:`.resample`, :mod:`.trust`), the
+model and its views (:mod:`.model`, :mod:`.statespace`, :mod:`.lti`), physical parameters
+(:mod:`.physical`), the open- and closed-loop baselines (:mod:`.moesp`, :mod:`.sopim`, :mod:`.simpca`,
+:mod:`.pbsid`), the sample aligner (:mod:`.align`), the bus contract (:mod:`.wire`) and the error
+tree (:mod:`.errors`).
+
+May import: numpy and scipy only — no I/O, no servoid floor above. docs/method.md states the
+method as implemented.
+
 >>> from servoid.core import Signals, identify
 """
 
-from .correlation import CorrelationAccumulator, Correlations, RawSums, combine_correlations, correlations
-from .errors import DataShapeError, ServoIdError
-from .identify import METHODS, identify
-from .lti import frequency_response, frequency_response_error, pole_summary, simulate, to_continuous
-from .model import STATUSES, Model
-from .pbsid import identify_pbsid
-from .physical import TEMPLATES, PhysicalFit, fit_physical, jackknife_physical
-from .signals import Signals
-from .simpca import identify_simpca
-from .sliding import SlidingCorrelations
-from .sopim import identify_sopim
-from .subspace import CorrConfig, identify_correlations
+from servoid.core.correlation import CorrelationAccumulator, Correlations, RawSums, combine_correlations, correlations
+from servoid.core.errors import DataShapeError, ServoIdError
+from servoid.core.identify import METHODS, identify
+from servoid.core.lti import frequency_response_error, pole_summary, simulate, to_continuous
+from servoid.core.statespace import frequency_response
+from servoid.core.model import STATUSES, Model
+from servoid.core.pbsid import identify_pbsid
+from servoid.core.physical import TEMPLATES, PhysicalFit, fit_physical, jackknife_physical
+from servoid.core.signals import Signals
+from servoid.core.simpca import identify_simpca
+from servoid.core.sliding import SlidingCorrelations
+from servoid.core.sopim import identify_sopim
+from servoid.core.subspace import CorrConfig, identify_correlations
 
 __all__ = [
     "CorrConfig", "CorrelationAccumulator", "Correlations", "DataShapeError", "METHODS", "Model",

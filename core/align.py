@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import DataShapeError
+from servoid.core.errors import DataShapeError
 
 
 #: Timestamps beyond ±2^62 µs (≈ 146 000 years) are counted ``out_of_range`` and dropped.

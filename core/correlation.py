@@ -3,7 +3,7 @@
 ``R_sq(τ) = Σ_pairs s(t+τ) q(t)ᵀ / n(τ)`` over lags ``τ ∈ [τ0, τ1]``, after removing each segment's
 mean, where ``n(τ)`` is the number (with forgetting: the weight) of the pairs ``τ`` apart that the
 data hold: each lag is normalised by its own pairs, so that records cut into short segments do not
-shrink the long lags (docs/method.md, "Support of the lag window"). The sequences kept:
+shrink the long lags (docs/method.md §1, docs/trust.md). The sequences kept:
 
 * ``R_ur``, ``R_yr`` — the method's input/output correlations with the excitation;
 * ``R_rr``, ``R_yy`` — the autocorrelations of the excitation and the output, which the data
@@ -34,8 +34,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import fft as sfft
 
-from .errors import DataShapeError
-from .signals import Signals
+from servoid.core.errors import DataShapeError
+from servoid.core.signals import Signals
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -100,7 +100,8 @@ class Correlations:
                             self.weight, self.samples, self.segments, self.ts)
 
 
-def _check_lags(tau0: int, tau1: int) -> np.ndarray:
+def check_lags(tau0: int, tau1: int) -> np.ndarray:
+    """The lags ``tau0..tau1`` as int64 (``DataShapeError`` for an empty window)."""
     if tau1 < tau0:
         raise DataShapeError(f"lag window needs tau1 >= tau0, got [{tau0}, {tau1}]")
     return np.arange(int(tau0), int(tau1) + 1, dtype=np.int64)
@@ -164,7 +165,7 @@ def _xcorr(p_spec: np.ndarray, q_spec: np.ndarray, n: int, lags: np.ndarray, whi
     return out
 
 
-def _pair_sums(s: np.ndarray, q: np.ndarray, lags: np.ndarray, hist: int,
+def pair_sums(s: np.ndarray, q: np.ndarray, lags: np.ndarray, hist: int,
                weights: np.ndarray | None, workers: int | None = None, which=None) -> np.ndarray:
     """Sums over pairs whose later sample index is ``>= hist`` of ``w[later] s(t+τ) q(t)ᵀ``.
 
@@ -182,7 +183,7 @@ def _pair_sums(s: np.ndarray, q: np.ndarray, lags: np.ndarray, hist: int,
     if weights is None:
         out = _xcorr(spec(s), spec(q), n, lags, which)
         if hist:
-            out -= _pair_sums(s[:, :hist], q[:, :hist], lags, 0, None, which=which)
+            out -= pair_sums(s[:, :hist], q[:, :hist], lags, 0, None, which=which)
         return out
     later_s = lags >= 0
     out = np.empty((len(lags), s.shape[0], q.shape[0]))
@@ -204,13 +205,13 @@ def _check_forgetting(forgetting: float | None) -> None:
         raise DataShapeError(f"forgetting must be in (0, 1], got {forgetting}")
 
 
-def _as_block(values) -> np.ndarray:
+def as_block(values) -> np.ndarray:
     """``(B,)`` or ``(B, k)`` → float64 ``(B, k)`` (an empty block stays empty)."""
     arr = np.asarray(values, dtype=np.float64)
     return arr[:, None] if arr.ndim == 1 else arr
 
 
-def _extended(rows: np.ndarray, layout: Layout) -> tuple[np.ndarray, np.ndarray]:
+def extended_signals(rows: np.ndarray, layout: Layout) -> tuple[np.ndarray, np.ndarray]:
     """Channel-first ``rows (width, B)`` → ``s = [u, y, r, 1]``, ``q = [r, y, 1]``."""
     ones = np.ones((1, rows.shape[1]))
     return np.vstack([rows[layout.s_rows], ones]), np.vstack([rows[layout.q_rows], ones])
@@ -322,7 +323,7 @@ def correlations(signals: Signals, tau0: int, tau1: int, *, forgetting: float | 
     passed to ``scipy.fft`` (``-1``: all cores; default one).
     """
     _check_forgetting(forgetting)
-    out_lags = _check_lags(tau0, tau1)
+    out_lags = check_lags(tau0, tau1)
     lo, hi = min(int(tau0), 0), max(int(tau1), 0)
     lags = np.arange(lo, hi + 1, dtype=np.int64)
     layout = Layout(signals.r.shape[1], signals.u.shape[1], signals.y.shape[1])
@@ -337,8 +338,8 @@ def correlations(signals: Signals, tau0: int, tau1: int, *, forgetting: float | 
         if wsum == 0:
             continue
         shift = (rows.sum(axis=1) if w is None else rows @ w) / wsum  # the exact mean: centring is trivial
-        s, q = _extended(rows - shift[:, None], layout)
-        pairs = _pair_sums(s, q, lags, 0, w, workers=workers, which=layout.needed)
+        s, q = extended_signals(rows - shift[:, None], layout)
+        pairs = pair_sums(s, q, lags, 0, w, workers=workers, which=layout.needed)
         pairs[:, -1, -1] = _pair_weights(stop - start, lags, w)
         sq = np.einsum("ik,ik->i", s[:-1], s[:-1]) if w is None else np.einsum("k,ik,ik->i", w, s[:-1], s[:-1])
         totals.add_run(RawSums(pairs, sq), shift[layout.s_rows], stop - start)
@@ -453,7 +454,7 @@ class CorrelationAccumulator:
             raise DataShapeError(f"channel counts must be >= 1, got n_r={n_r}, n_u={n_u}, n_y={n_y}")
         if shift not in ("first", None):
             raise DataShapeError(f"shift must be 'first' or None, got {shift!r}")
-        self._lags_out = _check_lags(tau0, tau1)
+        self._lags_out = check_lags(tau0, tau1)
         lo, hi = min(int(tau0), 0), max(int(tau1), 0)
         self._lags = np.arange(lo, hi + 1, dtype=np.int64)
         self._out = slice(int(tau0) - lo, int(tau1) - lo + 1)
@@ -488,7 +489,7 @@ class CorrelationAccumulator:
 
         A ``segment_id`` different from the previous block's starts a new segment.
         """
-        r, u, y = (_as_block(v) for v in (r, u, y))
+        r, u, y = (as_block(v) for v in (r, u, y))
         if not (len(r) == len(u) == len(y)):
             raise DataShapeError(f"block lengths differ: r {len(r)}, u {len(u)}, y {len(y)}")
         if (r.shape[1], u.shape[1], y.shape[1]) != (self.n_r, self.n_u, self.n_y):
@@ -496,7 +497,17 @@ class CorrelationAccumulator:
                 f"block channels (r, u, y) = {(r.shape[1], u.shape[1], y.shape[1])}, "
                 f"expected {(self.n_r, self.n_u, self.n_y)}"
             )
-        block = np.vstack([r.T, u.T, y.T])
+        self._push_block(np.vstack([r.T, u.T, y.T]), segment_id)
+
+    def push_rows(self, rows, *, segment_id: int | None = None) -> None:
+        """:meth:`push` for rows ``(B, n_r + n_u + n_y)`` in the one layout ``[r | u | y]``."""
+        rows = np.asarray(rows, dtype=np.float64)
+        if rows.ndim != 2 or rows.shape[1] != self.layout.width:
+            raise DataShapeError(f"rows must be (B, {self.layout.width}) [r | u | y], got {rows.shape}")
+        self._push_block(rows.T, segment_id)
+
+    def _push_block(self, block: np.ndarray, segment_id: int | None) -> None:
+        """``block (width, B)`` channel-first ``[r | u | y]``."""
         if not np.isfinite(block).all():
             raise DataShapeError("block contains NaN or infinite values")
         if segment_id is not None and segment_id != self._segment_id:
@@ -522,7 +533,7 @@ class CorrelationAccumulator:
         self._pending, self._pending_count = [], 0
         b = block.shape[1]
         seg = self._current
-        s_new, q_new = _extended(block, self.layout)
+        s_new, q_new = extended_signals(block, self.layout)
         s_ext = np.hstack([seg.tail_s, s_new])
         q_ext = np.hstack([seg.tail_q, q_new])
         hist = seg.tail_s.shape[1]
@@ -534,7 +545,7 @@ class CorrelationAccumulator:
             self._closed.scale(decay)
             w_block = _forgetting_weights(b, self.forgetting)
             weights = np.concatenate([np.zeros(hist), w_block])
-        pairs = _pair_sums(s_ext, q_ext, self._lags, hist, weights, which=self._needed)
+        pairs = pair_sums(s_ext, q_ext, self._lags, hist, weights, which=self._needed)
         # The pair counts (weights) are known exactly (and the FFT would leave them rounded).
         gap = np.abs(self._lags)
         if weights is None:

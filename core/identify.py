@@ -4,17 +4,17 @@ from __future__ import annotations
 
 import numpy as np
 
-from .correlation import Correlations, correlations
-from .errors import DataShapeError
-from .model import Model
-from .moesp import identify_moesp
-from .pbsid import identify_pbsid
-from .signals import Signals
-from .simpca import identify_simpca
-from .sopim import identify_sopim
-from .sliding import window_sums
-from .subspace import MIN_SAMPLES_PER_LAG, CorrConfig, correlation_regressors, identify_correlations
-from .trust import DEFAULT_TRUST, TrustConfig, identify_window, lag_window
+from servoid.core.correlation import Correlations, correlations
+from servoid.core.errors import DataShapeError
+from servoid.core.model import Model
+from servoid.core.moesp import identify_moesp
+from servoid.core.pbsid import identify_pbsid
+from servoid.core.signals import Signals
+from servoid.core.simpca import identify_simpca
+from servoid.core.sopim import identify_sopim
+from servoid.core.sliding import window_sums
+from servoid.core.subspace import MIN_SAMPLES_PER_LAG, CorrConfig, correlation_regressors, identify_correlations
+from servoid.core.trust import DEFAULT_TRUST, TrustConfig, identify_window, lag_window
 
 METHODS = ("corr", "moesp", "sopim", "simpca", "pbsid")
 

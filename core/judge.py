@@ -1,4 +1,4 @@
-"""Judging the data before the model (docs/method.md, "Judging the data and the model").
+"""Judging the data before the model (docs/trust.md).
 
 Each check works on the correlation sums and their block replicates (:mod:`servoid.core.resample`),
 so the batch CLI and the streaming service reach the same verdict on the same window. Each returns
@@ -22,9 +22,8 @@ from typing import Any
 import numpy as np
 import scipy.linalg
 
-from .correlation import Correlations
-from .resample import Resampling, jackknife, simultaneous_multiplier
-from .subspace import block_hankel, default_columns
+from servoid.core.correlation import Correlations
+from servoid.core.resample import Resampling, jackknife, simultaneous_multiplier
 
 #: The longest lag of a window must rest on at least this fraction of the pairs of lag 0.
 MIN_LAG_SUPPORT = 0.5

@@ -7,13 +7,15 @@
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
 import numpy as np
 
-from .errors import DataShapeError
-from .signals import as_seconds
+from servoid.core.errors import DataShapeError
+from servoid.core.signals import as_seconds
+from servoid.core.statespace import frequency_response
 
 Status = Literal["ok", "insufficient_excitation", "not_persistently_exciting", "output_not_excited",
                  "reference_not_exogenous", "insufficient_data", "segments_too_short", "uncertain",
@@ -70,7 +72,7 @@ class Structure:
 
 @dataclass(frozen=True, slots=True, eq=False)
 class Band:
-    """The 95 % band of the frequency response and the spread of the poles (docs/method.md, "Uncertainty").
+    """The 95 % band of the frequency response and the spread of the poles (docs/trust.md).
 
     Arrays ``(F, n_y, n_u)``: magnitude [dB] and phase [deg] of the model and the band's lower and
     upper bounds at ``freq_hz`` (log-spaced up to Nyquist); ``poles_std (n, 2)`` — standard
@@ -221,8 +223,6 @@ class Model:
 
     def frequency_response(self, freqs_hz) -> np.ndarray:
         """``G(e^{jωts})`` at ``freqs_hz`` [Hz]; shape ``(n_freq, n_y, n_u)`` complex."""
-        from .lti import frequency_response
-
         return frequency_response(self.a, self.b, self.c, self.d, self.ts, freqs_hz)
 
     def with_(self, **changes) -> "Model":
@@ -252,7 +252,7 @@ class Model:
         return out
 
     def to_json(self, **context) -> str:
-        return json.dumps(self.to_dict(**context), allow_nan=False)
+        return model_json(self.to_dict(**context))
 
     @classmethod
     def from_dict(cls, obj: dict[str, Any]) -> "Model":
@@ -285,3 +285,18 @@ class Model:
         except json.JSONDecodeError as exc:
             raise DataShapeError(f"model JSON does not parse: {exc}") from None
         return cls.from_dict(obj)
+
+
+def model_json(obj: dict[str, Any]) -> str:
+    """JSON text of a ``servoid.model/1`` object (strict JSON: no NaN or infinity).
+
+    A non-finite diagnostic never makes a model unwritable: non-finite ``fit`` entries are dropped,
+    and ``info`` (free-form diagnostics) goes when it holds one. Anything else that is not finite
+    (matrices, poles) is an error, since a model must not be published with such values.
+    """
+    try:
+        return json.dumps(obj, allow_nan=False)
+    except ValueError:
+        obj = {**obj, "fit": {k: v for k, v in obj.get("fit", {}).items() if math.isfinite(v)}}
+        obj.pop("info", None)
+        return json.dumps(obj, allow_nan=False)

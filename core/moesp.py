@@ -14,9 +14,9 @@ import numpy as np
 import scipy.linalg
 import scipy.signal
 
-from .model import Model
-from .signals import Signals
-from .subspace import select_order
+from servoid.core.model import Model
+from servoid.core.signals import Signals
+from servoid.core.subspace import select_order
 
 
 #: Largest ``N·ln ρ(A)`` for which simulating the estimated ``A`` over the data stays finite and useful.

@@ -44,10 +44,10 @@ from typing import Literal
 
 import numpy as np
 
-from .errors import DataShapeError
-from .model import Model
-from .signals import Signals
-from .sopim import (centred_segments, check_order, constant_channel, finish, select_state_order, window_index,
+from servoid.core.errors import DataShapeError
+from servoid.core.model import Model
+from servoid.core.signals import Signals
+from servoid.core.sopim import (centred_segments, check_order, constant_channel, finish, select_state_order, window_index,
                     window_r_factor, windows_available)
 
 #: Default past window ``p = PAST_PER_HORIZON · f``. On the servo benchmark (f = 10, 8 seeds)

@@ -5,7 +5,7 @@ its matrices: a physical *template* (a continuous-time model with named paramete
 discretised exactly as the data were sampled — zero-order hold at the model's ``ts``, with a
 fractional input delay where the template has one — and its frequency response is fitted to the
 identified model's over a frequency grid by :func:`scipy.optimize.least_squares`, known parameters
-held fixed (method.md, "Paper Table 1").
+held fixed (docs/method.md §9, "The paper's Table 1").
 
 Templates (:data:`TEMPLATES`)::
 
@@ -15,7 +15,7 @@ Templates (:data:`TEMPLATES`)::
     second-order    gain · wn² / (s² + 2 ζ wn s + wn²) · e^{−s·delay}; wn = 2π·wn_hz
     integrator-lag  gain / (s (tau s + 1))            (first order + integrator)
     induction-motor stator voltage → stator current, stationary frame (She & Zhao 2018 eq. 34–36,
-                    the model of :func:`servoid.sim.flight_plants.induction_motor_matrices`):
+                    the model of :func:`servoid.sim.plants.flight.induction_motor_matrices`):
                     Rr [Ω], Lm [H] fitted; Rs [Ω], Ls, Lr [H], pole_pairs, omega_r [rad/s] known
 
 Misfit (``residual=``): ``"complex"`` (default) — ``(G_θ − G) / ‖G‖`` stacked real/imag, the same
@@ -40,12 +40,12 @@ from typing import Callable, Literal, Sequence
 import numpy as np
 import scipy.optimize
 
-from .correlation import Correlations, combine_correlations, correlations
-from .errors import DataShapeError
-from .lti import frequency_grid, pole_summary
-from .model import Model
-from .signals import Signals
-from .subspace import CorrConfig, identify_correlations
+from servoid.core.correlation import Correlations, combine_correlations, correlations
+from servoid.core.errors import DataShapeError
+from servoid.core.lti import frequency_grid, pole_summary
+from servoid.core.model import Model
+from servoid.core.signals import Signals
+from servoid.core.subspace import CorrConfig, identify_correlations
 
 Residual = Literal["complex", "log"]
 
@@ -156,7 +156,7 @@ def induction_motor_continuous(*, rs: float, rr: float, ls: float, lr: float, lm
              [Lm/τr,                        −1/τr + j ω                     ]],  B = [I/(σ Ls); 0]
 
     each complex entry ``a + jb`` as ``[[a, −b], [b, a]]`` — the same model (and sign choices) as
-    ``servoid.sim.flight_plants.induction_motor_matrices``, restated here because the core may not
+    ``servoid.sim.plants.flight.induction_motor_matrices``, restated here because the core may not
     import the simulator.
     """
     sigma = 1 - lm * lm / (ls * lr)

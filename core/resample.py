@@ -2,7 +2,7 @@
 
 The correlation sums are additive over time blocks (:class:`~servoid.core.sliding.WindowSums` gives
 the exact correlations of any subset of a window's blocks, the left-out blocks acting as gaps). Blocks
-are merged into *groups* long compared with the lag window (docs/method.md, "Uncertainty"); a
+are merged into *groups* long compared with the lag window (docs/trust.md); a
 replicate leaves one group out (delete-one jackknife), a fold holds a run of adjacent groups out.
 
 The jackknife covariance of any statistic ``θ`` (a vector) is ``(K−1)/K Σ_i (θ_(i) − θ̄)(θ_(i) − θ̄)ᵀ``.
@@ -17,8 +17,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .correlation import Correlations
-from .sliding import WindowSums
+from servoid.core.correlation import Correlations
+from servoid.core.sliding import WindowSums
 
 #: Draws of the simultaneous-band simulation (seeded).
 SIMULATION_DRAWS = 2000

@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import DataShapeError
+from servoid.core.errors import DataShapeError
 
 
 def as_timeseries(values, name: str) -> np.ndarray:

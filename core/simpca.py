@@ -21,11 +21,11 @@ as :mod:`.sopim`). Column weighting follows She & Zhao's remark that SIMPCA (unl
 column weighting; its exact form in the papers (``(W Wᵀ)^{-½}`` here) is not verified.
 
 **What could not be verified.** Neither paper was available to me (nor a public implementation);
-the steps above are the parity-space/PCA structure described by method.md and She & Zhao (2018),
+the steps above are the parity-space/PCA structure described in docs/method.md §8,
 in the standard form ``Γ_f^⊥`` / ``Γ_f^⊥ H_f`` of the EIV subspace literature. The instrument set is
 the same open question as in :mod:`.sopim`:
 
-* ``instruments="past"`` (``W = [Y_p; U_p]``, method.md's description): in closed loop the left
+* ``instruments="past"`` (``W = [Y_p; U_p]``, the published description, docs/method.md §8): in closed loop the left
   null space of ``M`` also contains the controller's parity vectors and the projected input is rank
   deficient, so the smallest singular vectors mix plant and controller (biased, not consistent);
   in open loop it needs an input whose future is predictable from its past (coloured, of order
@@ -47,10 +47,10 @@ from typing import Literal
 
 import numpy as np
 
-from .errors import DataShapeError
-from .model import Model
-from .signals import Signals
-from .sopim import (Instruments, _instrument_layout, centred_segments, finish, parity_least_squares, prepare_iv,
+from servoid.core.errors import DataShapeError
+from servoid.core.model import Model
+from servoid.core.signals import Signals
+from servoid.core.sopim import (Instruments, instrument_layout, centred_segments, finish, parity_least_squares, prepare_iv,
                     select_state_order, shift_ac, window_r_factor)
 
 
@@ -70,7 +70,7 @@ def identify_simpca(signals: Signals, *, order: int | Literal["auto"] = "auto", 
     f = horizon
     n_r, n_u, n_y = signals.r.shape[1], signals.u.shape[1], signals.y.shape[1]
     noise_states = n_y if noise_states is None else noise_states
-    idx_w, idx_u, idx_y = _instrument_layout(n_r, n_u, n_y, p, f, instruments)
+    idx_w, idx_u, idx_y = instrument_layout(n_r, n_u, n_y, p, f, instruments)
     segments, std = centred_segments(signals)
     r_factor, count = window_r_factor(segments, p + f, np.concatenate([idx_w, idx_y, idx_u]))
     lower = r_factor.T

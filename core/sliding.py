@@ -24,10 +24,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .correlation import (CorrelationAccumulator, Correlations, Layout, RawSums, Totals, _as_block,
-                          _check_lags, _extended, _pair_sums)
-from .errors import DataShapeError
-from .signals import Signals
+from servoid.core.correlation import (CorrelationAccumulator, Correlations, Layout, RawSums, Totals, as_block,
+                          check_lags, extended_signals, pair_sums)
+from servoid.core.errors import DataShapeError
+from servoid.core.signals import Signals
 
 #: Rows a piece gathers before one accumulator push (the push costs more per call than per row).
 PENDING_ROWS = 4096
@@ -124,7 +124,7 @@ class WindowSums:
             self._add_run(totals, run)
         if totals.samples == 0:
             return None
-        lags = _check_lags(self.tau0, self.tau1)
+        lags = check_lags(self.tau0, self.tau1)
         return totals.result(lags, slice(self.tau0 - self.lo, self.tau1 - self.lo + 1), self.ts)
 
     def _add_run(self, totals: Totals, run: list[Piece]) -> None:
@@ -150,9 +150,9 @@ def crossing(before: np.ndarray, after: np.ndarray, lo: int, hi: int, layout: La
     if nb == 0 or na == 0:
         return RawSums.zeros(hi - lo + 1, layout)
     lags = np.arange(lo, hi + 1, dtype=np.int64)
-    s, q = _extended(np.vstack([before, after]).T, layout)
+    s, q = extended_signals(np.vstack([before, after]).T, layout)
     which = layout.needed
-    pairs = _pair_sums(s, q, lags, nb, None, which=which) - _pair_sums(s[:, nb:], q[:, nb:], lags, 0, None, which=which)
+    pairs = pair_sums(s, q, lags, nb, None, which=which) - pair_sums(s[:, nb:], q[:, nb:], lags, 0, None, which=which)
     gap = np.abs(lags)
     pairs[:, -1, -1] = np.maximum(nb + na - gap, 0) - np.maximum(nb - gap, 0) - np.maximum(na - gap, 0)
     return RawSums(pairs, np.zeros(layout.n_s))
@@ -204,7 +204,7 @@ class SlidingCorrelations:
     def __init__(self, tau0: int, tau1: int, *, n_r: int, n_u: int, n_y: int, ts: float, blocks: int):
         if blocks < 1:
             raise DataShapeError(f"blocks must be >= 1, got {blocks}")
-        _check_lags(tau0, tau1)
+        check_lags(tau0, tau1)
         self.tau0, self.tau1, self.n_r, self.n_u, self.n_y, self.ts = int(tau0), int(tau1), n_r, n_u, n_y, float(ts)
         self.blocks = int(blocks)
         self.layout = Layout(n_r, n_u, n_y)
@@ -228,7 +228,7 @@ class SlidingCorrelations:
         Samples come in time order; a new ``block`` or ``segment`` starts a new piece, and no pair
         spans two different segments.
         """
-        rows = np.concatenate((_as_block(r), _as_block(u), _as_block(y)), axis=1)  # [r | u | y]
+        rows = np.concatenate((as_block(r), as_block(u), as_block(y)), axis=1)  # [r | u | y]
         self.push_rows(rows, block=block, segment=segment)
 
     def push_rows(self, rows: np.ndarray, *, block: int, segment: int) -> None:
@@ -261,9 +261,7 @@ class SlidingCorrelations:
 
     def _feed(self, piece: _OpenPiece) -> None:
         if piece.pending:
-            rows = piece.pending[0] if len(piece.pending) == 1 else np.vstack(piece.pending)
-            a, b = self.n_r, self.n_r + self.n_u
-            piece.acc.push(rows[:, :a], rows[:, a:b], rows[:, b:])
+            piece.acc.push_rows(piece.pending[0] if len(piece.pending) == 1 else np.vstack(piece.pending))
             piece.pending, piece.pending_rows = [], 0
 
     def _tail(self, count: int) -> np.ndarray:

@@ -5,7 +5,7 @@
 What is implemented (block rows ``f`` = ``horizon`` future, ``p`` = ``past``; columns are the
 time instants ``k`` of every contiguous segment, each segment centred on its own mean)::
 
-    W   = [Y_p; U_p]                      instruments "past"   (method.md's reconstruction)
+    W   = [Y_p; U_p]                      instruments "past"   (the published description)
     W   = [Y_p; U_p; R_{p+f}]             instruments "past+r" (default, see below)
     Ŷ_f = Y_f / W,   Û_f = U_f / W        first orthogonal projection (onto the instruments)
     G   = Ŷ_f Π⊥(Û_f)                     second orthogonal projection (removes the projected input)
@@ -17,12 +17,12 @@ All projections are taken from one LQ factor of ``[W; U_f; Y_f]`` (``Ŷ_f = L31 
 ill-conditioned) without ever forming the Hankel matrices whole.
 
 **What could not be verified.** The original paper was not available to me (nor any public
-implementation); the steps above follow method.md's reconstruction from secondary sources and
+implementation); the steps above follow the published descriptions (docs/method.md §8) and
 the She & Zhao (2018) description ("adopts the EIV model structure of SIMPCA and proposes an
 orthogonal projection approach to avoid identifying the parity space of the feedback
 controller"). The instrument set in particular is unverified:
 
-* ``instruments="past"`` (``W = [Y_p; U_p]``, exactly method.md's description) **cannot work in
+* ``instruments="past"`` (``W = [Y_p; U_p]``, exactly the published description, docs/method.md §8) **cannot work in
   closed loop**: ``Û_f`` and the projected plant state ``X̂_f`` both lie in the row space of the
   closed-loop state predicted from the past (plant + controller + noise-model + excitation-filter
   states), so once ``f·n_u`` is at least that dimension, ``Π⊥(Û_f)`` removes ``X̂_f`` entirely and
@@ -34,7 +34,7 @@ controller"). The instrument set in particular is unverified:
   makes ``Û_f`` full rank without containing ``X̂_f`` — the form under which an orthogonal-projection
   EIV method is consistent in closed loop, and my best reading of "avoid identifying the parity
   space of the controller". It is the baseline worth comparing against; use ``"past"`` to see
-  method.md's literal reconstruction fail.
+  the literal reconstruction (docs/method.md §8) fail.
 
 **Noise-model states.** Past outputs predict the coloured output noise, so ``Ŷ_f`` contains the
 states of the innovation model (plant + noise model), e.g. 3 on the servo benchmark (2 plant + the
@@ -63,10 +63,10 @@ import numpy as np
 import scipy.linalg
 from numpy.lib.stride_tricks import sliding_window_view
 
-from .errors import DataShapeError
-from .model import Model
-from .signals import Signals
-from .subspace import CONSTANT_RELATIVE_VARIANCE, select_order
+from servoid.core.errors import DataShapeError
+from servoid.core.model import Model
+from servoid.core.signals import Signals
+from servoid.core.subspace import CONSTANT_RELATIVE_VARIANCE, select_order
 
 Instruments = Literal["past", "past+r"]
 INSTRUMENTS: tuple[str, ...] = ("past", "past+r")
@@ -335,7 +335,7 @@ def select_state_order(sv: np.ndarray, order, state_order: int | None, bound: in
 # --- SOPIM -----------------------------------------------------------------------------------
 
 
-def _instrument_layout(n_r: int, n_u: int, n_y: int, p: int, f: int, instruments: str):
+def instrument_layout(n_r: int, n_u: int, n_y: int, p: int, f: int, instruments: str):
     """Window positions of ``W``, ``U_f``, ``Y_f`` in a window of ``p + f`` samples of ``[r, u, y]``."""
     n_ch = n_r + n_u + n_y
     ch_r, ch_u, ch_y = range(n_r), range(n_r, n_r + n_u), range(n_r + n_u, n_ch)
@@ -389,7 +389,7 @@ def identify_sopim(signals: Signals, *, order: int | Literal["auto"] = "auto", h
     f = horizon
     n_r, n_u, n_y = signals.r.shape[1], signals.u.shape[1], signals.y.shape[1]
     noise_states = n_y if noise_states is None else noise_states
-    idx_w, idx_u, idx_y = _instrument_layout(n_r, n_u, n_y, p, f, instruments)
+    idx_w, idx_u, idx_y = instrument_layout(n_r, n_u, n_y, p, f, instruments)
     segments, std = centred_segments(signals)
     r_factor, count = window_r_factor(segments, p + f, np.concatenate([idx_w, idx_u, idx_y]))
     lower = r_factor.T

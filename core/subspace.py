@@ -9,7 +9,7 @@ Steps, with the paper's equation numbers:
 4. SVD of ``L22`` (eq. 24); order fixed or chosen by the largest log-gap; ``Γ = U_n Σ_n^½`` (eq. 25);
    ``C = Γ[:n_y]`` (eq. 27); ``A`` from the shift invariance of ``Γ``.
 5. ``B``, ``D`` and the correlation initial state ``R_xr(τ0)`` by least squares on the correlation
-   sequences (the instrument equation of method.md step 6) — *not* the paper's eqs. 28–30, which
+   sequences (the instrument equation of docs/method.md §4) — *not* the paper's eqs. 28–30, which
    regress raw ``y`` on raw ``u`` and are biased in closed loop.
 
 :func:`identify_correlations` is one fit at one structure. Choosing the structure from the data,
@@ -25,9 +25,9 @@ from typing import Literal
 import numpy as np
 from scipy import fft as sfft
 
-from .correlation import Correlations
-from .errors import DataShapeError
-from .model import Model
+from servoid.core.correlation import Correlations
+from servoid.core.errors import DataShapeError
+from servoid.core.model import Model
 
 #: Normalised cross-correlation ``max|R_ur| / (σ_u σ_r)`` below this many ``1/√N`` counts as "r does
 #: not reach u" (independent white signals stay below ~4/√N over 100 lags).
@@ -44,7 +44,7 @@ class CorrConfig:
     columns : ``j``, block columns; default ``max(4 f, ⌈((f+1) n_u + f n_y + 2) / n_r⌉)``.
     max_order : upper bound for ``auto`` (default ``min(f − 1, ⌊f n_y / 2⌋)``: the tail of the
         singular values can drop to rounding level and fake a gap).
-    tau0 : first lag, ``≤ −(f−1)``; default ``−f`` (method.md step 2).
+    tau0 : first lag, ``≤ −(f−1)``; default ``−f`` (docs/method.md §2).
     order : int or ``"auto"`` (largest gap of the log singular values up to ``max_order``).
     estimate_d : estimate the feedthrough ``D`` (default ``D = 0``, strictly proper plant).
     """
@@ -64,7 +64,7 @@ class CorrConfig:
         if self.tau0 is not None and self.tau0 > -(self.horizon - 1):
             raise DataShapeError(
                 f"tau0 must be <= -(horizon-1) = {-(self.horizon - 1)} (the lag window must start at a "
-                f"negative lag, method.md step 2), got {self.tau0}"
+                f"negative lag, docs/method.md §2), got {self.tau0}"
             )
         if self.order != "auto" and (not isinstance(self.order, int) or self.order < 1):
             raise DataShapeError(f"order must be a positive integer or 'auto', got {self.order!r}")

@@ -31,14 +31,14 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from .correlation import Correlations
-from .errors import DataShapeError
-from .judge import (Finding, excitation_rank, feedback, feedback_lag_window, lag_support, not_exciting,
+from servoid.core.correlation import Correlations
+from servoid.core.errors import DataShapeError
+from servoid.core.judge import (Finding, excitation_rank, feedback, feedback_lag_window, lag_support, not_exciting,
                     output_reach, short_segments, MIN_LAG_SUPPORT)
-from .model import Band, Candidate, Model, Structure
-from .resample import Resampling, group_blocks, jackknife, simultaneous_multiplier
-from .sliding import WindowSums
-from .subspace import Fit, causal_matmul, lstsq_stack, check_excitation, default_columns, fit_order, observability_powers, project
+from servoid.core.model import Band, Candidate, Model, Structure
+from servoid.core.resample import Resampling, group_blocks, jackknife, simultaneous_multiplier
+from servoid.core.sliding import WindowSums
+from servoid.core.subspace import Fit, causal_matmul, lstsq_stack, check_excitation, default_columns, fit_order, observability_powers, project
 
 #: Horizons tried by the automatic structure selection (about ×1.4 apart).
 HORIZONS: tuple[int, ...] = (4, 6, 8, 11, 16, 22, 32, 45)

@@ -1,9 +1,13 @@
-"""The bus contract, defined once: zenoh key builders and the sample-batch codec.
+"""The bus contract, defined once: keys, wildcards, the name rule, the sample-batch codec and the
+status payloads (docs/contracts.md).
 
 Drivers and the service never import each other; they meet here.
 
-Keys (design.md): ``servoid/<vehicle>/<actuator>/samples|model|status``,
-``servoid/<vehicle>/link/status``, liveliness ``servoid/@live/<role>/<id>``.
+Keys: ``servoid/<vehicle>/<actuator>/samples|model|status``, ``servoid/<vehicle>/link/status``,
+liveliness ``servoid/@live/<role>/<id>``. Names (vehicle, actuator, role, id) are one key chunk each:
+:func:`check_name`. Payloads: sample batches (below), models (``servoid.model/1``,
+:func:`servoid.core.model.model_json`), a stream's health (:class:`StreamStatus`, ``servoid.status/1``)
+and a link's health (:class:`LinkStatus`, ``servoid.link_status/1``).
 
 Sample batch encoding ``application/x-servoid-samplebatch;v=1`` — little-endian, no pickle::
 
@@ -26,22 +30,34 @@ Sample batch encoding ``application/x-servoid-samplebatch;v=1`` — little-endia
 
 from __future__ import annotations
 
+import json
 import re
 import struct
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
-from .errors import DataShapeError
+from servoid.core.errors import DataShapeError
 
 ENCODING = "application/x-servoid-samplebatch;v=1"
 MAGIC = b"SVSB"
 VERSION = 1
-_HEADER = struct.Struct("<4sHHIHHHBBQQd")
+HEADER = struct.Struct("<4sHHIHHHBBQQd")
 #: Decoding refuses batches larger than this (a hostile length field must not allocate gigabytes).
 MAX_SAMPLES = 1_000_000
 MAX_CHANNELS = 64
 _NAME = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
+
+
+#: What the service subscribes to (intersected with its ``--keys``) and answers ``get`` on.
+SAMPLES_KEYS = "servoid/*/*/samples"
+MODEL_KEYS = "servoid/*/*/model"
+STATUS_KEYS = "servoid/*/*/status"
+LINK_STATUS_KEYS = "servoid/*/link/status"
+STATUS_SCHEMA = "servoid.status/1"
+LINK_STATUS_SCHEMA = "servoid.link_status/1"
 
 
 class DecodeError(DataShapeError):
@@ -85,9 +101,11 @@ def parse_stream_key(key: str) -> tuple[str, str, str]:
 
 @dataclass(frozen=True, slots=True, eq=False)
 class SampleBatch:
-    """Uniformly sampled values of one actuator stream.
+    """Uniformly sampled values of one actuator stream, in the one row layout of servoid.
 
-    t_us : (n,) uint64 — vehicle clock [µs]; r, u, y : (n, n_·) float64, NaN = missing.
+    t_us : (n,) uint64 — vehicle clock [µs]; values : (n, n_r + n_u + n_y) float64, rows ``[r | u | y]``
+    (the layout of the aligner, the wire and the correlation sums), NaN = missing; n_r, n_u : channel
+    counts of ``r`` and ``u`` (``y`` takes the rest). ``r``, ``u``, ``y`` are views of ``values``.
     """
 
     vehicle: str
@@ -96,49 +114,84 @@ class SampleBatch:
     seq: int
     rate_hz: float
     t_us: np.ndarray
-    r: np.ndarray
-    u: np.ndarray
-    y: np.ndarray
+    values: np.ndarray
+    n_r: int
+    n_u: int
+
+    @classmethod
+    def of(cls, vehicle: str, actuator: str, segment_id: int, seq: int, rate_hz: float, t_us, r, u, y) -> "SampleBatch":
+        """A batch from separate ``r``, ``u``, ``y`` arrays ``(n,)`` or ``(n, k)`` (simulations, tests)."""
+        arrays = []
+        for name, a in (("r", r), ("u", u), ("y", y)):
+            a = np.array(a, dtype=np.float64)
+            a = a.reshape(len(a), -1) if a.ndim == 1 else a
+            if a.ndim != 2 or not 1 <= a.shape[1] <= MAX_CHANNELS:
+                raise DataShapeError(f"{name}: expected (n, 1..{MAX_CHANNELS}), got {a.shape}")
+            arrays.append(a)
+        if not len(arrays[0]) == len(arrays[1]) == len(arrays[2]):
+            raise DataShapeError(f"r, u, y lengths differ: {[len(a) for a in arrays]}")
+        return cls(vehicle, actuator, segment_id, seq, rate_hz, t_us, np.hstack(arrays), arrays[0].shape[1],
+                   arrays[1].shape[1])
 
     def __post_init__(self) -> None:
         check_name(self.vehicle, "vehicle")
         check_name(self.actuator, "actuator")
         t = np.array(self.t_us, dtype=np.uint64).reshape(-1)
-        arrays = []
-        for name in ("r", "u", "y"):
-            a = np.array(getattr(self, name), dtype=np.float64)
-            a = a.reshape(len(a), -1) if a.ndim == 1 else a
-            if a.ndim != 2 or len(a) != len(t) or not 1 <= a.shape[1] <= MAX_CHANNELS:
-                raise DataShapeError(f"{name}: expected ({len(t)}, 1..{MAX_CHANNELS}), got {a.shape}")
-            a.setflags(write=False)
-            arrays.append(a)
+        values = np.array(self.values, dtype=np.float64)
+        n_r, n_u = int(self.n_r), int(self.n_u)
+        n_y = (values.shape[1] if values.ndim == 2 else 0) - n_r - n_u
+        if values.ndim != 2 or len(values) != len(t) or not all(1 <= c <= MAX_CHANNELS for c in (n_r, n_u, n_y)):
+            raise DataShapeError(f"values: expected ({len(t)}, n_r + n_u + n_y) with 1..{MAX_CHANNELS} channels "
+                                 f"each, got {values.shape} for n_r={n_r}, n_u={n_u}")
         if not (np.isfinite(self.rate_hz) and self.rate_hz > 0):
             raise DataShapeError(f"rate_hz must be positive, got {self.rate_hz}")
         if not (0 <= int(self.segment_id) < 2**64 and 0 <= int(self.seq) < 2**64):
             raise DataShapeError("segment_id and seq must fit in uint64")
         t.setflags(write=False)
-        for name, value in (("t_us", t), ("r", arrays[0]), ("u", arrays[1]), ("y", arrays[2]),
+        values.setflags(write=False)
+        for name, value in (("t_us", t), ("values", values), ("n_r", n_r), ("n_u", n_u),
                             ("rate_hz", float(self.rate_hz)), ("segment_id", int(self.segment_id)),
                             ("seq", int(self.seq))):
             object.__setattr__(self, name, value)
+
+    @property
+    def n_y(self) -> int:
+        return self.values.shape[1] - self.n_r - self.n_u
+
+    @property
+    def channels(self) -> tuple[int, int, int]:
+        """``(n_r, n_u, n_y)``."""
+        return self.n_r, self.n_u, self.n_y
+
+    @property
+    def r(self) -> np.ndarray:
+        return self.values[:, :self.n_r]
+
+    @property
+    def u(self) -> np.ndarray:
+        return self.values[:, self.n_r:self.n_r + self.n_u]
+
+    @property
+    def y(self) -> np.ndarray:
+        return self.values[:, self.n_r + self.n_u:]
 
     def __len__(self) -> int:
         return len(self.t_us)
 
     def encode(self) -> bytes:
         v, a = self.vehicle.encode(), self.actuator.encode()
-        head = _HEADER.pack(MAGIC, VERSION, 0, len(self), self.r.shape[1], self.u.shape[1], self.y.shape[1],
+        head = HEADER.pack(MAGIC, VERSION, 0, len(self), self.n_r, self.n_u, self.n_y,
                             len(v), len(a), self.segment_id, self.seq, self.rate_hz)
-        values = np.hstack([self.r, self.u, self.y]).astype("<f8", copy=False)
+        values = self.values.astype("<f8", copy=False)
         return b"".join([head, v, a, self.t_us.astype("<u8", copy=False).tobytes(), values.tobytes()])
 
     @classmethod
     def decode(cls, data: bytes | bytearray | memoryview) -> "SampleBatch":
         """Parse and validate; any malformation raises :class:`DecodeError`."""
         buf = bytes(data)
-        if len(buf) < _HEADER.size:
-            raise DecodeError(f"sample batch truncated: {len(buf)} bytes < header {_HEADER.size}")
-        magic, version, _flags, n, n_r, n_u, n_y, lv, la, seg, seq, rate = _HEADER.unpack_from(buf)
+        if len(buf) < HEADER.size:
+            raise DecodeError(f"sample batch truncated: {len(buf)} bytes < header {HEADER.size}")
+        magic, version, _flags, n, n_r, n_u, n_y, lv, la, seg, seq, rate = HEADER.unpack_from(buf)
         if magic != MAGIC:
             raise DecodeError(f"not a sample batch (magic {magic!r})")
         if version != VERSION:
@@ -146,10 +199,10 @@ class SampleBatch:
         if n > MAX_SAMPLES or not all(1 <= c <= MAX_CHANNELS for c in (n_r, n_u, n_y)):
             raise DecodeError(f"sample batch too large or empty: n={n}, channels=({n_r}, {n_u}, {n_y})")
         width = n_r + n_u + n_y
-        expected = _HEADER.size + lv + la + 8 * n + 8 * n * width
+        expected = HEADER.size + lv + la + 8 * n + 8 * n * width
         if len(buf) != expected:
             raise DecodeError(f"sample batch length {len(buf)} != {expected} from its header")
-        pos = _HEADER.size
+        pos = HEADER.size
         try:
             vehicle, actuator = buf[pos:pos + lv].decode(), buf[pos + lv:pos + lv + la].decode()
         except UnicodeDecodeError:
@@ -158,7 +211,102 @@ class SampleBatch:
         t_us = np.frombuffer(buf, dtype="<u8", count=n, offset=pos)
         values = np.frombuffer(buf, dtype="<f8", count=n * width, offset=pos + 8 * n).reshape(n, width)
         try:
-            return cls(vehicle, actuator, seg, seq, rate, t_us, values[:, :n_r], values[:, n_r:n_r + n_u],
-                       values[:, n_r + n_u:])
+            return cls(vehicle, actuator, seg, seq, rate, t_us, values, n_r, n_u)
         except DataShapeError as exc:
             raise DecodeError(f"invalid sample batch: {exc}") from None
+
+
+# --- status payloads ---------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class StreamStatus:
+    """Health of one stream as the service sees it, published on ``servoid/<vehicle>/<actuator>/status``.
+
+    counters : monotonic counts (batches, samples, lost batches, gaps, models, …), flattened into the
+    JSON object; the ``last_*`` times are seconds (``*_host``: UNIX time, others: the vehicle clock).
+    """
+
+    vehicle: str
+    actuator: str
+    rate_hz: float
+    mode: str
+    counters: Mapping[str, int]
+    last_sample_time: float | None
+    last_batch_host: float | None
+    last_update_host: float | None
+    last_update_time: float | None
+    model_status: str | None
+    model_message: str
+    window: Mapping[str, Any] | None
+
+    def to_dict(self, **extra) -> dict[str, Any]:
+        out = {"schema": STATUS_SCHEMA, "vehicle": self.vehicle, "actuator": self.actuator,
+               "rate_hz": self.rate_hz, "mode": self.mode, **self.counters,
+               "last_sample_time": self.last_sample_time, "last_batch_host": self.last_batch_host,
+               "last_update_host": self.last_update_host, "last_update_time": self.last_update_time,
+               "model_status": self.model_status, "model_message": self.model_message,
+               "window": None if self.window is None else dict(self.window)}
+        out.update(extra)
+        return out
+
+
+@dataclass(frozen=True, slots=True)
+class ActuatorLinkStatus:
+    """One actuator's stream inside a link status: what its aligner emitted and dropped.
+
+    seq : batches emitted so far (the next batch's number); segment : the last batch's segment id;
+    gaps : segment changes (gaps in the data, clock resets, link losses); counters : what the
+    protocol counts on top (MAVLink: ``messages``, ``clock_resets``; CAN: ``transfers``, ``stale``, …).
+    """
+
+    samples: int
+    seq: int
+    segment: int | None
+    gaps: int
+    late: int
+    duplicates: int
+    non_finite: int
+    rate_hz: float
+    counters: Mapping[str, int] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"samples": self.samples, "seq": self.seq, "segment": self.segment, **self.counters,
+                "late": self.late, "duplicates": self.duplicates, "non_finite": self.non_finite,
+                "gaps": self.gaps, "rate_hz": self.rate_hz}
+
+
+@dataclass(frozen=True, slots=True)
+class LinkStatus:
+    """Health of one vehicle's link, published by its driver on ``servoid/<vehicle>/link/status``.
+
+    link : ``mavlink`` or ``dronecan``; messages : checked frames (MAVLink) or CAN frames received;
+    bad_packets : undecodable data by kind; rejected_signatures : frames refused by the signing
+    policy; gaps, resampled_samples : summed over the vehicle's actuators; counters : what the
+    protocol counts on top (heartbeats and link losses, error frames, …), flattened into the JSON.
+    """
+
+    vehicle: str
+    link: str
+    messages: int
+    bad_packets: Mapping[str, int]
+    rejected_signatures: int
+    actuators: Mapping[str, ActuatorLinkStatus]
+    resampled_samples: int
+    counters: Mapping[str, Any] = field(default_factory=dict)
+
+    @property
+    def gaps(self) -> int:
+        return sum(a.gaps for a in self.actuators.values())
+
+    def to_dict(self, **extra) -> dict[str, Any]:
+        """The JSON object; ``extra`` adds fields (``time``, ``source``, ``final``)."""
+        bad = dict(sorted(self.bad_packets.items()))
+        return {"schema": LINK_STATUS_SCHEMA, "vehicle": self.vehicle, "link": self.link,
+                "messages": self.messages, "bad_packets": bad, "bad_packets_total": sum(bad.values()),
+                "rejected_signatures": self.rejected_signatures, **self.counters, "gaps": self.gaps,
+                "resampled_samples": self.resampled_samples,
+                "actuators": {name: a.to_dict() for name, a in self.actuators.items()}, **extra}
+
+    def to_json(self, **extra) -> str:
+        return json.dumps(self.to_dict(**extra), allow_nan=False)

@@ -11,7 +11,7 @@
     y = ["ATTITUDE.rollspeed"]
     # optional: system_id, component_id, max_gap_s, latency_s, hold = ["u"]
 
-Selector grammar (design.md): ``MSG.field``, ``MSG.field[i]``, ``NAMED_VALUE_FLOAT:NAME``, the table
+Selector grammar (docs/contracts.md): ``MSG.field``, ``MSG.field[i]``, ``NAMED_VALUE_FLOAT:NAME``, the table
 form ``{ sel = "SERVO_OUTPUT_RAW.servo1_raw", scale = 0.002, offset = -3.0 }`` (value·scale + offset),
 and DroneCAN selectors ``uavcan.equipment.actuator.Status[actuator_id=3].position``,
 ``uavcan.protocol.debug.KeyValue:SID_R``. Parsing is pure; the drivers check selectors against
@@ -87,9 +87,7 @@ class ActuatorMapping:
 
     def batch(self, segment_id: int, seq: int, t_us, values) -> SampleBatch:
         """A sample batch of this actuator from aligned ``values (n, r|u|y)``."""
-        n_r, n_u = len(self.r), len(self.u)
-        return SampleBatch(self.vehicle, self.name, segment_id, seq, self.rate_hz, t_us,
-                           values[:, :n_r], values[:, n_r:n_r + n_u], values[:, n_r + n_u:])
+        return SampleBatch(self.vehicle, self.name, segment_id, seq, self.rate_hz, t_us, values, len(self.r), len(self.u))
 
 
 @dataclass(frozen=True, slots=True)
@@ -121,13 +119,19 @@ def parse_selector(entry, where: str) -> Selector:
         return Selector(text, m["msg"], name=m["name"], scale=scale, offset=offset)
     m = _FIELD.match(text)
     if m and max(len(m["index"] or ""), len(m["kval"] or "")) > 20:
-        raise MappingError(f"{where}: selector {text[:80]!r} has an index or filter value too long to be a number")
+        raise MappingError(f"{where}: selector {_shown(text)} has an index or filter value too long to be a number")
     if m:
         return Selector(text, m["msg"], field=m["field"], index=None if m["index"] is None else int(m["index"]),
                         filter_field=m["key"], filter_value=None if m["kval"] is None else int(m["kval"]),
                         scale=scale, offset=offset)
-    raise MappingError(f"{where}: selector {text!r} is not MSG.field, MSG.field[i], MSG:NAME "
+    raise MappingError(f"{where}: selector {_shown(text)} is not MSG.field, MSG.field[i], MSG:NAME "
                        "or TYPE[key=value].field")
+
+
+def _shown(value, limit: int = 60) -> str:
+    """``repr(value)``, shortened: an error message echoes hostile input without growing with it."""
+    text = repr(value)
+    return text if len(text) <= limit else f"{text[:limit]}… ({len(text)} characters)"
 
 
 def _finite_float(value) -> bool:
@@ -144,7 +148,8 @@ def _number(table: dict, key: str, default, where: str, *, minimum: float = 0.0,
         return None
     ok = isinstance(value, int) if integer else isinstance(value, (int, float))
     if isinstance(value, bool) or not ok or not _finite_float(value) or value < minimum:
-        raise MappingError(f"{where}: {key} must be a {'whole ' if integer else ''}number >= {minimum}, got {value!r}")
+        raise MappingError(f"{where}: {key} must be a {'whole ' if integer else ''}number >= {minimum}, "
+                           f"got {_shown(value)}")
     return value
 
 
@@ -214,3 +219,13 @@ def load_mapping(path: str | Path) -> Mapping:
     except UnicodeDecodeError:
         raise MappingError(f"{p}: mapping file is not UTF-8 text") from None
     return parse_mapping(text, str(p))
+
+
+def select_actuators(mapping: Mapping, actuator: str | None) -> Mapping:
+    """The mapping restricted to one actuator (``vehicle/name`` or ``name``; None: the first)."""
+    chosen = [a for a in mapping.actuators
+              if actuator is None or actuator in (a.name, f"{a.vehicle}/{a.name}")][:1]
+    if not chosen:
+        names = ", ".join(f"{a.vehicle}/{a.name}" for a in mapping.actuators)
+        raise DataShapeError(f"{mapping.source}: no actuator {actuator!r}; mapped: {names}")
+    return Mapping(tuple(chosen), mapping.source)

@@ -13,10 +13,12 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Iterable
 
 import zenoh
 
-from servoid.core.wire import ENCODING, SampleBatch, liveliness_key, link_status_key, samples_key
+from servoid.core.wire import ENCODING, LinkStatus, SampleBatch, liveliness_key, link_status_key, samples_key
+from servoid.drivers.mapping import ActuatorMapping
 
 
 class BusPublisher:
@@ -41,20 +43,37 @@ class BusPublisher:
         self.batches += 1
         self.samples += len(batch)
 
-    def publish_link_status(self, vehicle: str, counters: dict) -> None:
-        """Put ``servoid/<vehicle>/link/status``: ``counters`` as JSON, with schema, vehicle and UNIX time."""
-        body = {"schema": "servoid.link_status/1", "vehicle": vehicle, "time": time.time(), **counters}
-        key = link_status_key(vehicle)
+    def publish_link_status(self, status: LinkStatus, **extra) -> None:
+        """Put ``servoid/<vehicle>/link/status``: the status JSON with the UNIX ``time`` (and ``extra`` fields)."""
+        key = link_status_key(status.vehicle)
         pub = self._publishers.get(key)
         if pub is None:
             pub = self._session.declare_publisher(key, encoding=zenoh.Encoding.APPLICATION_JSON,
                                                   congestion_control=zenoh.CongestionControl.BLOCK,
                                                   priority=zenoh.Priority.DATA_HIGH)
             self._publishers[key] = pub
-        pub.put(json.dumps(body, allow_nan=False))
+        pub.put(status.to_json(time=time.time(), **extra))
 
     def close(self) -> None:
         for pub in self._publishers.values():
             pub.undeclare()
         self._publishers.clear()
         self._token.undeclare()
+
+
+def describe_publishing(prog: str, actuators: Iterable[ActuatorMapping], zconf: zenoh.Config,
+                        driver_id: str) -> list[str]:
+    """Start-up lines of a driver: what is published where (one line per key, then the session)."""
+    actuators = list(actuators)
+    lines = []
+    for m in actuators:
+        sel = " | ".join(f"{role} {', '.join(x.text for x in getattr(m, role))}" for role in ("r", "u", "y"))
+        lines.append(f"{prog}: publishing {samples_key(m.vehicle, m.name)} at {m.rate_hz:g} Hz ({sel})")
+    for v in sorted({m.vehicle for m in actuators}):
+        lines.append(f"{prog}: publishing {link_status_key(v)} every 1 s")
+    mode = json.loads(zconf.get_json("mode") or "null") or "peer"
+    connect = json.loads(zconf.get_json("connect/endpoints") or "[]")
+    listen = json.loads(zconf.get_json("listen/endpoints") or "[]")
+    where = ", ".join([f"connect {e}" for e in connect] + [f"listen {e}" for e in listen]) or "no endpoints"
+    lines.append(f"{prog}: zenoh {mode} ({where}), liveliness {liveliness_key('driver', driver_id)}")
+    return lines

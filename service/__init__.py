@@ -1,7 +1,9 @@
-"""servoid.service — the identification service: zenoh in and out, rerun recording.
+"""servoid.service — the identification service: sample batches in from zenoh, models out, rerun recording.
 
-Modules: :mod:`.pipeline` (pure streaming identification), :mod:`.sliding` (exact window
-correlations), :mod:`.state` (persisted models), :mod:`.config` and :mod:`.app` (``servoid
-serve``), :mod:`.viz` (the service's rerun recording; :mod:`.paper_viz` records the paper study), :mod:`.watch` (``servoid watch``), :mod:`.topics`.
-Importing the package imports neither zenoh nor rerun.
+What lives here: streaming identification without I/O (:mod:`.pipeline`), persisted models
+(:mod:`.state`), ``servoid serve`` options and process (:mod:`.config`, :mod:`.app`), the service's
+rerun recording (:mod:`.viz`) and ``servoid watch`` (:mod:`.watch`).
+
+May import: :mod:`servoid.core` and :mod:`servoid.edge`; never drivers or sim. Importing the package
+imports neither zenoh nor rerun.
 """

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import json
 import logging
-import signal
 import sys
 import threading
 import time
@@ -32,14 +31,16 @@ from typing import TextIO
 
 import zenoh
 
-from servoid.core.errors import DataShapeError
-from servoid.edge.bus import BusConfigError, make_config
+from servoid.core.errors import DataShapeError, UsageError
+from servoid.core.model import model_json
+from servoid.core.wire import (MODEL_KEYS, DecodeError, SampleBatch, StreamStatus, liveliness_key, model_key,
+                               parse_stream_key, samples_key, status_key)
+from servoid.edge.bus import make_config
+from servoid.edge.cli import stop_on_signals, usage_failure
 
-from .config import ConfigError, ServeConfig, from_args
-from .pipeline import ModelUpdate, Pipeline, StreamStatus
-from .state import ModelStore, StateError
-from .topics import (MODEL_KEYS, DecodeError, SampleBatch, liveliness_key, model_key, parse_stream_key, samples_key,
-                     status_key)
+from servoid.service.config import ServeConfig, from_args
+from servoid.service.pipeline import ModelUpdate, Pipeline
+from servoid.service.state import ModelStore, StateError
 
 log = logging.getLogger(__name__)
 
@@ -115,17 +116,6 @@ class _ModelTable:
 
     def __len__(self) -> int:
         return len(self._rows)
-
-
-def model_json(update: ModelUpdate, **extra) -> str:
-    """The published model object; a non-finite diagnostic never makes a model unpublishable."""
-    obj = update.to_dict(**extra)
-    try:
-        return json.dumps(obj, allow_nan=False)
-    except ValueError:
-        obj["fit"] = {k: v for k, v in obj.get("fit", {}).items() if v == v and abs(v) != float("inf")}
-        obj.pop("info", None)
-        return json.dumps(obj, allow_nan=False)
 
 
 class Service:
@@ -211,10 +201,10 @@ class Service:
         if cfg.rrd is None and cfg.rerun_connect is None:
             self._say("recording: off (no --rrd / --rerun-connect)")
             return
-        from . import viz
+        from servoid.service import viz
 
         try:
-            rec = viz.open_recording(rrd=cfg.rrd, connect_url=cfg.rerun_connect,
+            rec = viz.open_service_recording(rrd=cfg.rrd, connect_url=cfg.rerun_connect,
                                      recording_id=f"{cfg.service_id}-{int(time.time())}")
             self.recorder = viz.Recorder(rec, display_hz=cfg.display_hz, streams=list(cfg.actuators))
         except (viz.RecordingError, OSError, ValueError) as exc:
@@ -322,7 +312,7 @@ class Service:
 
     def _publish_model(self, update: ModelUpdate) -> str:
         key = model_key(update.vehicle, update.actuator)
-        body = model_json(update, identified_at=time.time(), service=self.config.service_id)
+        body = model_json(update.to_dict(identified_at=time.time(), service=self.config.service_id))
         self.latest.set(key, body)
         if update.model.ok:
             self.latest_ok.set(key, body)
@@ -398,8 +388,8 @@ def run_service(config: ServeConfig, stop: threading.Event, *, ready: threading.
     try:
         with Service(config, out=out, err=err) as service:
             service.run(stop, ready)
-    except BusConfigError as exc:
-        print(f"{PROG}: {exc}", file=err, flush=True)
+    except UsageError as exc:  # a zenoh config file servoid will not use
+        print(f"{PROG}: error: {exc}", file=err, flush=True)
         return 2
     except zenoh.ZError as exc:
         print(f"{PROG}: cannot open the zenoh session: {exc}", file=err, flush=True)
@@ -412,17 +402,11 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING, format=f"{PROG}: %(levelname)s: %(message)s")
     try:
         config = from_args(argv)
-    except ConfigError as exc:
-        print(f"{PROG}: {exc}", file=sys.stderr)
-        return 2
+    except UsageError as exc:
+        return usage_failure(PROG, exc)
     stop = threading.Event()
-
-    def request_stop(signum, frame) -> None:
-        stop.set()
-
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, request_stop)
-    return run_service(config, stop)
+    with stop_on_signals(stop):
+        return run_service(config, stop)
 
 
 if __name__ == "__main__":

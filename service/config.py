@@ -23,26 +23,24 @@ from __future__ import annotations
 import argparse
 import math
 import os
-import re
 import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
-from urllib.parse import urlparse
 
-from servoid.core.errors import DataShapeError
+from servoid.core.errors import DataShapeError, UsageError
 from servoid.core.trust import IdentifyOptions
-from servoid.core.wire import check_name
-from servoid.edge.bus import DEFAULT_ENDPOINT, BusConfigError, check_loopback
+from servoid.core.wire import SAMPLES_KEYS, check_name
+from servoid.edge.cli import CommandParser
+from servoid.edge.bus import DEFAULT_ENDPOINT
+from servoid.edge.net import loopback_url, loopback_zenoh_endpoint
 
-from .pipeline import PipelineConfig
-from .topics import SAMPLES_KEYS
+from servoid.service.pipeline import PipelineConfig
 
 DEFAULT_KEYS = "servoid/**"
-_LOOPBACK_HOSTS = {"127.0.0.1", "localhost", "::1"}
 
 
-class ConfigError(ValueError):
+class ConfigError(UsageError):
     """Options that do not make a usable service (exit status 2, one line on stderr)."""
 
 
@@ -77,18 +75,15 @@ class ServeConfig:
     actuators: tuple[tuple[str, str], ...] = ()
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str):
-        raise ConfigError(message)
-
-
 def parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="servoid serve", description="Identification service on zenoh: sample batches in, "
+    p = CommandParser(prog="servoid serve", description="Identification service on zenoh: sample batches in, "
                 "models out (put + queryable), status, rerun recording.")
     p.add_argument("--config", type=Path, metavar="FILE.toml", help="TOML options ([serve], [[actuator]])")
     p.add_argument("--keys", metavar="KEYEXPR", help=f"sample streams to serve [{DEFAULT_KEYS}]")
-    p.add_argument("--listen", action="append", metavar="EP", help=f"zenoh endpoint to listen on [{DEFAULT_ENDPOINT}]")
-    p.add_argument("--connect", action="append", metavar="EP", help="zenoh endpoint to connect to (a router)")
+    p.add_argument("--listen", "--zenoh-listen", dest="listen", action="append", metavar="EP",
+                   help=f"zenoh endpoint to listen on (repeatable) [{DEFAULT_ENDPOINT}]")
+    p.add_argument("--connect", "--zenoh-connect", dest="connect", action="append", metavar="EP",
+                   help="zenoh endpoint to connect to, e.g. a router (repeatable)")
     p.add_argument("--zenoh-config", type=Path, metavar="FILE", help="standard zenoh JSON5 config")
     p.add_argument("--window-s", type=float, metavar="S", help="sliding window [s of vehicle time] [20]")
     p.add_argument("--update-s", type=float, metavar="S", help="re-identify every S s of vehicle time [1]")
@@ -184,14 +179,6 @@ def _check_keys(keys: str) -> str:
     return str(expr)
 
 
-def _check_rerun_url(url: str) -> str:
-    host = urlparse(url).hostname
-    if host not in _LOOPBACK_HOSTS:
-        raise ConfigError(f"--rerun-connect {url!r} refused: use a loopback viewer, "
-                          "e.g. rerun+http://127.0.0.1:9876/proxy")
-    return url
-
-
 def _positive(name: str, value: float | None) -> None:
     if value is not None and not (math.isfinite(value) and value > 0):
         raise ConfigError(f"--{name.replace('_', '-')} must be positive, got {value}")
@@ -231,19 +218,21 @@ def from_args(argv: list[str] | None = None) -> ServeConfig:
     except DataShapeError as exc:
         raise ConfigError(str(exc)) from None
     try:
-        listen = tuple(check_loopback(e) for e in opts.get("listen", [] if opts.get("zenoh_config") else
+        listen = tuple(loopback_zenoh_endpoint(e) for e in opts.get("listen", [] if opts.get("zenoh_config") else
                                                            [DEFAULT_ENDPOINT]))
-        connect = tuple(check_loopback(e) for e in opts.get("connect", []))
-    except BusConfigError as exc:
+        connect = tuple(loopback_zenoh_endpoint(e) for e in opts.get("connect", []))
+    except UsageError as exc:
         raise ConfigError(str(exc)) from None
     service_id = opts.get("service_id", f"serve-{os.getpid()}")
-    if not re.fullmatch(r"[A-Za-z0-9_\-]{1,64}", str(service_id)):
-        raise ConfigError(f"--id {service_id!r} must be 1-64 characters of [A-Za-z0-9_-]")
+    try:
+        check_name(str(service_id), "--id")
+    except DataShapeError as exc:
+        raise ConfigError(str(exc)) from None
     url = opts.get("rerun_connect")
     return ServeConfig(
         keys=_check_keys(str(opts.get("keys", DEFAULT_KEYS))), listen=listen, connect=connect,
         zenoh_config=opts.get("zenoh_config"), pipeline=pipeline,
-        rrd=opts.get("rrd"), rerun_connect=None if url is None else _check_rerun_url(url),
+        rrd=opts.get("rrd"), rerun_connect=None if url is None else loopback_url(url, '--rerun-connect'),
         state_dir=opts.get("state_dir"), service_id=str(service_id),
         queue_size=int(opts.get("queue_size", 4096)), display_hz=float(opts.get("display_hz", 100.0)),
         actuators=tuple(names),

@@ -10,7 +10,7 @@ Rules
   is re-identified on the window that ends with that block, so windows do not depend on how the
   driver cut its batches.
 * **Window.** Either sliding (the last ``⌈window_s / update_s⌉`` blocks, exactly — see
-  :mod:`servoid.service.sliding`) or exponential forgetting ``λ`` per sample. The sums are kept per
+  :mod:`servoid.core.windows`) or exponential forgetting ``λ`` per sample. The sums are kept per
   sub-block (at least 20 per window) for the block resampling of the judgement and the band.
 * **Identification** (:func:`servoid.core.trust.identify_window`): the data are judged, and the
   horizon and order chosen by held-out prediction over the window's blocks, on the first update
@@ -34,11 +34,10 @@ import numpy as np
 from servoid.core.errors import DataShapeError, ServoIdError
 from servoid.core.model import Model, Structure
 from servoid.core.trust import DEFAULT_TRUST, IdentifyOptions, TrustConfig, identify_window
-from servoid.core.wire import SampleBatch
+from servoid.core.wire import SampleBatch, StreamStatus
 
-from .sliding import ForgettingWindow, LagWindow, SlidingWindow, Snapshot, sub_blocks
+from servoid.core.windows import ForgettingWindow, LagWindow, SlidingWindow, Snapshot, sub_blocks
 
-STATUS_SCHEMA = "servoid.status/1"
 #: Samples whose spacing differs from ``1/rate_hz`` by more than this fraction of it are a gap.
 GAP_TOLERANCE = 0.5
 
@@ -165,33 +164,6 @@ class StreamCounters:
     models: int = 0
 
 
-@dataclass(frozen=True, slots=True)
-class StreamStatus:
-    """Health of one stream, as published on ``servoid/<vehicle>/<actuator>/status``."""
-
-    vehicle: str
-    actuator: str
-    rate_hz: float
-    mode: str
-    counters: dict[str, int]
-    last_sample_time: float | None
-    last_batch_host: float | None
-    last_update_host: float | None
-    last_update_time: float | None
-    model_status: str | None
-    model_message: str
-    window: dict[str, Any] | None
-
-    def to_dict(self, **extra) -> dict[str, Any]:
-        out = {"schema": STATUS_SCHEMA, "vehicle": self.vehicle, "actuator": self.actuator,
-               "rate_hz": self.rate_hz, "mode": self.mode, **self.counters,
-               "last_sample_time": self.last_sample_time, "last_batch_host": self.last_batch_host,
-               "last_update_host": self.last_update_host, "last_update_time": self.last_update_time,
-               "model_status": self.model_status, "model_message": self.model_message, "window": self.window}
-        out.update(extra)
-        return out
-
-
 @dataclass(frozen=True, slots=True, eq=False)
 class BatchResult:
     """What one batch produced: zero or more model updates; ``accepted`` is false when the batch was
@@ -216,7 +188,7 @@ class _Stream:
 
     def __init__(self, batch: SampleBatch, config: PipelineConfig):
         self.vehicle, self.actuator = batch.vehicle, batch.actuator
-        self.shape = (batch.r.shape[1], batch.u.shape[1], batch.y.shape[1])
+        self.shape = batch.channels
         self.rate_hz = batch.rate_hz
         self.ts_us = 1e6 / batch.rate_hz
         self.config = config
@@ -241,7 +213,7 @@ class _Stream:
         self.last_update: ModelUpdate | None = None
 
     def accepts(self, batch: SampleBatch) -> bool:
-        return (batch.r.shape[1], batch.u.shape[1], batch.y.shape[1]) == self.shape and batch.rate_hz == self.rate_hz
+        return batch.channels == self.shape and batch.rate_hz == self.rate_hz
 
     # --- batch intake ------------------------------------------------------------------------
     def feed(self, batch: SampleBatch, now: float) -> list[ModelUpdate]:
@@ -261,7 +233,7 @@ class _Stream:
         if len(t) == 0:
             return []
         c.samples += len(t)
-        models = self._take_rows(np.hstack([batch.r, batch.u, batch.y]), t, steps, now)
+        models = self._take_rows(batch.values, t, steps, now)
         self.last_t = int(t[-1])
         # The block is complete when the next sample would fall in the next one (1 µs: grid rounding).
         if not self.closed and self.last_t + self.ts_us >= (self.block + 1) * self.update_us - 1.0:
@@ -392,7 +364,7 @@ class Pipeline:
     >>> p = Pipeline(PipelineConfig(window_s=2.0, update_s=1.0))
     >>> rng = np.random.default_rng(0)
     >>> t = np.arange(250) * 5000                       # 200 Hz, 1.25 s
-    >>> b = SampleBatch("uav1", "roll", 0, 0, 200.0, t, *rng.standard_normal((3, 250)))
+    >>> b = SampleBatch.of("uav1", "roll", 0, 0, 200.0, t, *rng.standard_normal((3, 250)))
     >>> [m.window.samples for m in p.on_batch(b, now=0.0).models]   # block [0, 1) s complete
     [200]
     """

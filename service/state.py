@@ -18,7 +18,7 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
-from servoid.core.errors import DataShapeError
+from servoid.core.errors import DataShapeError, ResourceError
 from servoid.core.model import Model
 from servoid.core.wire import check_name
 
@@ -28,7 +28,7 @@ LATEST_SUFFIX = ".json"
 OK_SUFFIX = ".ok.json"
 
 
-class StateError(OSError):
+class StateError(ResourceError):
     """The state directory cannot be used (not creatable, not writable)."""
 
 

@@ -1,7 +1,7 @@
-"""The rerun recording of a service run (rerun calls live only in servoid.service: here and in paper_viz).
+"""The rerun recording of a service run (plot builders shared with the paper study: :mod:`servoid.edge.recording`).
 
 One explicit :class:`rerun.RecordingStream` per run (never the global one). Entity paths per
-actuator, under ``/<vehicle>/<actuator>/`` (design.md):
+actuator, under ``/<vehicle>/<actuator>/`` (docs/contracts.md):
 
 =================================  ===================================================================
 ``signals/{r,u,y}``                 samples decimated for display (:func:`display_rows`; identification
@@ -24,26 +24,24 @@ window's end. Bode and pole views show the model at the time cursor (latest-at).
 
 from __future__ import annotations
 
-import os
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
 
-os.environ.setdefault("CI", "1")  # rerun analytics off (ecosystem.md §4.4)
-os.environ.setdefault("TELEMETRY_ENABLED", "false")
+import numpy as np
 
-import logging  # noqa: E402
-import math  # noqa: E402
-import time  # noqa: E402
-from dataclasses import dataclass, field  # noqa: E402
-from pathlib import Path  # noqa: E402
+from servoid.core.lti import pole_summary
+from servoid.core.trust import frequency_grid_log
+from servoid.core.wire import SampleBatch
+from servoid.edge.recording import (RecordingError, log_bode_part, log_unit_circle, open_recording, pole_points, rr,
+                                    rrb, unit_circle_bounds)
 
-import numpy as np  # noqa: E402
-import rerun as rr  # noqa: E402
-import rerun.blueprint as rrb  # noqa: E402
+from servoid.service.pipeline import ModelUpdate
 
-from servoid.core.lti import pole_summary  # noqa: E402
-from servoid.core.trust import frequency_grid_log  # noqa: E402
-from servoid.core.wire import SampleBatch  # noqa: E402
-
-from .pipeline import ModelUpdate  # noqa: E402
+__all__ = ["APPLICATION_ID", "TIMELINE", "Recorder", "RecordingError", "blueprint", "bode_curves", "display_rows",
+           "log_model", "open_service_recording"]
 
 log = logging.getLogger(__name__)
 
@@ -60,10 +58,6 @@ MAX_BUFFERED_ROWS = 20_000
 LIVE_BLUEPRINT_MAX = 16
 #: Actuators whose every model gets the Bode plot and singular values (see :meth:`Recorder.on_model`).
 DETAIL_STREAMS = 16
-
-
-class RecordingError(OSError):
-    """The recording cannot be written where asked."""
 
 
 def base_path(vehicle: str, actuator: str) -> str:
@@ -87,7 +81,7 @@ def param_path(vehicle: str, actuator: str, name: str) -> str:
 def actuator_layout(vehicle: str, actuator: str) -> rrb.Container:
     """One tab: signals and parameter trends on top, poles, Bode and singular values below."""
     params = [rrb.TimeSeriesView(origin=param_path(vehicle, actuator, p), name=p) for p in PARAMS[:3]]
-    unit = rrb.VisualBounds2D(x_range=[-1.15, 1.15], y_range=[-1.15, 1.15])
+    unit = unit_circle_bounds()
     return rrb.Vertical(
         rrb.Horizontal(
             rrb.TimeSeriesView(origin=f"{base_path(vehicle, actuator)}/signals", name="signals r, u, y"),
@@ -137,11 +131,7 @@ def log_stream_styles(rec: rr.RecordingStream, vehicle: str, actuator: str, chan
         names = [name] if k == 1 else [f"{name}{i + 1}" for i in range(k)]
         rec.log(signal_path(vehicle, actuator, name),
                 rr.SeriesLines(names=names, colors=[SIGNAL_COLORS[name]] * k, widths=[1.0] * k), static=True)
-    angle = np.linspace(0.0, 2 * np.pi, 181)
-    circle = np.column_stack([np.cos(angle), np.sin(angle)])
-    axes = [np.array([[-1.1, 0.0], [1.1, 0.0]]), np.array([[0.0, -1.1], [0.0, 1.1]])]
-    rec.log(model_path(vehicle, actuator, "poles/unit_circle"),
-            rr.LineStrips2D([circle, *axes], colors=[(150, 150, 150)], radii=0.003), static=True)
+    log_unit_circle(rec, model_path(vehicle, actuator, "poles/unit_circle"))
     rec.log(model_path(vehicle, actuator, "fit"), rr.SeriesLines(names="held-out fit [%]"), static=True)
 
 
@@ -192,8 +182,7 @@ def log_model(rec: rr.RecordingStream, update: ModelUpdate, *, detail: bool = Tr
     if model.order == 0:
         rec.log(model_path(v, a, "poles"), rr.Points2D(np.zeros((0, 2))))
         return
-    poles = model.poles()
-    rec.log(model_path(v, a, "poles"), rr.Points2D(np.column_stack([poles.real, poles.imag]), radii=0.025,
+    rec.log(model_path(v, a, "poles"), rr.Points2D(pole_points(model.poles()), radii=0.025,
                                                    colors=[(230, 60, 60) if model.ok else (150, 150, 150)]))
     if detail:
         _log_bode(rec, v, a, model)
@@ -211,66 +200,17 @@ def log_model(rec: rr.RecordingStream, update: ModelUpdate, *, detail: bool = Tr
                 rec.log(param_path(v, a, name), rr.Scalars(value))
 
 
-#: Bode views: magnitude shown down to this many dB below the curve's peak; phase scaled so that 90°
-#: span 20 view units (the 2-D view keeps its aspect: a decade is 20 units wide).
-BODE_DEPTH_DB = 60.0
-PHASE_SCALE = 20.0 / 90.0
-
-
-def bode_grid(x_range: tuple[float, float], y_range: tuple[float, float], y_step: float, y_unit: str,
-              y_scale: float = 1.0) -> tuple[list[np.ndarray], np.ndarray, list[str]]:
-    """Grid lines and labels of a Bode plot in the view's coordinates (x = 20·log10 f, y = −value·scale: a
-    2-D view's y axis points down): a vertical line per decade, a horizontal one every ``y_step``."""
-    x0, x1 = x_range
-    y0, y1 = y_range
-    strips, points, labels = [], [], []
-    for decade in range(math.floor(x0 / 20), math.ceil(x1 / 20) + 1):
-        x = 20.0 * decade
-        if x0 - 1e-9 <= x <= x1 + 1e-9:
-            strips.append(np.array([[x, -y1 * y_scale], [x, -y0 * y_scale]]))
-            points.append([x, -y0 * y_scale])
-            labels.append(f"{10.0 ** decade:g} Hz")
-    for k in range(math.ceil(y0 / y_step), math.floor(y1 / y_step) + 1):
-        y = k * y_step
-        strips.append(np.array([[x0, -y * y_scale], [x1, -y * y_scale]]))
-        points.append([x0, -y * y_scale])
-        labels.append(f"{y:g} {y_unit}")
-    return strips, np.array(points, dtype=float).reshape(-1, 2), labels
-
-
 def _log_bode(rec: rr.RecordingStream, v: str, a: str, model) -> None:
     freqs, mag, phase, band = bode_curves(model)
-    x = 20 * np.log10(freqs)  # a decade spans as much as 20 dB: the curves keep their shape in a 2-D view
     colour = (40, 120, 230) if model.ok else (150, 150, 150)
-    dim = tuple(int(0.45 * c + 0.55 * 255) for c in colour)
     siso = mag.shape[1:] == (1, 1)
     for i in range(mag.shape[1]):
         for j in range(mag.shape[2]):
             child = "" if siso else f"/y{i + 1}_u{j + 1}"
-            for part, curve, lo_hi, step, unit, scale in (("magnitude_db", mag, (0, 1), 20.0, "dB", 1.0),
-                                                          ("phase_deg", phase, (2, 3), 90.0, "°", PHASE_SCALE)):
-                path = model_path(v, a, f"bode/{part}{child}")
-                c = curve[:, i, j]
-                finite = c[np.isfinite(c)]
-                if part == "magnitude_db":  # from the peak down to BODE_DEPTH_DB below it (the roll-off is bias)
-                    top = float(finite.max()) if finite.size else 0.0
-                    y_range = (top - BODE_DEPTH_DB, top + 10.0)
-                else:
-                    y_range = (float(finite.min()) - 20.0, float(finite.max()) + 20.0) if finite.size else (-180, 0)
-
-                def clip(values):
-                    return -np.clip(values, *y_range) * scale
-
-                strips, points, labels = bode_grid((float(x[0]), float(x[-1])), y_range, step, unit, scale)
-                rec.log(f"{path}/grid", rr.LineStrips2D(strips, colors=[(70, 70, 70)], radii=0.15))
-                rec.log(f"{path}/grid/labels", rr.Points2D(points, labels=labels, radii=0.0, colors=[(160, 160, 160)],
-                                                          show_labels=True))
-                rec.log(path, rr.LineStrips2D([np.column_stack([x, clip(c)])], colors=[colour], radii=0.6))
-                if band is not None:
-                    strips = [np.column_stack([x, clip(band[k][:, i, j])]) for k in lo_hi]
-                    rec.log(f"{path}/band", rr.LineStrips2D(strips, colors=[dim], radii=0.4))
-                else:
-                    rec.log(f"{path}/band", rr.Clear(recursive=False))
+            for part, curve, edges in (("magnitude", mag, (0, 1)), ("phase", phase, (2, 3))):
+                path = model_path(v, a, f"bode/{part}_{'db' if part == 'magnitude' else 'deg'}{child}")
+                lo_hi = None if band is None else tuple(band[k][:, i, j] for k in edges)
+                log_bode_part(rec, path, freqs, curve[:, i, j], part=part, band=lo_hi, colour=colour)
 
 
 # --- the recorder used by the service -------------------------------------------------------------
@@ -281,27 +221,9 @@ class _SignalBuffer:
     count: int = 0
 
 
-def check_writable(path: Path) -> Path:
-    """Fail early (and clearly) when ``path`` cannot be created: rerun's file sink fails later, in a thread."""
-    path = Path(path)
-    try:
-        with open(path, "ab"):
-            pass
-    except OSError as exc:
-        raise RecordingError(f"cannot write recording {path}: {exc.strerror or exc}") from None
-    return path
-
-
-def open_recording(*, rrd: Path | None, connect_url: str | None, recording_id: str) -> rr.RecordingStream:
-    """A recording stream to a ``.rrd`` file and/or a viewer (``rerun+http://127.0.0.1:9876/proxy``)."""
-    rec = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id)
-    sinks = []
-    if rrd is not None:
-        sinks.append(rr.FileSink(str(check_writable(rrd))))
-    if connect_url is not None:
-        sinks.append(rr.GrpcSink(connect_url))
-    rec.set_sinks(*sinks)
-    return rec
+def open_service_recording(*, rrd: Path | None, connect_url: str | None, recording_id: str) -> rr.RecordingStream:
+    """The service run's recording stream, to a ``.rrd`` file and/or a viewer."""
+    return open_recording(APPLICATION_ID, recording_id, rrd=rrd, connect_url=connect_url)
 
 
 class Recorder:

@@ -8,9 +8,7 @@ redraws every ``--refresh`` seconds. ``--once`` prints one table from the ``get`
 
 from __future__ import annotations
 
-import argparse
 import json
-import signal
 import sys
 import threading
 import time
@@ -20,11 +18,12 @@ from typing import Any, TextIO
 import numpy as np
 import zenoh
 
-from servoid.core.errors import DataShapeError
+from servoid.core.errors import DataShapeError, UsageError
 from servoid.core.lti import PoleSummary, pole_summary
 from servoid.core.model import Model
 from servoid.core.wire import parse_stream_key
-from servoid.edge.bus import BusConfigError, add_bus_arguments, config_from_args
+from servoid.edge.bus import add_bus_arguments, config_from_args
+from servoid.edge.cli import CommandParser, stop_on_signals, usage_failure
 
 PROG = "servoid watch"
 COLUMNS = ("ACTUATOR", "STATUS", "ORDER", "DOMINANT POLES", "95 % BAND", "HELD-OUT FIT %", "WINDOW [s]", "AGE [s]",
@@ -44,28 +43,22 @@ class WatchConfig:
     refresh_s: float
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str):
-        self.exit(2, f"{self.prog}: {message}\n")
-
-
 def from_args(argv: list[str] | None = None) -> WatchConfig:
-    p = _Parser(prog=PROG, description="Live table of every actuator's latest model.")
-    add_bus_arguments(p)
+    """Parse and check the command line (:class:`UsageError` names the bad argument)."""
+    p = CommandParser(prog=PROG, description="Live table of every actuator's latest model.")
+    add_bus_arguments(p, short_flags=True)
     p.add_argument("--keys", default="servoid/**", metavar="KEYEXPR", help="actuators to show [servoid/**]")
     p.add_argument("--once", action="store_true", help="print one table (from get) and exit")
     p.add_argument("--timeout", type=float, default=2.0, metavar="S", help="get timeout [2]")
     p.add_argument("--refresh", type=float, default=1.0, metavar="S", help="redraw period [1]")
     a = p.parse_args(argv)
     if not (a.timeout > 0 and a.refresh > 0):
-        p.error("--timeout and --refresh must be positive")
+        raise UsageError("--timeout and --refresh must be positive")
+    zconf = config_from_args(a, mode="client")
     try:
-        zconf = config_from_args(a, mode="client")
         zenoh.KeyExpr(a.keys)
-    except BusConfigError as exc:
-        p.error(str(exc))
     except zenoh.ZError as exc:
-        p.error(f"--keys {a.keys!r}: {exc}")
+        raise UsageError(f"--keys {a.keys!r}: {exc}") from None
     return WatchConfig(zconf, a.keys, a.once, a.timeout, a.refresh)
 
 
@@ -187,12 +180,14 @@ def run_watch(config: WatchConfig, stop: threading.Event, *, out: TextIO = sys.s
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``servoid watch``."""
-    config = from_args(argv)
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda signum, frame: stop.set())
     try:
-        return run_watch(config, stop)
+        config = from_args(argv)
+    except UsageError as exc:
+        return usage_failure(PROG, exc)
+    stop = threading.Event()
+    try:
+        with stop_on_signals(stop):
+            return run_watch(config, stop)
     except zenoh.ZError as exc:
         print(f"{PROG}: cannot reach the bus: {exc}", file=sys.stderr)
         return 1

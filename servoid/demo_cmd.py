@@ -13,7 +13,6 @@ method and with open-loop PO-MOESP, and show the closed-loop bias the method rem
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import signal
@@ -30,13 +29,10 @@ import numpy as np
 from servoid.core import Model, frequency_response_error, identify
 from servoid.core.trust import band_coverage
 from servoid.core.lti import pole_spreads
+from servoid.edge.cli import CommandParser, parse_command, usage_failure
 
+PROG = "servoid demo"
 SERVICE_START_TIMEOUT_S = 30.0
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str):
-        self.exit(2, f"{self.prog}: {message}\n")
 
 
 @dataclass(frozen=True, slots=True)
@@ -50,8 +46,9 @@ class DemoArgs:
     keep: Path | None
 
     @classmethod
-    def from_args(cls, argv: list[str] | None) -> "DemoArgs":
-        p = _Parser(prog="servoid demo", description=__doc__.splitlines()[0])
+    def from_args(cls, argv: list[str] | None) -> "DemoArgs | int":
+        """The arguments, or the exit status after a usage error or ``--help``."""
+        p = CommandParser(prog=PROG, description=__doc__.splitlines()[0])
         p.add_argument("--duration", type=float, default=60.0, help="simulated flight time [s] [60]")
         p.add_argument("--rrd", type=Path, default=Path("servoid-demo.rrd"), help="rerun recording [servoid-demo.rrd]")
         p.add_argument("--source", choices=("mavlink", "can", "both"), default="mavlink",
@@ -61,11 +58,13 @@ class DemoArgs:
         p.add_argument("--offline", action="store_true", help="no processes: simulate and identify in-process")
         p.add_argument("--keep", type=Path, default=None, metavar="DIR",
                        help="keep the run's files (truth, mappings, logs) in DIR")
-        a = p.parse_args(argv)
+        a = parse_command(p, argv)
+        if isinstance(a, int):
+            return a
         if a.duration < 5:
-            p.error(f"--duration must be at least 5 s, got {a.duration}")
+            return usage_failure(PROG, f"--duration must be at least 5 s, got {a.duration}")
         if a.speed <= 0:
-            p.error(f"--speed must be positive, got {a.speed}")
+            return usage_failure(PROG, f"--speed must be positive, got {a.speed}")
         return cls(a.duration, a.rrd, a.source, a.speed, a.seed, a.offline, a.keep)
 
 
@@ -320,5 +319,7 @@ def run_offline(args: DemoArgs) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     args = DemoArgs.from_args(argv)
+    if isinstance(args, int):
+        return args
     return run_offline(args) if args.offline else run_online(args)
 

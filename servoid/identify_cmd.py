@@ -7,7 +7,6 @@ Exit status: 0 with an ``ok`` model; 2 for bad input or a model whose status is 
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -15,16 +14,13 @@ from pathlib import Path
 from servoid.core import METHODS, DataShapeError, Model, Signals, frequency_response_error, identify
 from servoid.core.identify import correlation_fit
 from servoid.core.lti import pole_distance, pole_spreads
+from servoid.core.model import model_json
 from servoid.core.trust import band_coverage
 
-from .datafile import DataFileError, load_signals
+from servoid.edge.cli import CommandParser, parse_command, usage_failure
+from servoid.edge.files import DataFileError, load_signals
 
-
-class _Parser(argparse.ArgumentParser):
-    """argparse that reports errors as one line with exit status 2 (its own default is also 2)."""
-
-    def error(self, message: str):
-        self.exit(2, f"{self.prog}: {message}\n")
+PROG = "servoid identify"
 
 
 def _names(text: str) -> list[str]:
@@ -88,8 +84,9 @@ class IdentifyArgs:
     window: tuple[float, float] | None = None
 
     @classmethod
-    def from_args(cls, argv: list[str] | None) -> "IdentifyArgs":
-        p = _Parser(prog="servoid identify", description=__doc__.splitlines()[0])
+    def from_args(cls, argv: list[str] | None) -> "IdentifyArgs | int":
+        """The arguments, or the exit status after a usage error or ``--help``."""
+        p = CommandParser(prog=PROG, description=__doc__.splitlines()[0])
         p.add_argument("file", type=Path, help=".csv (header row), .npz, or a recorded log (.tlog, CAN .log/.asc/.blf) with --mapping")
         p.add_argument("--r", type=_names, default=["r"], help="exogenous excitation column(s) [r]")
         p.add_argument("--u", type=_names, default=["u"], help="plant input column(s) [u]")
@@ -109,7 +106,9 @@ class IdentifyArgs:
                        help="use only this part of the data [s from the first sample; gaps not counted]")
         p.add_argument("--actuator", default=None, metavar="VEHICLE/NAME",
                        help="which mapped actuator of a recorded log (default: the mapping's first)")
-        a = p.parse_args(argv)
+        a = parse_command(p, argv)
+        if isinstance(a, int):
+            return a
         return cls(a.file, a.r, a.u, a.y, a.ts, a.order, a.horizon, a.method, a.mapping, a.json,
                    a.estimate_d, a.holdout, a.truth, a.actuator, a.window)
 
@@ -121,7 +120,7 @@ def _load(args: IdentifyArgs) -> Signals:
     if args.file.suffix.lower() in LOG_SUFFIXES:
         if args.mapping is None:
             raise DataFileError(f"{args.file}: a recorded log needs --mapping MAPPING.toml")
-        from servoid.drivers.offline import load_log_signals  # MAVLink / CAN stay behind this import
+        from servoid.drivers.files.offline import load_log_signals  # MAVLink / CAN stay behind this import
 
         return load_log_signals(args.file, args.mapping, args.actuator)
     if args.actuator is not None:
@@ -204,16 +203,17 @@ def _report(model: Model, comparison: dict, args: IdentifyArgs) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     args = IdentifyArgs.from_args(argv)
+    if isinstance(args, int):
+        return args
     try:
         model, comparison = run(args)
     except (DataShapeError, DataFileError) as exc:
-        print(f"servoid identify: {exc}", file=sys.stderr)
-        return 2
+        return usage_failure(PROG, exc)
     if args.json:
         obj = model.to_dict()
         if comparison:
             obj["truth_comparison"] = comparison
-        print(json.dumps(obj, allow_nan=False))
+        print(model_json(obj))
     else:
         print(_report(model, comparison, args))
     if not model.ok:

@@ -6,16 +6,15 @@ the ``servoid.model/1`` schema.
 
 from __future__ import annotations
 
-import argparse
-import sys
 from pathlib import Path
 
 import numpy as np
 
-from servoid.datafile import write_csv
+from servoid.edge.cli import CommandParser, parse_command, usage_failure
+from servoid.edge.files import write_csv
 
-from .closed_loop import simulate_closed_loop
-from .plants import PLANTS, plant
+from servoid.sim.plants.closed_loop import simulate_closed_loop
+from servoid.sim.plants.registry import PLANTS, plant
 
 
 def dataset_columns(signals) -> dict[str, np.ndarray]:
@@ -30,13 +29,11 @@ def dataset_columns(signals) -> dict[str, np.ndarray]:
     return cols
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str):
-        self.exit(2, f"{self.prog}: {message}\n")
+PROG = "servoid sim dataset"
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = _Parser(prog="servoid sim dataset", description=__doc__.splitlines()[0])
+    p = CommandParser(prog=PROG, description=__doc__.splitlines()[0])
     p.add_argument("--plant", required=True, choices=sorted(PLANTS), help="plant name")
     p.add_argument("--samples", required=True, type=int, help="number of samples")
     p.add_argument("--seed", type=int, default=0, help="random seed [0]")
@@ -44,9 +41,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--truth", type=Path, default=None, help="write the true model JSON here")
     p.add_argument("--excite", choices=("r1", "r2", "both"), default=None,
                    help="where the excitation enters (default: the plant's own choice)")
-    a = p.parse_args(argv)
+    a = parse_command(p, argv)
+    if isinstance(a, int):
+        return a
     if a.samples < 1:
-        p.error(f"--samples must be >= 1, got {a.samples}")
+        return usage_failure(PROG, f"--samples must be >= 1, got {a.samples}")
     spec = plant(a.plant)
     data = simulate_closed_loop(spec, a.samples, np.random.default_rng(a.seed), excite=a.excite)
     cols = dataset_columns(data.signals)
@@ -58,8 +57,7 @@ def main(argv: list[str] | None = None) -> int:
         if a.truth is not None:
             a.truth.write_text(spec.truth.to_json() + "\n")
     except OSError as exc:
-        print(f"servoid sim dataset: cannot write: {exc}", file=sys.stderr)
-        return 2
+        return usage_failure(PROG, f"cannot write: {exc}")
     print(f"wrote {a.samples} samples of plant {spec.name!r} (ts {spec.ts:g} s, seed {a.seed}) to {a.out}"
           + (f"; truth to {a.truth}" if a.truth else ""))
     return 0

@@ -1,4 +1,4 @@
-"""``servoid identify`` and ``servoid sim dataset``: the CLI contracts of design.md."""
+"""``servoid identify`` and ``servoid sim dataset``: the CLI contracts of docs/contracts.md."""
 
 from __future__ import annotations
 
@@ -138,7 +138,7 @@ def test_unknown_command_and_help(capsys):
 
 def test_gap_in_time_column_becomes_a_segment(tmp_path, capsys):
     """A jump in ``t`` splits the data into segments instead of pairing samples across the gap."""
-    from servoid.datafile import load_signals
+    from servoid.edge.files import load_signals
 
     rows = ["t,r,u,y"] + [f"{0.01 * k + (5.0 if k >= 100 else 0.0)},{k % 7},{k % 5},{k % 3}" for k in range(200)]
     path = write(tmp_path / "gap.csv", "\n".join(rows) + "\n")

@@ -1,4 +1,4 @@
-"""The closed-loop baselines ``sopim``, ``simpca`` and ``pbsid`` (issue 6) on method.md's servo benchmark.
+"""The closed-loop baselines ``sopim``, ``simpca`` and ``pbsid`` (issue 6) on the servo benchmark of docs/method.md.
 
 Every dataset is simulated once per module (seeds 0..7) and every model identified once; the tests
 only read the shared results. Order 2, default options (``horizon = 10``; sopim/simpca past = 10,
@@ -18,7 +18,7 @@ Open loop (controller gain 0, u = r2 + input noise), medians at 5e3 / 2e4 / 8e4:
 0.138 / 0.059, simpca 0.216 / 0.132 / 0.077, pbsid 0.251 / 0.097 / 0.044 (corr 0.129 / 0.084 /
 0.051; PO-MOESP 0.65 / 0.63 / 0.63 — with order 2 it mixes the noise-model state into the plant).
 
-method.md's literal SOPIM/SIMPCA reconstruction (instruments past I/O only, ``instruments="past"``)
+the literal SOPIM/SIMPCA reconstruction of docs/method.md §8 (instruments past I/O only, ``instruments="past"``)
 is not consistent in closed loop: medians sopim 1.52 / 1.17 / 1.27, simpca 1.06 / 1.31 / 1.46 at
 5e3 / 2e4 / 8e4 (and 2–6 in open loop, where the nearly white input is unpredictable from its past).
 
@@ -40,7 +40,7 @@ from servoid.core.simpca import identify_simpca
 from servoid.core.sopim import (balanced_reduction, identify_sopim, innovation_order, window_index,
                                 window_r_factor)
 from servoid.sim import plant, simulate_closed_loop
-from servoid.sim.plants import Controller
+from servoid.sim.plants.specs import Controller
 
 SEEDS = range(8)
 SIZES = (5_000, 20_000, 80_000)
@@ -147,7 +147,7 @@ def test_sopim_and_simpca_with_excitation_instruments_are_consistent_in_closed_l
 
 @pytest.mark.parametrize("identifier", [identify_sopim, identify_simpca])
 def test_past_only_instruments_are_biased_in_closed_loop(closed, spec, identifier):
-    """method.md's literal reconstruction (W = [Y_p; U_p]) in closed loop: the projected input spans
+    """the literal reconstruction (docs/method.md §8) (W = [Y_p; U_p]) in closed loop: the projected input spans
     the predicted closed-loop state, so the plant state is projected away.
 
     Measured medians: sopim 1.52 (5e3) / 1.27 (8e4), simpca 1.07 / 1.51; every fit > 0.6.

@@ -1,9 +1,9 @@
-"""Closed-loop consistency on method.md's servo benchmark (the issue's headline acceptance test).
+"""Closed-loop consistency on the servo benchmark of docs/method.md (the issue's headline acceptance test).
 
 Every dataset (8 seeds x N in {5e3, 2e4, 8e4}) is simulated once per module and every model is
 identified once; the tests below only read the shared results.
 
-The plain fit (``trust=None``) at method.md's benchmark structure (order 2, horizon f = 10): the
+The plain fit (``trust=None``) at the benchmark structure of docs/method.md (order 2, horizon f = 10): the
 consistency of the method itself, seeds 0..7. Measured:
 
 =========  ====================  ==========================
@@ -14,7 +14,7 @@ N          corr median FR error  moesp median (min .. max)
 80 000     0.071                 1.22 (1.21 .. 1.22)
 =========  ====================  ==========================
 
-(method.md's reference implementation: 0.21 / 0.13 / 0.06; SIPPY MOESP ~1.1.)
+(docs/method.md §9: 0.21 / 0.13 / 0.06; SIPPY MOESP ~1.1.)
 """
 
 from __future__ import annotations
@@ -98,7 +98,7 @@ def test_estimated_d_on_a_strictly_proper_plant_stays_near_zero(data, spec):
 
 
 def test_correlation_fit_on_held_out_data(data, spec):
-    """Correlation fit (method.md step 7) on the second half of each N = 8e4 record.
+    """Correlation fit (docs/method.md §6) on the second half of each N = 8e4 record.
 
     Identified (plain fit, f = 10) on the first half (4e4 samples). Measured: corr model median 88.4 % (min 82.5 %),
     the *true* model scores 87.9 % median on the same held-out halves (the held-out correlations

@@ -29,7 +29,7 @@ from servoid.core.lti import frequency_grid, frequency_response_error, from_cont
 from servoid.core.physical import (TEMPLATES, fit_physical, induction_motor_continuous, jackknife_physical,
                                    sampled_response, segment_correlations, template, template_model)
 from servoid.sim import plant, simulate_closed_loop
-from servoid.sim.flight_plants import induction_motor, induction_motor_matrices, quad_roll_rate
+from servoid.sim.plants.flight import induction_motor, induction_motor_matrices, quad_roll_rate
 
 IM_TRUE = {"Rr": 6.58, "Lm": 0.27}
 

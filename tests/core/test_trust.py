@@ -1,7 +1,7 @@
 """The trust pipeline (docs/trust.md): every failure class gets its status and never ``ok``, well-excited
 records stay ``ok``, the band covers the truth at its rate, the structure is found.
 
-Seeded and deterministic; the data are the loops of :mod:`servoid.sim.validation` and the benchmark
+Seeded and deterministic; the data are the loops of :mod:`servoid.sim.plants.validation` and the benchmark
 plants. Each failure-class test fails if the status says ``ok``.
 """
 
@@ -15,9 +15,9 @@ import pytest
 from servoid.core import DataShapeError, Signals, frequency_response_error, identify
 from servoid.core.trust import band_coverage
 from servoid.sim import plant, simulate_closed_loop
-from servoid.sim.excitation import log_chirp, square_wave
-from servoid.sim.flight_plants import quad_roll_rate
-from servoid.sim.validation import HELD_OUT, TUNING, case_data, outer_loop
+from servoid.sim.plants.excitation import log_chirp, square_wave
+from servoid.sim.plants.flight import quad_roll_rate
+from servoid.sim.plants.validation import HELD_OUT, TUNING, case_data, outer_loop
 
 SERVO = plant("servo")
 

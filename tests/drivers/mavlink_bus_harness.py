@@ -19,7 +19,7 @@ import numpy as np
 import zenoh
 
 from servoid.core.wire import SampleBatch
-from servoid.drivers.mavlink_decode import batches_to_arrays
+from servoid.drivers.stream import batches_to_arrays
 from servoid.edge.bus import make_config
 
 TIMEOUT_S = 60.0

@@ -5,7 +5,7 @@ and the servo emulator (``servoid sim canservo``) run as subprocesses on free po
 use a private python-can ``virtual`` channel, and a test zenoh hub (a peer session listening on
 ``tcp/127.0.0.1:<free port>``, scouting off) collects what the driver publishes. The emulator runs
 in lock step, so published samples are compared bit for bit with
-:func:`~servoid.sim.can_servo.expected_signals`; timeouts only turn a hang into a failure.
+:func:`~servoid.sim.emulators.can_servo.expected_signals`; timeouts only turn a hang into a failure.
 """
 
 from __future__ import annotations
@@ -30,15 +30,15 @@ import zenoh
 
 from servoid.core import Model, Signals, frequency_response_error, identify
 from servoid.core.wire import SampleBatch
-from servoid.drivers.can_decode import build_streams
-from servoid.drivers.can_driver import DriveConfig, main, run
-from servoid.drivers.can_replay import replay_can_log
+from servoid.drivers.can.decode import build_streams
+from servoid.drivers.can.driver import DriveConfig, main, run
+from servoid.drivers.files.canlog import replay_can_log
 from servoid.drivers.mapping import MappingError, parse_mapping
 from servoid.drivers.publish import BusPublisher
 from servoid.edge.bus import make_config
-from servoid.edge.dronecan_bus import CanBusConfig
+from servoid.edge.dronecan import CanBusConfig
 from servoid.sim import plant
-from servoid.sim.can_servo import ACTUATOR, ServoConfig, expected_signals, run as run_servo
+from servoid.sim.emulators.can_servo import ACTUATOR, ServoConfig, expected_signals, run as run_servo
 
 START_TIMEOUT_S = 30.0
 RUN_TIMEOUT_S = 120.0

@@ -1,8 +1,8 @@
-"""CAN log replay (``servoid.drivers.can_replay``) and the sampling it shares with the live driver.
+"""CAN log replay (``servoid.drivers.files.canlog``) and the sampling it shares with the live driver.
 
 The logs come from the DroneCAN servo emulator run in-process on a private python-can ``virtual``
 channel; the emulator runs in lock step, so replayed samples are compared bit for bit with
-:func:`~servoid.sim.can_servo.expected_signals`. The sample-clock tests feed hand-made transfers
+:func:`~servoid.sim.emulators.can_servo.expected_signals`. The sample-clock tests feed hand-made transfers
 with chosen receive times. Nothing here depends on how fast this machine is.
 """
 
@@ -26,12 +26,12 @@ from servoid.core import identify
 import pytest
 from dronecan import transport
 
-from servoid.drivers.can_decode import CanLinkDecoder, build_streams
-from servoid.drivers.can_replay import CanLogError, CollectingPublisher, read_can_log, replay_can_log
+from servoid.drivers.can.decode import CanLinkDecoder, build_streams
+from servoid.drivers.files.canlog import CanLogError, CollectingPublisher, read_can_log, replay_can_log
 from servoid.drivers.mapping import parse_mapping
-from servoid.edge.dronecan_bus import CanBusConfig
+from servoid.edge.dronecan import CanBusConfig
 from servoid.sim import plant
-from servoid.sim.can_servo import ServoConfig, expected_signals, run
+from servoid.sim.emulators.can_servo import ServoConfig, expected_signals, run
 
 ACTUATOR = dronecan.uavcan.equipment.actuator
 KEY_VALUE = dronecan.uavcan.protocol.debug.KeyValue
@@ -291,7 +291,7 @@ class Feed:
         return stream_arrays(self.batches)
 
     def actuator(self) -> dict:
-        return self.decoder.streams[0].status()
+        return self.decoder.streams[0].status().to_dict()
 
 
 T0_US = 1_700_000_000_000_000 + 1234
@@ -414,7 +414,7 @@ y = ["uavcan.equipment.esc.Status[esc_index=0].rpm",
 
 def test_identify_cli_reads_a_candump_log(servo_log, tmp_path, capsys):
     """``servoid identify FILE.log --mapping`` gives the emulator's exact loop samples to the identifier."""
-    from servoid.drivers.offline import load_log_signals
+    from servoid.drivers.files.offline import load_log_signals
     from servoid.identify_cmd import main as identify_main
 
     mapping = tmp_path / "servo3.toml"

@@ -1,4 +1,4 @@
-"""Mapping TOML: the selector grammar of design.md and clear errors naming the selector."""
+"""Mapping TOML: the selector grammar of docs/contracts.md and clear errors naming the selector."""
 
 from __future__ import annotations
 

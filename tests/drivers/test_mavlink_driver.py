@@ -25,13 +25,15 @@ from mavlink_bus_harness import TIMEOUT_S, Cli, Hub, arrays, assert_same_windows
 
 from servoid.core import Model, frequency_response_error, identify
 from servoid.core.signals import Signals
-from servoid.drivers import mavlink_driver
+from servoid.drivers.mavlink import driver as mavlink_driver
 from servoid.drivers.mapping import load_mapping, parse_mapping
-from servoid.drivers.mavlink_decode import batches_to_arrays, build_streams
-from servoid.drivers.mavlink_link import LinkDecoder
-from servoid.drivers.tlog import load_tlog_signals, read_tlog
-from servoid.edge.mavlink import DatagramParse, mavlink, parse_datagram
-from servoid.sim.mavlink_emulator import EmulatorConfig, run_emulator
+from servoid.drivers.mavlink.decode import build_streams
+from servoid.drivers.stream import batches_to_arrays
+from servoid.drivers.mavlink.link import LinkDecoder
+from servoid.drivers.files.tlog import load_tlog_signals, read_tlog
+from servoid.edge.mavlink import mavlink
+from servoid.edge.mavlink_frames import DatagramParse, parse_datagram
+from servoid.sim.emulators.mavlink import EmulatorConfig, run_emulator
 
 pytestmark = pytest.mark.bus
 
@@ -392,16 +394,16 @@ def test_heartbeat_silence_is_a_link_loss_and_the_return_a_new_segment():
                 batches.extend(decoder.tick(rx))
 
     loop(1000.0, 2.0, 10_000)
-    assert decoder.status("uav1", int(1002e6))["link_up"] is True
+    assert decoder.status("uav1", int(1002e6)).to_dict()["link_up"] is True
     batches.extend(decoder.tick(int(1003.5e6)))  # 2.5 s after the last heartbeat (t = 1001 s): still up
-    assert decoder.status("uav1", int(1003.5e6))["link_up"] is True
+    assert decoder.status("uav1", int(1003.5e6)).to_dict()["link_up"] is True
     batches.extend(decoder.tick(int(1006e6)))  # 5 s: lost
-    status = decoder.status("uav1", int(1006e6))
+    status = decoder.status("uav1", int(1006e6)).to_dict()
     assert status["link_up"] is False and status["link_losses"] == 1
     assert status["last_heartbeat_age_s"] == pytest.approx(5.0, abs=0.01)
     loop(1010.0, 2.0, 20_000)  # the vehicle clock carried on meanwhile
     batches.extend(decoder.finish())
-    assert decoder.status("uav1", int(1012e6))["link_up"] is True
+    assert decoder.status("uav1", int(1012e6)).to_dict()["link_up"] is True
     data = batches_to_arrays(batches)
     before, after = data["t_us"] < 15_000_000, data["t_us"] >= 15_000_000
     assert before.sum() > 400 and after.sum() > 400
@@ -414,7 +416,7 @@ def test_a_gcs_heartbeat_does_not_keep_a_vehicle_without_system_id_alive():
     gcs = mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3)
     gcs.pack(mavlink.MAVLink(None, srcSystem=255, srcComponent=190))
     decoder.on_parsed(DatagramParse((gcs,), ()), 0)
-    assert decoder.status("uav1", 0)["heartbeats"] == 0
+    assert decoder.status("uav1", 0).to_dict()["heartbeats"] == 0
 
 
 # --- arguments and mappings (in-process: these fail before any socket opens) -----------------------

@@ -9,17 +9,17 @@ what it publishes must be, sample for sample, what the offline tlog reader behin
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 from mavlink_bus_harness import Cli, Hub, arrays, assert_same_windows, wait_until
 
-from servoid.drivers import replay
+from servoid.drivers.files import replay
 from servoid.drivers.mapping import load_mapping
-from servoid.drivers.mavlink_decode import batches_to_arrays, build_streams
-from servoid.drivers.tlog import read_tlog
+from servoid.drivers.mavlink.decode import build_streams
+from servoid.drivers.stream import batches_to_arrays
+from servoid.drivers.files.tlog import read_tlog
 
 pytestmark = pytest.mark.bus
 
@@ -84,19 +84,8 @@ def test_sigint_stops_the_replay_with_exit_0_after_publishing_a_prefix(hub, offl
     assert any("stopped" in line for line in cli.out)
 
 
-@pytest.mark.parametrize("suffix", [".log", ".asc", ".blf"])
-def test_can_logs_without_the_can_replay_module_are_a_clear_error(tmp_path, capsys, monkeypatch, suffix):
-    monkeypatch.setitem(sys.modules, "servoid.drivers.can_replay", None)  # a build without it
-    log = tmp_path / f"bus{suffix}"
-    log.write_bytes(b"(0.0) vcan0 123#00\n")
-    assert replay.main([str(log), "--mapping", str(FLIGHT_MAPPING)]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "CAN log replay not available yet" in err[0]
-
-
 def test_can_logs_go_to_the_can_replay(hub, tmp_path, capsys):
     """A candump log reaches the CAN driver's replay, which refuses MAVLink selectors (one line, exit 2)."""
-    pytest.importorskip("servoid.drivers.can_replay")
     log = tmp_path / "bus.log"
     log.write_text("(1700000000.000000) vcan0 123#00\n")
     assert replay.main([str(log), "--mapping", str(FLIGHT_MAPPING), "--zenoh-connect", hub.endpoint]) == 2

@@ -16,9 +16,11 @@ import pytest
 
 from servoid import identify_cmd
 from servoid.drivers.mapping import MappingError, load_mapping, parse_mapping
-from servoid.drivers.mavlink_decode import batches_to_arrays, build_streams
-from servoid.drivers.tlog import TlogError, TlogScan, iter_records, load_tlog_signals, read_records, read_tlog
-from servoid.edge.mavlink import mavlink, tlog_record
+from servoid.drivers.mavlink.decode import build_streams
+from servoid.drivers.stream import batches_to_arrays
+from servoid.drivers.files.tlog import TlogError, TlogScan, iter_records, load_tlog_signals, read_records, read_tlog
+from servoid.edge.mavlink import mavlink
+from servoid.edge.tlog import tlog_record
 
 ROOT = Path(__file__).resolve().parents[2]
 FLIGHT = ROOT.parent / "shared" / "data" / "px4-auav-x21-flight.tlog"

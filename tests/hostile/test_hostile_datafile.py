@@ -8,12 +8,13 @@ import zipfile
 from pathlib import Path
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from hostile_bound import time_bound
 from servoid.core import DataShapeError
-from servoid.datafile import DataFileError, load_signals, read_columns
+from servoid.edge.files import DataFileError, load_signals, read_columns
 
 FUZZ = settings(derandomize=True, database=None, deadline=None, max_examples=120)
 CELLS = ["0", "1.5", "-2", "nan", "NaN", "inf", "-inf", "1e308", "-1e308", "1e999", "abc", "", " ", "0x10",
@@ -27,7 +28,7 @@ def load_only_clear_errors(name: str, data: bytes, *, ts=None) -> None:
         try:
             read_columns(path)
             load_signals(path, r=["r"], u=["u"], y=["y"], ts=ts)
-        except DataShapeError as exc:  # DataFileError, or the Signals checks
+        except (DataFileError, DataShapeError) as exc:  # the file, or the Signals checks
             assert "\n" not in str(exc).strip(), exc
 
 
@@ -118,13 +119,11 @@ def test_regression_huge_npz_shape_is_a_data_file_error():
     buf = io.BytesIO()
     with zipfile.ZipFile(buf, "w") as z:
         z.writestr("t.npy", npy_with_header((10**12,)))
-    with tempfile.TemporaryDirectory() as d:
+    with tempfile.TemporaryDirectory() as d, time_bound(10):
         path = Path(d) / "huge.npz"
         path.write_bytes(buf.getvalue())
-        try:
+        with pytest.raises(DataFileError, match=r"array 't' claims shape \(1000000000000,\).*holds less data"):
             read_columns(path)
-        except DataFileError:
-            pass
 
 
 def test_regression_empty_array_with_a_huge_second_dimension_does_not_hang():

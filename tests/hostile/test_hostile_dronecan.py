@@ -25,7 +25,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from hostile_bound import time_bound
-from servoid.drivers.can_replay import CanLogError, read_can_log
+from servoid.drivers.files.canlog import CanLogError, read_can_log
 from servoid.drivers.mapping import parse_mapping
 
 ACTUATOR = dronecan.uavcan.equipment.actuator

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -94,15 +95,25 @@ def test_random_structures_are_a_mapping_error_or_a_mapping(tables, top):
     only_mapping_errors(text)
 
 
-def test_regressions_found_by_fuzzing():
-    base = '[[actuator]]\nvehicle = "v"\nname = "n"\nrate_hz = 100\nr = ["A.b"]\nu = ["A.c"]\ny = ["A.d"]\n'
-    for extra in ["hold = [[1]]", "hold = [{}]", "system_id = " + "9" * 400, "max_gap_s = " + "9" * 400,
-                  'y = [{ sel = "A.c", scale = ' + "9" * 400 + " }]", 'u = ["A.b[' + "9" * 5000 + ']"]',
-                  'u = ["A[k=' + "1" * 5000 + '].f"]', "rate_hz = " + "9" * 5000]:
-        text = base.replace('u = ["A.c"]\n', "") + extra + "\n" if extra.startswith("u =") else base + extra + "\n"
-        if extra.startswith("rate_hz"):
-            text = base.replace("rate_hz = 100\n", "") + extra + "\n"
-        try:
-            parse_mapping(text, "hostile.toml")
-        except MappingError:
-            pass
+BASE = {"vehicle": '"v"', "name": '"n"', "rate_hz": "100", "r": '["A.b"]', "u": '["A.c"]', "y": '["A.d"]'}
+
+
+@pytest.mark.parametrize("key, value, says", [
+    ("hold", "[[1]]", "hold must be a list of roles"),
+    ("hold", "[{}]", "hold must be a list of roles"),
+    ("system_id", "9" * 400, "system_id must be a whole number"),
+    ("max_gap_s", "9" * 400, "max_gap_s must be a number"),
+    ("y", '[{ sel = "A.c", scale = ' + "9" * 400 + " }]", "scale and offset must be"),
+    ("u", '["A.b[' + "9" * 5000 + ']"]', "too long to be a number"),
+    ("u", '["A[k=' + "1" * 5000 + '].f"]', "too long to be a number"),
+    ("rate_hz", "9" * 5000, "not valid TOML"),
+])
+def test_regressions_found_by_fuzzing(key, value, says):
+    """Each of these once escaped as another exception or hung; now a short, one-line MappingError."""
+    table = {**BASE, key: value}
+    text = "[[actuator]]\n" + "".join(f"{k} = {v}\n" for k, v in table.items())
+    with time_bound(5), pytest.raises(MappingError) as caught:
+        parse_mapping(text, "hostile.toml")
+    message = str(caught.value)
+    assert message.startswith("hostile.toml") and says in message, message
+    assert "\n" not in message and len(message) < 400, message

@@ -3,7 +3,6 @@
 
 from __future__ import annotations
 
-import struct
 import subprocess
 import sys
 import tempfile
@@ -15,8 +14,8 @@ from hypothesis import strategies as st
 
 from hostile_bound import time_bound
 from servoid.core.errors import DataShapeError
-from servoid.core.wire import _HEADER, DecodeError, SampleBatch
-from servoid.drivers.tlog import TlogError, load_tlog_signals, read_records
+from servoid.core.wire import HEADER, DecodeError, SampleBatch
+from servoid.drivers.files.tlog import TlogError, TlogScan, load_tlog_signals, read_records
 
 ROOT = Path(__file__).resolve().parents[2]
 FLIGHT = ROOT.parent / "shared" / "data" / "px4-auav-x21-flight.tlog"
@@ -30,7 +29,11 @@ def tlog_only_clear_errors(data: bytes) -> None:
     with tempfile.TemporaryDirectory() as d, time_bound(20):
         path = Path(d) / "x.tlog"
         path.write_bytes(data)
-        assert sum(1 for _ in read_records(path)) >= 0
+        scan = TlogScan()
+        records = list(read_records(path, scan))
+        # Every byte is accounted for: in a record (stamp + frame), skipped while resynchronising, or truncated.
+        assert sum(8 + len(r.frame) for r in records) + scan.skipped_bytes + scan.truncated_bytes == len(data)
+        assert scan.records == len(records)
         try:
             load_tlog_signals(path, MAPPING)
         except (TlogError, DataShapeError) as exc:
@@ -55,7 +58,7 @@ def test_real_flight_with_flipped_bytes_and_truncation(flips, cut):
 
 def valid_batch() -> bytes:
     t = np.arange(4, dtype=np.uint64) * 10_000
-    return SampleBatch("uav1", "roll", 0, 1, 100.0, t, np.zeros((4, 1)), np.ones((4, 2)), np.zeros((4, 1))).encode()
+    return SampleBatch.of("uav1", "roll", 0, 1, 100.0, t, np.zeros((4, 1)), np.ones((4, 2)), np.zeros((4, 1))).encode()
 
 
 @settings(FUZZ, max_examples=300)
@@ -66,8 +69,8 @@ def valid_batch() -> bytes:
        st.integers(-64, 64), st.binary(max_size=8))
 def test_structured_header_mutations(n, channels, names, rate, extra, name_bytes):
     raw = valid_batch()
-    head = _HEADER.pack(b"SVSB", 1, 0, n, *channels, *names, 0, 1, rate)
-    body = raw[_HEADER.size:]
+    head = HEADER.pack(b"SVSB", 1, 0, n, *channels, *names, 0, 1, rate)
+    body = raw[HEADER.size:]
     body = name_bytes + body[max(0, -extra):] if extra < 0 else name_bytes + body + b"\0" * extra
     with time_bound(5):
         try:

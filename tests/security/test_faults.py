@@ -42,7 +42,7 @@ class Publisher(threading.Thread):
         i = (k % 40) * BATCH
         t = self.ts_us * (k * BATCH + np.arange(BATCH, dtype=np.int64))
         d = self.data
-        return SampleBatch("uav1", "roll", 0, k, 1.0 / d.ts, t, d.r[i:i + BATCH], d.u[i:i + BATCH], d.y[i:i + BATCH])
+        return SampleBatch.of("uav1", "roll", 0, k, 1.0 / d.ts, t, d.r[i:i + BATCH], d.u[i:i + BATCH], d.y[i:i + BATCH])
 
     def run(self) -> None:
         try:

@@ -44,9 +44,9 @@ HOSTILE_NAMES = ["..", ".", "../etc", "a/b", "/abs", "a\\b", "", "x" * 65, "a b"
 
 @pytest.mark.parametrize("name", HOSTILE_NAMES)
 def test_path_like_stream_names_are_rejected_everywhere(name, tmp_path):
-    good = SampleBatch("aq", "zz", 0, 0, 200.0, np.zeros(2, np.int64), np.zeros(2), np.zeros(2), np.zeros(2))
+    good = SampleBatch.of("aq", "zz", 0, 0, 200.0, np.zeros(2, np.int64), np.zeros(2), np.zeros(2), np.zeros(2))
     with pytest.raises(DataShapeError):
-        SampleBatch(name, "zz", 0, 0, 200.0, good.t_us, good.r, good.u, good.y)
+        SampleBatch.of(name, "zz", 0, 0, 200.0, good.t_us, good.r, good.u, good.y)
     raw, encoded = name.encode(), good.encode()  # vehicle length at byte 18, names from byte 44
     forged = encoded[:18] + bytes([len(raw)]) + encoded[19:44] + raw + encoded[46:]
     with pytest.raises(DecodeError):

@@ -34,7 +34,7 @@ def to_batches(signals: Signals, vehicle: str, actuator: str, sizes, *, t0_us: i
             break
         j = min(n, i + int(size))
         t = t0_us + ts_us * np.arange(i, j, dtype=np.int64)
-        out.append(SampleBatch(vehicle, actuator, segment_id, seq0 + len(out), 1.0 / signals.ts, t,
+        out.append(SampleBatch.of(vehicle, actuator, segment_id, seq0 + len(out), 1.0 / signals.ts, t,
                                signals.r[i:j], signals.u[i:j], signals.y[i:j]))
         i = j
     return out

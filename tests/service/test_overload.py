@@ -13,7 +13,6 @@ import signal
 import numpy as np
 import pytest
 
-from servoid.core.wire import samples_key
 from servoid.sim import plant, simulate_closed_loop
 from service_helpers import get_models, publish, to_batches, wait_for
 

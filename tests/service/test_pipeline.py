@@ -5,14 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from servoid.core import DataShapeError, Signals, frequency_response_error, identify
+from servoid.core import DataShapeError, Signals, frequency_response_error
 from servoid.core.correlation import correlations
 from servoid.core.lti import from_continuous, pole_summary
 from servoid.core.sliding import window_sums
 from servoid.core.trust import IdentifyOptions, identify_window
 from servoid.core.wire import SampleBatch
 from servoid.service.pipeline import Pipeline, PipelineConfig
-from servoid.service.sliding import sub_block_of, sub_blocks
+from servoid.core.windows import sub_block_of, sub_blocks
 from servoid.sim import Controller, PlantSpec, plant, simulate_closed_loop
 
 from service_helpers import to_batches
@@ -159,7 +159,7 @@ def test_forgetting_equals_weighted_batch_correlations():
     lam = 0.9995
     config = PipelineConfig(window_s=None, forgetting=lam, update_s=5.0)
     batches = to_batches(data, "uav1", "roll", 123)
-    batches = [b if b.seq < 40 else SampleBatch(b.vehicle, b.actuator, 1, b.seq, b.rate_hz, b.t_us, b.r, b.u, b.y)
+    batches = [b if b.seq < 40 else SampleBatch.of(b.vehicle, b.actuator, 1, b.seq, b.rate_hz, b.t_us, b.r, b.u, b.y)
                for b in batches]  # the driver's segment id changes at batch 40
     updates, status = run(Pipeline(config), batches)
     assert status.counters["segment_changes"] == 1 and updates[-1].window.mode == "forgetting"
@@ -200,7 +200,7 @@ def test_nan_rows_are_missing_data_and_split_segments():
     y = data.y.copy()
     y[1000:1010] = np.nan
     holed = Signals(r=data.r, u=data.u, y=np.nan_to_num(y, nan=0.0), ts=data.ts)
-    batches = [SampleBatch(b.vehicle, b.actuator, 0, b.seq, b.rate_hz, b.t_us, b.r, b.u,
+    batches = [SampleBatch.of(b.vehicle, b.actuator, 0, b.seq, b.rate_hz, b.t_us, b.r, b.u,
                            y[b.t_us // 5000]) for b in to_batches(holed, "v", "a", 256)]
     config = PipelineConfig(window_s=20.0, update_s=20.0)
     updates, status = run(Pipeline(config), batches)
@@ -217,9 +217,9 @@ def test_nan_rows_are_missing_data_and_split_segments():
 def test_clock_gaps_duplicates_restarts_and_resets_are_counted():
     data = servo_data(2000, seed=11)
     b = to_batches(data, "v", "a", 100)
-    shifted = SampleBatch("v", "a", 0, b[5].seq, 200.0, b[5].t_us + 50_000, b[5].r, b[5].u, b[5].y)
-    restarted = SampleBatch("v", "a", 9, 0, 200.0, b[6].t_us + 60_000, b[6].r, b[6].u, b[6].y)
-    reset = SampleBatch("v", "a", 9, 1, 200.0, b[0].t_us, b[0].r, b[0].u, b[0].y)
+    shifted = SampleBatch.of("v", "a", 0, b[5].seq, 200.0, b[5].t_us + 50_000, b[5].r, b[5].u, b[5].y)
+    restarted = SampleBatch.of("v", "a", 9, 0, 200.0, b[6].t_us + 60_000, b[6].r, b[6].u, b[6].y)
+    reset = SampleBatch.of("v", "a", 9, 1, 200.0, b[0].t_us, b[0].r, b[0].u, b[0].y)
     sequence = [b[0], b[1], b[1], b[2], b[3], b[4], shifted, restarted, reset]
     _, status = run(Pipeline(PipelineConfig(window_s=5.0, update_s=1.0)), sequence)
     c = status.counters
@@ -233,7 +233,7 @@ def test_non_monotonic_batch_is_rejected_and_breaks_the_segment():
     b = to_batches(data, "v", "a", 200)
     t = b[1].t_us.copy()
     t[[3, 4]] = t[[4, 3]]
-    bad = SampleBatch("v", "a", 0, 1, 200.0, t, b[1].r, b[1].u, b[1].y)
+    bad = SampleBatch.of("v", "a", 0, 1, 200.0, t, b[1].r, b[1].u, b[1].y)
     _, status = run(Pipeline(PipelineConfig(window_s=5.0, update_s=1.0)), [b[0], bad, b[2]])
     assert status.counters["bad_batches"] == 1 and status.counters["segments"] == 2
 

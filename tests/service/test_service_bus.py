@@ -161,7 +161,7 @@ def test_get_serves_the_latest_model_or_the_latest_ok_one(client):
         assert ready.wait(TIMEOUT_S)
         session = client(endpoint)
         good = servo_batches("uav1", "roll", 2000, seed=7)
-        quiet = [type(b)(b.vehicle, b.actuator, b.segment_id, b.seq, b.rate_hz, b.t_us, np.zeros_like(b.r), b.u, b.y)
+        quiet = [type(b).of(b.vehicle, b.actuator, b.segment_id, b.seq, b.rate_hz, b.t_us, np.zeros_like(b.r), b.u, b.y)
                  for b in servo_batches("uav1", "roll", 2000, seed=8, t0_us=10_000_000, seq0=len(good))]
         publish(session, good + quiet)  # 10 s excited, then 10 s without excitation (r = 0)
         latest = model_ending_at(session, "servoid/uav1/roll/model", 20.0)

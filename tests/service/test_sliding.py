@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from servoid.core import Signals, correlations
-from servoid.service.sliding import LagWindow, SlidingWindow
+from servoid.core.windows import LagWindow, SlidingWindow
 
 TS = 0.01
 LW = LagWindow(-6, 17, n_r=1, n_u=1, n_y=2, ts=TS)  # reach 17

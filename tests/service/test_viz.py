@@ -1,4 +1,4 @@
-"""The rerun recording read back with rerun's own reader: design.md's entity paths and timeline."""
+"""The rerun recording read back with rerun's own reader: the entity paths of docs/contracts.md and timeline."""
 
 from __future__ import annotations
 
@@ -23,7 +23,7 @@ DESIGN_PATHS = ["signals/r", "signals/u", "signals/y", "model/poles", "model/pol
 
 def record(path, streams: dict[tuple[str, str], str], *, display_hz: float = 50.0, samples: int = 4000):
     pipeline = Pipeline(PipelineConfig(window_s=10.0, update_s=5.0))
-    rec = viz.open_recording(rrd=path, connect_url=None, recording_id="test-run")
+    rec = viz.open_service_recording(rrd=path, connect_url=None, recording_id="test-run")
     recorder = viz.Recorder(rec, display_hz=display_hz)
     for k, ((vehicle, actuator), plant_name) in enumerate(streams.items()):
         # Quiet sensors: 10 s windows (2000 samples) give ``ok`` models whose band is drawn.
@@ -121,4 +121,4 @@ def test_unwritable_recording_is_a_clear_error(tmp_path):
     blocker = tmp_path / "file"
     blocker.write_text("")
     with pytest.raises(viz.RecordingError, match="cannot write recording"):
-        viz.open_recording(rrd=blocker / "run.rrd", connect_url=None, recording_id="x")
+        viz.open_service_recording(rrd=blocker / "run.rrd", connect_url=None, recording_id="x")

@@ -25,11 +25,11 @@ import pytest
 from can.interfaces.socketcand.socketcand import (convert_ascii_message_to_can_message,
                                                   convert_can_message_to_ascii_message)
 
-from servoid.edge.dronecan_bus import CanBusConfig, open_node
+from servoid.edge.dronecan import CanBusConfig, open_node
 from servoid.sim import plant
-from servoid.sim.can_hub import (MALFORMED_KINDS, CanFrame, HubConfig, MessageSplitter, format_frame, main,
+from servoid.sim.emulators.can_hub import (MALFORMED_KINDS, CanFrame, HubConfig, MessageSplitter, format_frame, main,
                                  parse_send, serve)
-from servoid.sim.can_servo import LoopRecorder, expected_signals
+from servoid.sim.emulators.can_servo import LoopRecorder, expected_signals
 
 START_TIMEOUT_S = 30.0
 RUN_TIMEOUT_S = 120.0

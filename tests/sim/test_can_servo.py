@@ -1,4 +1,4 @@
-"""``servoid sim canservo`` and the DroneCAN driver it runs on (``servoid.edge.dronecan_bus``).
+"""``servoid sim canservo`` and the DroneCAN driver it runs on (``servoid.edge.dronecan``).
 
 In-process runs use python-can's ``virtual`` interface on a channel private to the test; the
 socketcand path through the hub is covered in ``test_can_hub.py``. The emulator runs in lock step,
@@ -22,9 +22,9 @@ import numpy as np
 import pytest
 
 from servoid.core import Model, frequency_response_error, identify
-from servoid.edge.dronecan_bus import CanBusConfig, PythonCanDriver, open_node
+from servoid.edge.dronecan import CanBusConfig, PythonCanDriver, open_node
 from servoid.sim import plant
-from servoid.sim.can_servo import (ACTUATOR, KEY_VALUE, ConfigError, LoopRecorder, ServoConfig, expected_signals,
+from servoid.sim.emulators.can_servo import (ACTUATOR, KEY_VALUE, ConfigError, LoopRecorder, ServoConfig, expected_signals,
                                    main, resolve_plant, run)
 
 RUN_TIMEOUT_S = 120.0

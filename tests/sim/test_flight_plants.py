@@ -10,8 +10,8 @@ import pytest
 from servoid.core import Model, Signals, identify
 from servoid.core.lti import frequency_response_error
 from servoid.sim import FLIGHT_PLANTS, PLANTS, ExcitationSpec, flight_plant, plant
-from servoid.sim.closed_loop import closed_loop_matrices
-from servoid.sim.flight_plants import induction_motor_matrices
+from servoid.sim.plants.closed_loop import closed_loop_matrices
+from servoid.sim.plants.flight import induction_motor_matrices
 
 
 @pytest.mark.parametrize("name", sorted(FLIGHT_PLANTS))

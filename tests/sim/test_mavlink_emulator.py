@@ -26,9 +26,10 @@ import pytest
 
 from servoid.core import Model, Signals, identify
 from servoid.core.lti import frequency_response_error
-from servoid.edge.mavlink import connect, mavlink, tlog_record
+from servoid.edge.mavlink import connect, mavlink
+from servoid.edge.tlog import tlog_record
 from servoid.sim import flight_plant
-from servoid.sim.mavlink_emulator import EmulatorConfig, main, run_emulator
+from servoid.sim.emulators.mavlink import EmulatorConfig, main, run_emulator
 
 KEY_HEX = "00112233445566778899aabbccddeeff" * 2
 KEY = bytes.fromhex(KEY_HEX)
@@ -272,7 +273,8 @@ def test_edge_module_speaks_mavlink2_ardupilotmega():
 
 
 def test_parse_datagram_counts_each_kind_and_leaves_the_parser_clean():
-    from servoid.edge.mavlink import parse_datagram, parse_signing_key
+    from servoid.edge.mavlink import parse_signing_key
+    from servoid.edge.mavlink_frames import parse_datagram
 
     mav = mavlink.MAVLink(None, 255, 190)
     mav.robust_parsing = True
@@ -374,7 +376,7 @@ def test_data_received_from_the_emulator_identifies_to_its_true_model(tmp_path, 
     truth = Model.from_json(truth_file.read_text())
     model = identify(signals, order=2)
     assert model.ok
-    # Core benchmark orientation (method.md): ≈ 0.13 at 20 000 samples; this loop gives ≈ 0.02.
+    # Core benchmark orientation (docs/method.md §9): ≈ 0.13 at 20 000 samples; this loop gives ≈ 0.02.
     assert frequency_response_error(model, truth) < 0.1
 
 

@@ -8,9 +8,9 @@ import json
 import numpy as np
 import pytest
 from servoid.core.lti import from_continuous
-from servoid.sim import paper
-from servoid.sim.closed_loop import simulate_closed_loop
-from servoid.sim.flight_plants import induction_motor_matrices
+from servoid.sim.studies import paper
+from servoid.sim.plants.closed_loop import simulate_closed_loop
+from servoid.sim.plants.flight import induction_motor_matrices
 
 from servoid import paper_cmd
 

@@ -10,7 +10,7 @@ import pytest
 from servoid.core import Model
 from servoid.core.lti import simulate
 from servoid.sim import PLANTS, Controller, plant, simulate_closed_loop
-from servoid.sim.closed_loop import closed_loop_matrices
+from servoid.sim.plants.closed_loop import closed_loop_matrices
 
 NAMES = sorted(PLANTS)
 
@@ -113,7 +113,7 @@ def test_unknown_plant_name():
 
 
 def test_servo_benchmark_is_the_documented_plant():
-    """method.md's servo: ωn = 2π·8, ζ = 0.3, ZOH at 5 ms, unit DC gain; PI 0.8 / 0.05."""
+    """The servo of docs/method.md §9: ωn = 2π·8, ζ = 0.3, ZOH at 5 ms, unit DC gain; PI 0.8 / 0.05."""
     spec = plant("servo")
     assert spec.ts == 0.005
     s = np.log(spec.truth.poles()) / spec.ts

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import scipy.signal
 
-from servoid.sim.excitation import filtered_white_noise, log_chirp, prbs, square_wave
+from servoid.sim.plants.excitation import filtered_white_noise, log_chirp, prbs, square_wave
 
 
 def psd(x: np.ndarray):

@@ -9,8 +9,8 @@ import pytest
 
 from servoid.core.lti import from_continuous
 from servoid.sim import PLANTS, plant, simulate_closed_loop
-from servoid.sim.excitation import FilteredNoiseExcitation, filtered_white_noise
-from servoid.sim.stepping import ClosedLoopStepper, LinearPlant, RateLimitedPlant, StreamingLoop
+from servoid.sim.plants.excitation import FilteredNoiseExcitation, filtered_white_noise
+from servoid.sim.plants.stepping import ClosedLoopStepper, LinearPlant, RateLimitedPlant, StreamingLoop
 
 
 def _relative_gap(a: np.ndarray, b: np.ndarray) -> float:

@@ -17,7 +17,7 @@ from servoid.core.wire import (DecodeError, SampleBatch, liveliness_key, link_st
 def batch(n=5, n_r=1, n_u=2, n_y=1, seg=3, seq=7) -> SampleBatch:
     rng = np.random.default_rng(n)
     t = (np.arange(n, dtype=np.uint64) * 4000 + 2**40)
-    return SampleBatch("uav1", "roll", seg, seq, 250.0, t, rng.standard_normal((n, n_r)),
+    return SampleBatch.of("uav1", "roll", seg, seq, 250.0, t, rng.standard_normal((n, n_r)),
                        rng.standard_normal((n, n_u)), rng.standard_normal((n, n_y)))
 
 
@@ -25,7 +25,7 @@ def test_round_trip_keeps_everything_including_nan_and_large_timestamps():
     b = batch()
     y = b.y.copy()
     y[2] = np.nan
-    b = SampleBatch(b.vehicle, b.actuator, b.segment_id, b.seq, b.rate_hz, b.t_us, b.r, b.u, y)
+    b = SampleBatch.of(b.vehicle, b.actuator, b.segment_id, b.seq, b.rate_hz, b.t_us, b.r, b.u, y)
     d = SampleBatch.decode(b.encode())
     assert (d.vehicle, d.actuator, d.segment_id, d.seq, d.rate_hz) == ("uav1", "roll", 3, 7, 250.0)
     np.testing.assert_array_equal(d.t_us, b.t_us)

@@ -1,0 +1,66 @@
+"""Command-line plumbing shared by every ``servoid`` subcommand.
+
+The CLI contract (docs/contracts.md): bad arguments or input exit with status 2 and **one** line on
+stderr, never a usage block or a traceback; long-running commands stop cleanly on SIGINT/SIGTERM
+with status 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import signal
+import sys
+import threading
+from collections.abc import Callable, Iterator
+
+from servoid.core.errors import UsageError
+
+USAGE_STATUS = 2
+
+
+class CommandParser(argparse.ArgumentParser):
+    """argparse that raises :class:`UsageError` instead of printing a usage block and exiting.
+
+    The command's ``main`` turns it into its one-line message with :func:`usage_failure`; ``--help``
+    still prints and exits 0 as usual.
+    """
+
+    def error(self, message: str):
+        raise UsageError(message)
+
+
+def usage_failure(prog: str, exc: BaseException | str) -> int:
+    """Print ``PROG: error: MESSAGE`` (one line) on stderr and return the usage exit status."""
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    print(f"{prog}: error: {text}", file=sys.stderr)
+    return USAGE_STATUS
+
+
+def parse_command(parser: argparse.ArgumentParser, argv: list[str] | None) -> argparse.Namespace | int:
+    """The parsed arguments, or the exit status to return: 2 after a one-line error, 0 after ``--help``."""
+    try:
+        return parser.parse_args(argv)
+    except UsageError as exc:
+        return usage_failure(parser.prog, exc)
+    except SystemExit as exc:  # --help printed its text
+        return int(exc.code or 0)
+
+
+@contextlib.contextmanager
+def stop_on_signals(stop: threading.Event | Callable[[], None]) -> Iterator[None]:
+    """Within the block SIGINT and SIGTERM request a stop; the previous handlers come back after.
+
+    ``stop`` is an Event to set or a function to call. Signals can only be handled on the main
+    thread: elsewhere (a command run from a test's worker thread) this does nothing.
+    """
+    request = stop.set if isinstance(stop, threading.Event) else stop
+    previous = {}
+    if threading.current_thread() is threading.main_thread():
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            previous[signum] = signal.signal(signum, lambda *_: request())
+    try:
+        yield
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)

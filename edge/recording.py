@@ -1,0 +1,154 @@
+"""rerun, the way servoid records: analytics off, one explicit stream per run, shared plot builders.
+
+Import ``rr`` / ``rrb`` from here, never rerun directly: rerun's bindings carry usage analytics, which
+are off when ``CI`` is set, and OpenTelemetry, which needs ``TELEMETRY_ENABLED``; setting both (unless
+the user did) before rerun is imported is this module's one import-time effect, on purpose
+(docs/dependencies.md).
+
+The plot builders draw on plain arrays, so the service's recording and the paper study's draw
+Bode plots and pole maps the same way: Bode curves are ``LineStrips2D`` in a 2-D view with
+x = 20·log10 f [Hz] (a decade spans 20 units, as 20 dB do) and y = −dB or −degrees·2/9 (a 2-D view's
+y axis points down), with a labelled grid (decades, 20 dB, 90°).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+
+os.environ.setdefault("CI", "1")
+os.environ.setdefault("TELEMETRY_ENABLED", "false")
+
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+import rerun as rr  # noqa: E402
+import rerun.blueprint as rrb  # noqa: E402
+
+from servoid.core.errors import ResourceError  # noqa: E402
+
+__all__ = ["BODE_DEPTH_DB", "PHASE_SCALE", "RecordingError", "bode_grid", "bode_range", "bode_x", "check_writable",
+           "log_bode_part", "log_unit_circle", "open_recording", "pole_points", "rr", "rrb", "unit_circle_bounds"]
+
+#: Bode views: magnitude shown down to this many dB below the curve's peak; phase scaled so that 90°
+#: span 20 view units (the 2-D view keeps its aspect: a decade is 20 units wide).
+BODE_DEPTH_DB = 60.0
+PHASE_SCALE = 20.0 / 90.0
+GRID_COLOUR = (70, 70, 70)
+LABEL_COLOUR = (160, 160, 160)
+
+
+class RecordingError(ResourceError):
+    """The recording cannot be written where asked."""
+
+
+def check_writable(path: Path) -> Path:
+    """Fail early (and clearly) when ``path`` cannot be created: rerun's file sink fails later, in a thread."""
+    path = Path(path)
+    try:
+        with open(path, "ab"):
+            pass
+    except OSError as exc:
+        raise RecordingError(f"cannot write recording {path}: {exc.strerror or exc}") from None
+    return path
+
+
+def open_recording(application_id: str, recording_id: str, *, rrd: Path | None = None,
+                   connect_url: str | None = None) -> rr.RecordingStream:
+    """A recording stream (never rerun's global one) to a ``.rrd`` file and/or a viewer
+    (``rerun+http://127.0.0.1:9876/proxy``; the caller checks that the URL is loopback)."""
+    rec = rr.RecordingStream(application_id, recording_id=recording_id)
+    sinks = []
+    if rrd is not None:
+        sinks.append(rr.FileSink(str(check_writable(rrd))))
+    if connect_url is not None:
+        sinks.append(rr.GrpcSink(connect_url))
+    rec.set_sinks(*sinks)
+    return rec
+
+
+# --- z-plane --------------------------------------------------------------------------------------
+def pole_points(poles) -> np.ndarray:
+    """Finite complex poles as ``(n, 2)`` points ``[re, im]``."""
+    p = np.asarray(poles).reshape(-1)
+    p = p[np.isfinite(p)]
+    return np.column_stack([p.real, p.imag]) if len(p) else np.zeros((0, 2))
+
+
+def log_unit_circle(rec: rr.RecordingStream, path: str) -> None:
+    """The unit circle and the axes (static), the frame of a pole map."""
+    angle = np.linspace(0.0, 2 * np.pi, 181)
+    circle = np.column_stack([np.cos(angle), np.sin(angle)])
+    axes = [np.array([[-1.1, 0.0], [1.1, 0.0]]), np.array([[0.0, -1.1], [0.0, 1.1]])]
+    rec.log(path, rr.LineStrips2D([circle, *axes], colors=[(150, 150, 150)], radii=0.003), static=True)
+
+
+def unit_circle_bounds() -> rrb.VisualBounds2D:
+    return rrb.VisualBounds2D(x_range=[-1.15, 1.15], y_range=[-1.15, 1.15])
+
+
+# --- Bode -----------------------------------------------------------------------------------------
+def bode_x(freqs_hz) -> np.ndarray:
+    """View x of frequencies: 20·log10 f, so that a decade spans as much as 20 dB."""
+    return 20.0 * np.log10(np.asarray(freqs_hz, dtype=float))
+
+
+def bode_grid(x_range: tuple[float, float], y_range: tuple[float, float], y_step: float, y_unit: str,
+              y_scale: float = 1.0) -> tuple[list[np.ndarray], np.ndarray, list[str]]:
+    """Grid lines and labels of a Bode plot in the view's coordinates (x = 20·log10 f, y = −value·scale):
+    a vertical line per decade, a horizontal one every ``y_step``."""
+    x0, x1 = x_range
+    y0, y1 = y_range
+    strips, points, labels = [], [], []
+    for decade in range(math.floor(x0 / 20), math.ceil(x1 / 20) + 1):
+        x = 20.0 * decade
+        if x0 - 1e-9 <= x <= x1 + 1e-9:
+            strips.append(np.array([[x, -y1 * y_scale], [x, -y0 * y_scale]]))
+            points.append([x, -y0 * y_scale])
+            labels.append(f"{10.0 ** decade:g} Hz")
+    for k in range(math.ceil(y0 / y_step), math.floor(y1 / y_step) + 1):
+        y = k * y_step
+        strips.append(np.array([[x0, -y * y_scale], [x1, -y * y_scale]]))
+        points.append([x0, -y * y_scale])
+        labels.append(f"{y:g} {y_unit}")
+    return strips, np.array(points, dtype=float).reshape(-1, 2), labels
+
+
+def bode_range(part: str, values: np.ndarray) -> tuple[float, float]:
+    """The y range a Bode part is drawn over: magnitude from its peak down :data:`BODE_DEPTH_DB` (the
+    roll-off far below is bias, not information), phase its span with 20° margins."""
+    finite = values[np.isfinite(values)]
+    if part == "magnitude":
+        top = float(finite.max()) if finite.size else 0.0
+        return top - BODE_DEPTH_DB, top + 10.0
+    return (float(finite.min()) - 20.0, float(finite.max()) + 20.0) if finite.size else (-180.0, 0.0)
+
+
+def log_bode_part(rec: rr.RecordingStream, path: str, freqs_hz, values, *, part: str,
+                  band: tuple[np.ndarray, np.ndarray] | None = None, colour=(40, 120, 230),
+                  y_range: tuple[float, float] | None = None, grid: bool = True, static: bool = False) -> None:
+    """One Bode curve at ``path``: ``values`` in dB (``part="magnitude"``) or degrees (``"phase"``)
+    over ``freqs_hz``, with its grid (``path/grid``) and, when given, its band's two edges
+    (``path/band``; without one, an earlier band is cleared)."""
+    if part not in ("magnitude", "phase"):
+        raise ValueError(f"part must be 'magnitude' or 'phase', got {part!r}")
+    x = bode_x(freqs_hz)
+    values = np.asarray(values, dtype=float)
+    step, unit, scale = (20.0, "dB", 1.0) if part == "magnitude" else (90.0, "°", PHASE_SCALE)
+    lo, hi = bode_range(part, values) if y_range is None else y_range
+
+    def view(curve):
+        return np.column_stack([x, -np.clip(curve, lo, hi) * scale])
+
+    if grid:
+        strips, points, labels = bode_grid((float(x[0]), float(x[-1])), (lo, hi), step, unit, scale)
+        rec.log(f"{path}/grid", rr.LineStrips2D(strips, colors=[GRID_COLOUR], radii=0.15), static=static)
+        rec.log(f"{path}/grid/labels", rr.Points2D(points, labels=labels, radii=0.0, colors=[LABEL_COLOUR],
+                                                  show_labels=True), static=static)
+    rec.log(path, rr.LineStrips2D([view(values)], colors=[colour], radii=0.6), static=static)
+    if band is not None:
+        dim = tuple(int(0.45 * c + 0.55 * 255) for c in colour)
+        rec.log(f"{path}/band", rr.LineStrips2D([view(edge) for edge in band], colors=[dim], radii=0.4),
+                static=static)
+    elif not static:
+        rec.log(f"{path}/band", rr.Clear(recursive=False))

@@ -1,1 +1,0 @@
-"""Edge helpers shared by servoid.sim and servoid.drivers (MAVLink setup, DroneCAN bus driver)."""
