@@ -44,7 +44,8 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from servoid.core.wire import ENCODING, MAGIC, VERSION, SampleBatch, samples_key
+from servoid.core.wire import (ENCODING, MAGIC, MODEL_KEYS, STATUS_KEYS, VERSION, SampleBatch, model_key, samples_key,
+                               status_key)
 from servoid.edge.bus import make_config
 from servoid.sim import simulate_closed_loop
 from servoid.sim.plants.specs import servo
@@ -139,10 +140,10 @@ def receive(endpoint: str, out_path: str, ready, stop) -> None:
     statuses: dict[str, dict] = {}
     with zenoh.open(make_config(mode="client", connect=[endpoint])) as session:
         subs = [session.declare_subscriber(
-                    "servoid/*/*/model",
+                    MODEL_KEYS,
                     lambda smp: models.append((time.monotonic_ns(), str(smp.key_expr), smp.payload.to_bytes()))),
                 session.declare_subscriber(
-                    "servoid/*/*/status",
+                    STATUS_KEYS,
                     lambda smp: statuses.__setitem__(str(smp.key_expr), json.loads(smp.payload.to_bytes())))]
         ready.set()
         stop.wait()
@@ -229,7 +230,7 @@ def run_level(n: int, args, data) -> LevelResult:
 
 def summarise(n, names, offset_us, ticks, batch, step_us, update_us, put_ns, received, elapsed, cpu, wait,
               lag_max) -> LevelResult:
-    index = {f"servoid/{v}/{a}/model": i for i, (v, a) in enumerate(names)}
+    index = {model_key(v, a): i for i, (v, a) in enumerate(names)}
     first_end = [(o // update_us + 1) * update_us for o in offset_us]
     span_end = [o + ticks * batch * step_us for o in offset_us]
     expected = sum(e // update_us - o // update_us for o, e in zip(offset_us, span_end))
@@ -240,7 +241,7 @@ def summarise(n, names, offset_us, ticks, batch, step_us, update_us, put_ns, rec
         if end_us >= first_end[i] + 2 * update_us and (i, end_us) in put_ns:
             latencies.append((received_ns - put_ns[(i, end_us)]) / 1e6)
     lat = np.array(latencies) if latencies else np.array([np.nan])
-    statuses = [received["statuses"].get(f"servoid/{v}/{a}/status", {}) for v, a in names]
+    statuses = [received["statuses"].get(status_key(v, a), {}) for v, a in names]
     total = lambda field: int(sum(s.get(field, 0) or 0 for s in statuses))  # noqa: E731
     return LevelResult(
         streams=n, seconds=round(elapsed, 2), batches_per_s=round(n * ticks / elapsed, 1),

@@ -51,7 +51,7 @@ from bench_service import (
     stall_probe,
     start_service,
 )
-from servoid.core.wire import SampleBatch, model_key
+from servoid.core.wire import MODEL_KEYS, STATUS_KEYS, SampleBatch, model_key, status_key
 from servoid.sim import simulate_closed_loop
 from servoid.sim.plants.specs import servo
 
@@ -82,9 +82,9 @@ def receive(endpoint: str, out_path: str, ready, stop) -> None:
         models.append((now, str(smp.key_expr), json.loads(smp.payload.to_bytes())["window"]["end"]))
 
     with zenoh.open(make_config(mode="client", connect=[endpoint])) as session:
-        subs = [session.declare_subscriber("servoid/*/*/model", on_model),
+        subs = [session.declare_subscriber(MODEL_KEYS, on_model),
                 session.declare_subscriber(
-                    "servoid/*/*/status",
+                    STATUS_KEYS,
                     lambda smp: statuses.__setitem__(str(smp.key_expr), json.loads(smp.payload.to_bytes())))]
         ready.set()
         stop.wait()
@@ -224,7 +224,7 @@ def run(args, data) -> dict:
 def summarise(args, names, offset_us, seq, batch, step_us, update_us, put_ns, received, samples, final, elapsed,
               lag_max) -> dict:
     n = len(names)
-    index = {f"servoid/{v}/{a}/model": i for i, (v, a) in enumerate(names)}
+    index = {model_key(v, a): i for i, (v, a) in enumerate(names)}
     first_end = [(o // update_us + 1) * update_us for o in offset_us]
     span_end = [o + s * batch * step_us for o, s in zip(offset_us, seq)]
     expected = [e // update_us - o // update_us for o, e in zip(offset_us, span_end)]
@@ -236,7 +236,7 @@ def summarise(args, names, offset_us, seq, batch, step_us, update_us, put_ns, re
         end_us = int(round(end * 1e6))
         if end_us >= first_end[i] + 2 * update_us and (i, end_us) in put_ns:
             (flood_lat if (args.flood and i == 0) else latencies).append((received_ns - put_ns[(i, end_us)]) / 1e6)
-    statuses = [received["statuses"].get(f"servoid/{v}/{a}/status", {}) for v, a in names]
+    statuses = [received["statuses"].get(status_key(v, a), {}) for v, a in names]
     field = lambda s, f: int(s.get(f, 0) or 0)
 
     def pct(values):

@@ -13,10 +13,12 @@ import signal
 import sys
 import threading
 from collections.abc import Callable, Iterator
+from typing import TypeVar
 
 from servoid.core.errors import UsageError
 
 USAGE_STATUS = 2
+T = TypeVar("T")
 
 
 class CommandParser(argparse.ArgumentParser):
@@ -37,14 +39,20 @@ def usage_failure(prog: str, exc: BaseException | str) -> int:
     return USAGE_STATUS
 
 
-def parse_command(parser: argparse.ArgumentParser, argv: list[str] | None) -> argparse.Namespace | int:
-    """The parsed arguments, or the exit status to return: 2 after a one-line error, 0 after ``--help``."""
+def configure(prog: str, build: Callable[[list[str] | None], T], argv: list[str] | None) -> T | int:
+    """``build(argv)`` (a parser, or a config's ``from_args``), or the exit status to return instead:
+    2 after a one-line :class:`UsageError`, 0 after ``--help``."""
     try:
-        return parser.parse_args(argv)
+        return build(argv)
     except UsageError as exc:
-        return usage_failure(parser.prog, exc)
+        return usage_failure(prog, exc)
     except SystemExit as exc:  # --help printed its text
         return int(exc.code or 0)
+
+
+def parse_command(parser: argparse.ArgumentParser, argv: list[str] | None) -> argparse.Namespace | int:
+    """The parsed arguments, or the exit status to return: 2 after a one-line error, 0 after ``--help``."""
+    return configure(parser.prog, parser.parse_args, argv)
 
 
 @contextlib.contextmanager

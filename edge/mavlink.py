@@ -37,13 +37,23 @@ class SigningKeyError(UsageError):
     """A signing key that is not 32 bytes written as 64 hexadecimal digits."""
 
 
-def parse_signing_key(text: str) -> bytes:
-    """The 32-byte MAVLink 2 signing key written as 64 hex digits (an optional ``0x`` is allowed).
+def parse_signing_key(text: str | None, what: str = "--signing-key") -> bytes | None:
+    """The 32-byte MAVLink 2 signing key written as 64 hex digits (an optional ``0x`` is allowed);
+    ``None`` stays ``None`` (no signing).
 
     Raises
     ------
-    SigningKeyError — wrong length or not hexadecimal (the message says which).
+    SigningKeyError — wrong length or not hexadecimal; the message starts with ``what`` and says which.
     """
+    if text is None:
+        return None
+    try:
+        return _signing_key(text)
+    except SigningKeyError as exc:
+        raise SigningKeyError(f"{what}: {exc}") from None
+
+
+def _signing_key(text: str) -> bytes:
     digits = text.strip()
     if digits[:2].lower() == "0x":
         digits = digits[2:]

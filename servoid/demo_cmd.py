@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from servoid.core.wire import MODEL_KEYS
 from servoid.core import Model, frequency_response_error, identify
 from servoid.core.trust import band_coverage
 from servoid.core.lti import pole_spreads
@@ -151,7 +152,7 @@ def _wait_for_service(endpoint: str, service: subprocess.Popen, procs: _Processe
 def _models(session) -> dict[str, tuple[Model, dict]]:
     """Latest model per model key, with its JSON object (window, vehicle, actuator)."""
     out = {}
-    for reply in session.get("servoid/*/*/model", timeout=5.0):
+    for reply in session.get(MODEL_KEYS, timeout=5.0):
         if reply.ok is None:
             continue
         try:

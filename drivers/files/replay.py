@@ -29,7 +29,7 @@ import zenoh
 from servoid.core.errors import DataFileError, DataShapeError, UsageError
 from servoid.core.wire import check_name
 from servoid.edge.bus import add_bus_arguments, config_from_args
-from servoid.edge.cli import CommandParser, stop_on_signals, usage_failure
+from servoid.edge.cli import CommandParser, configure, stop_on_signals, usage_failure
 
 from servoid.drivers.files.tlog import TlogScan, read_records
 from servoid.drivers.mapping import load_mapping
@@ -81,12 +81,9 @@ def _sanitise(name: str) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     """``servoid replay`` — see the module docstring for the exit statuses."""
-    try:
-        config = ReplayConfig.from_args(argv)
-    except UsageError as exc:
-        return usage_failure(PROG, exc)
-    except SystemExit as exc:  # --help
-        return int(exc.code or 0)
+    config = configure(PROG, ReplayConfig.from_args, argv)
+    if isinstance(config, int):
+        return config
     suffix = config.file.suffix.lower()
     if not config.file.is_file():
         return _failure(f"{config.file}: no such file", 2)

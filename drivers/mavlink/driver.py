@@ -47,8 +47,8 @@ import zenoh
 from servoid.core.errors import DataShapeError, UsageError
 from servoid.core.wire import SampleBatch, check_name
 from servoid.edge.bus import add_bus_arguments, config_from_args
-from servoid.edge.cli import CommandParser, stop_on_signals, usage_failure
-from servoid.edge.mavlink import SigningKeyError, connect, mavlink, mavutil, parse_signing_key
+from servoid.edge.cli import CommandParser, configure, stop_on_signals, usage_failure
+from servoid.edge.mavlink import connect, mavlink, mavutil, parse_signing_key
 from servoid.edge.mavlink_frames import DatagramParse, bad_data_kind, parse_datagram
 from servoid.edge.net import loopback_host_port, loopback_udp
 
@@ -163,12 +163,7 @@ class DriverConfig:
                        help=f"link loss after this long without a vehicle HEARTBEAT [{HEARTBEAT_TIMEOUT_S:g} s]")
         add_bus_arguments(p)
         args = p.parse_args(argv)
-        key = None
-        if args.signing_key is not None:
-            try:
-                key = parse_signing_key(args.signing_key)
-            except SigningKeyError as exc:
-                raise UsageError(f"--signing-key: {exc}") from None
+        key = parse_signing_key(args.signing_key)
         if args.require_signing and key is None:
             raise UsageError("--require-signing needs --signing-key")
         for flag, value in (("--duration", args.duration), ("--heartbeat-timeout", args.heartbeat_timeout)):
@@ -413,12 +408,9 @@ def _describe_input(config: DriverConfig, decoder: LinkDecoder) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     """``servoid drive mavlink`` — see the module docstring for the exit statuses."""
-    try:
-        config = DriverConfig.from_args(argv)
-    except UsageError as exc:
-        return _error(str(exc), 2)
-    except SystemExit as exc:  # --help
-        return int(exc.code or 0)
+    config = configure(PROG, DriverConfig.from_args, argv)
+    if isinstance(config, int):
+        return config
     try:
         decoder = LinkDecoder(build_streams(load_mapping(config.mapping)),
                               heartbeat_timeout_s=config.heartbeat_timeout_s)

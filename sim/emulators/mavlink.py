@@ -44,8 +44,8 @@ import numpy as np
 
 from servoid.core.errors import DataShapeError, UsageError
 from servoid.core.wire import check_name
-from servoid.edge.cli import CommandParser, stop_on_signals, usage_failure
-from servoid.edge.mavlink import SigningKeyError, connect, mavlink, parse_signing_key
+from servoid.edge.cli import CommandParser, configure, stop_on_signals, usage_failure
+from servoid.edge.mavlink import connect, mavlink, parse_signing_key
 from servoid.edge.mavlink_frames import parse_datagram
 from servoid.edge.net import UdpEndpoint, loopback_udp
 from servoid.edge.tlog import tlog_record
@@ -119,12 +119,7 @@ class EmulatorConfig:
             out = loopback_udp(args.out)
         except ValueError as exc:
             raise UsageError(f"--out {exc}") from None
-        key = None
-        if args.signing_key is not None:
-            try:
-                key = parse_signing_key(args.signing_key)
-            except SigningKeyError as exc:
-                raise UsageError(f"--signing-key: {exc}") from None
+        key = parse_signing_key(args.signing_key)
         for flag, value in (("--duration", args.duration), ("--rate", args.rate), ("--loop-rate", args.loop_rate),
                             ("--speed", args.speed), ("--amplitude", args.amplitude), ("--period", args.period)):
             if value is not None and not (math.isfinite(value) and value > 0):
@@ -567,12 +562,9 @@ def _print_report(report: EmulatorReport, log: TextIO) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     """``servoid sim mavlink`` — exit 0 on completion or SIGINT/SIGTERM, 2 on bad arguments."""
-    try:
-        config = EmulatorConfig.from_args(argv)
-    except UsageError as exc:
-        return usage_failure(PROG, exc)
-    except SystemExit as exc:  # --help
-        return int(exc.code or 0)
+    config = configure(PROG, EmulatorConfig.from_args, argv)
+    if isinstance(config, int):
+        return config
     stop = threading.Event()
     try:
         with stop_on_signals(stop):
