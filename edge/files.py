@@ -137,7 +137,21 @@ def sample_period(t: np.ndarray, path: Path) -> tuple[float, np.ndarray]:
             f"{path}: column 't' is not uniformly sampled (steps {regular.min():.6g}..{regular.max():.6g} s); "
             "resample it or pass --ts"
         )
-    return ts, np.concatenate([[0], np.cumsum(gap)])
+    return supported_period(regular), np.concatenate([[0], np.cumsum(gap)])
+
+
+def supported_period(steps: np.ndarray) -> float:
+    """The mean of uniform time steps, rounded to the digits their spread supports.
+
+    A ``t`` column written as ``k * 0.005`` reads back with steps like ``0.004999999999999005``
+    (rounding in the file and in the subtraction); reporting that as the sample period would claim
+    twelve digits the data do not carry. The spread of the steps (at least 1e-12 relative) says
+    how many significant digits are real (never fewer than 3).
+    """
+    mean = float(np.mean(steps))
+    spread = max(float(np.abs(steps - mean).max(initial=0.0)) / mean, 1e-12)
+    digits = max(3, int(math.floor(-math.log10(spread))))
+    return float(f"{mean:.{digits}g}")
 
 
 def load_signals(path: str | Path, *, r: list[str], u: list[str], y: list[str],

@@ -28,7 +28,8 @@ import rerun.blueprint as rrb  # noqa: E402
 from servoid.core.errors import ResourceError  # noqa: E402
 
 __all__ = ["BODE_DEPTH_DB", "PHASE_SCALE", "RecordingError", "bode_grid", "bode_range", "bode_x", "check_writable",
-           "log_bode_part", "log_unit_circle", "open_recording", "pole_points", "rr", "rrb", "unit_circle_bounds"]
+           "log_bode_part", "log_pole_spreads", "log_singular_values", "log_unit_circle", "open_recording",
+           "pole_points", "rr", "rrb", "unit_circle_bounds"]
 
 #: Bode views: magnitude shown down to this many dB below the curve's peak; phase scaled so that 90°
 #: span 20 view units (the 2-D view keeps its aspect: a decade is 20 units wide).
@@ -69,10 +70,11 @@ def open_recording(application_id: str, recording_id: str, *, rrd: Path | None =
 
 # --- z-plane --------------------------------------------------------------------------------------
 def pole_points(poles) -> np.ndarray:
-    """Finite complex poles as ``(n, 2)`` points ``[re, im]``."""
+    """Finite complex poles as ``(n, 2)`` view points ``[re, −im]`` (a 2-D view's y axis points down, so
+    this puts positive imaginary parts up, as on paper)."""
     p = np.asarray(poles).reshape(-1)
     p = p[np.isfinite(p)]
-    return np.column_stack([p.real, p.imag]) if len(p) else np.zeros((0, 2))
+    return np.column_stack([p.real, -p.imag]) if len(p) else np.zeros((0, 2))
 
 
 def log_unit_circle(rec: rr.RecordingStream, path: str) -> None:
@@ -80,11 +82,27 @@ def log_unit_circle(rec: rr.RecordingStream, path: str) -> None:
     angle = np.linspace(0.0, 2 * np.pi, 181)
     circle = np.column_stack([np.cos(angle), np.sin(angle)])
     axes = [np.array([[-1.1, 0.0], [1.1, 0.0]]), np.array([[0.0, -1.1], [0.0, 1.1]])]
-    rec.log(path, rr.LineStrips2D([circle, *axes], colors=[(150, 150, 150)], radii=0.003), static=True)
+    rec.log(path, rr.LineStrips2D([circle, *axes], colors=[(150, 150, 150)], radii=rr.components.Radius.ui_points(1.0)),
+            static=True)
 
 
 def unit_circle_bounds() -> rrb.VisualBounds2D:
     return rrb.VisualBounds2D(x_range=[-1.15, 1.15], y_range=[-1.15, 1.15])
+
+
+def log_pole_spreads(rec: rr.RecordingStream, path: str, poles, spreads, *, colour=(230, 60, 60)) -> None:
+    """±2σ ellipses around poles (``spreads``: per pole ``(σ_re, σ_im)`` or None); cleared when there are none.
+
+    The view's y axis points down: points are logged as ``[re, −im]`` like :func:`pole_points`."""
+    angle = np.linspace(0.0, 2 * np.pi, 49)
+    strips = [np.column_stack([p.real + 2 * sd[0] * np.cos(angle), -(p.imag + 2 * sd[1] * np.sin(angle))])
+              for p, sd in zip(np.asarray(poles).reshape(-1), spreads)
+              if sd is not None and np.all(np.isfinite(sd)) and max(sd) > 0]
+    if strips:
+        dim = tuple(int(0.5 * c + 0.5 * 255) for c in colour)
+        rec.log(path, rr.LineStrips2D(strips, colors=[dim], radii=0.004))
+    else:
+        rec.log(path, rr.Clear(recursive=False))
 
 
 # --- Bode -----------------------------------------------------------------------------------------
@@ -104,7 +122,7 @@ def bode_grid(x_range: tuple[float, float], y_range: tuple[float, float], y_step
         x = 20.0 * decade
         if x0 - 1e-9 <= x <= x1 + 1e-9:
             strips.append(np.array([[x, -y1 * y_scale], [x, -y0 * y_scale]]))
-            points.append([x, -y0 * y_scale])
+            points.append([x, -y0 * y_scale + 4.0])  # below the grid, clear of the lowest y label
             labels.append(f"{10.0 ** decade:g} Hz")
     for k in range(math.ceil(y0 / y_step), math.floor(y1 / y_step) + 1):
         y = k * y_step
@@ -146,9 +164,48 @@ def log_bode_part(rec: rr.RecordingStream, path: str, freqs_hz, values, *, part:
         rec.log(f"{path}/grid/labels", rr.Points2D(points, labels=labels, radii=0.0, colors=[LABEL_COLOUR],
                                                   show_labels=True), static=static)
     rec.log(path, rr.LineStrips2D([view(values)], colors=[colour], radii=0.6), static=static)
-    if band is not None:
-        dim = tuple(int(0.45 * c + 0.55 * 255) for c in colour)
-        rec.log(f"{path}/band", rr.LineStrips2D([view(edge) for edge in band], colors=[dim], radii=0.4),
-                static=static)
+    if band is not None:  # the curve's colour, half transparent: the band never outshines its curve
+        rec.log(f"{path}/band", rr.LineStrips2D([view(edge) for edge in band], colors=[(*colour[:3], 120)],
+                                                radii=0.4), static=static)
     elif not static:
         rec.log(f"{path}/band", rr.Clear(recursive=False))
+
+
+# --- singular values ------------------------------------------------------------------------------
+#: Singular-value plot: each index is this many view units wide; values shown down to SV_DEPTH_DB.
+SV_STEP = 10.0
+SV_DEPTH_DB = 100.0
+#: Values drawn at most (beyond, the noise floor only crowds the gap out of sight).
+SV_SHOWN = 20
+
+
+def log_singular_values(rec: rr.RecordingStream, path: str, values, order: int | None) -> None:
+    """Singular values in dB relative to the largest, as stems in a 2-D view (x = index, y = −dB), with a
+    grid every 20 dB and, for ``order`` n > 0, a red line between the n-th and the (n+1)-th: the gap the
+    order was read at. The first :data:`SV_SHOWN` (or 2n + 4) are drawn. An empty list clears the plot."""
+    sv = np.asarray(values, dtype=float).reshape(-1)
+    sv = sv[np.isfinite(sv)][:max(SV_SHOWN, 2 * (order or 0) + 4)]
+    if not len(sv) or sv[0] <= 0:
+        rec.log(path, rr.Clear(recursive=True))
+        return
+    db = np.maximum(20.0 * np.log10(np.maximum(sv / sv[0], 1e-300)), -SV_DEPTH_DB)
+    x = SV_STEP * np.arange(1, len(sv) + 1)
+    bottom = max(-db.min(), 20.0) + 5.0
+    stems = [np.array([[xi, bottom], [xi, -di]]) for xi, di in zip(x, db)]
+    rec.log(path, rr.LineStrips2D(stems, colors=[(40, 120, 230)], radii=1.2))
+    rec.log(f"{path}/points", rr.Points2D(np.column_stack([x, -db]), colors=[(40, 120, 230)], radii=2.0))
+    labels_at = [k for k in range(len(sv)) if k == 0 or (k + 1) % 5 == 0]
+    grid = [np.array([[x[0] - 3 * SV_STEP, y], [x[-1] + SV_STEP / 2, y]]) for y in np.arange(0.0, bottom, 20.0)]
+    rec.log(f"{path}/grid", rr.LineStrips2D(grid, colors=[GRID_COLOUR], radii=0.3))
+    rec.log(f"{path}/grid/labels", rr.Points2D(
+        [[x[0] - 3 * SV_STEP, y] for y in np.arange(0.0, bottom, 20.0)] + [[x[k], bottom + 6.0] for k in labels_at],
+        labels=[f"{-y:g} dB" if y else "0 dB" for y in np.arange(0.0, bottom, 20.0)] + [str(k + 1) for k in labels_at],
+        radii=0.0, colors=[LABEL_COLOUR], show_labels=True))
+    if order:
+        xo = SV_STEP * (order + 0.5)
+        rec.log(f"{path}/order", rr.LineStrips2D([np.array([[xo, -2.0], [xo, bottom]])], colors=[(230, 60, 60)],
+                                                 radii=0.8))
+        rec.log(f"{path}/order/label", rr.Points2D([[xo + 1.0, -6.0]], labels=[f"order {order}"], radii=0.0,
+                                                   colors=[(230, 60, 60)], show_labels=True))
+    else:
+        rec.log(f"{path}/order", rr.Clear(recursive=True))

@@ -206,7 +206,8 @@ class Service:
         try:
             rec = viz.open_service_recording(rrd=cfg.rrd, connect_url=cfg.rerun_connect,
                                      recording_id=f"{cfg.service_id}-{int(time.time())}")
-            self.recorder = viz.Recorder(rec, display_hz=cfg.display_hz, streams=list(cfg.actuators))
+            self.recorder = viz.Recorder(rec, display_hz=cfg.display_hz, streams=list(cfg.actuators),
+                                         truths=dict(cfg.truths))
         except (viz.RecordingError, OSError, ValueError) as exc:
             self._complain(f"error: {exc}; continuing without a recording")
             return

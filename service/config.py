@@ -21,6 +21,7 @@ Listed actuators appear in the recording's layout from the start.
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
 import tomllib
@@ -29,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from servoid.core.errors import DataShapeError, UsageError
+from servoid.core.model import Model
 from servoid.core.trust import IdentifyOptions
 from servoid.core.wire import SAMPLES_KEYS, check_name
 from servoid.edge.cli import CommandParser
@@ -58,6 +60,8 @@ class ServeConfig:
     status_period_s : host-time period of status puts for streams without model updates.
     display_hz : display rate of the recorded signals.
     actuators : ``(vehicle, actuator)`` pairs known in advance (recording layout).
+    truths : true models of simulated or bench actuators, keyed by ``(vehicle, actuator)``: drawn in
+        the recording beside what is identified (nothing else uses them).
     """
 
     keys: str = DEFAULT_KEYS
@@ -73,6 +77,7 @@ class ServeConfig:
     status_period_s: float = 1.0
     display_hz: float = 100.0
     actuators: tuple[tuple[str, str], ...] = ()
+    truths: tuple[tuple[tuple[str, str], Model], ...] = ()
 
 
 def parser() -> argparse.ArgumentParser:
@@ -97,6 +102,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--id", dest="service_id", metavar="NAME", help="service id (liveliness token) [serve-<pid>]")
     p.add_argument("--queue", dest="queue_size", type=int, metavar="N", help="batch queue length [4096]")
     p.add_argument("--display-hz", type=float, metavar="HZ", help="display rate of recorded signals [100]")
+    p.add_argument("--truth", action="append", type=Path, metavar="FILE.json",
+                   help="true model (servoid.model/1 with vehicle and actuator) to draw in the recording; repeatable")
     return p
 
 
@@ -121,7 +128,7 @@ def _read_toml(path: Path) -> dict[str, Any]:
 
 
 _FILE_KEYS = {"keys", "listen", "connect", "zenoh_config", "window_s", "update_s", "forgetting", "order", "horizon",
-              "rrd", "rerun_connect", "state_dir", "service_id", "id", "queue_size", "display_hz"}
+              "rrd", "rerun_connect", "state_dir", "service_id", "id", "queue_size", "display_hz", "truth"}
 
 
 def _file_options(doc: dict[str, Any], path: Path) -> dict[str, Any]:
@@ -134,9 +141,11 @@ def _file_options(doc: dict[str, Any], path: Path) -> dict[str, Any]:
     out = dict(serve)
     if "id" in out:
         out["service_id"] = out.pop("id")
-    for name in ("listen", "connect"):
+    for name in ("listen", "connect", "truth"):
         if isinstance(out.get(name), str):
             out[name] = [out[name]]
+    if "truth" in out:
+        out["truth"] = [p if Path(str(p)).is_absolute() else path.parent / str(p) for p in out["truth"]]
     for name in ("zenoh_config", "rrd", "state_dir"):
         if name in out:
             out[name] = (path.parent / str(out[name])) if not Path(str(out[name])).is_absolute() else Path(out[name])
@@ -177,6 +186,22 @@ def _check_keys(keys: str) -> str:
     if not expr.intersects(zenoh.KeyExpr(SAMPLES_KEYS)):
         raise ConfigError(f"--keys {keys!r} matches no sample stream ({SAMPLES_KEYS})")
     return str(expr)
+
+
+def _truths(paths) -> tuple[tuple[tuple[str, str], Model], ...]:
+    out = []
+    for path in paths or ():
+        try:
+            obj = json.loads(Path(path).read_text())
+            model = Model.from_dict(obj)
+            key = (check_name(obj.get("vehicle"), "vehicle"), check_name(obj.get("actuator"), "actuator"))
+        except OSError as exc:
+            raise ConfigError(f"--truth {path}: {exc.strerror or exc}") from None
+        except (ValueError, DataShapeError, AttributeError) as exc:  # JSON, schema or names
+            raise ConfigError(f"--truth {path}: not a servoid.model/1 object with vehicle and actuator "
+                              f"({exc})") from None
+        out.append((key, model))
+    return tuple(out)
 
 
 def _positive(name: str, value: float | None) -> None:
@@ -235,5 +260,5 @@ def from_args(argv: list[str] | None = None) -> ServeConfig:
         rrd=opts.get("rrd"), rerun_connect=None if url is None else loopback_url(url, '--rerun-connect'),
         state_dir=opts.get("state_dir"), service_id=str(service_id),
         queue_size=int(opts.get("queue_size", 4096)), display_hz=float(opts.get("display_hz", 100.0)),
-        actuators=tuple(names),
+        actuators=tuple(names), truths=_truths(opts.get("truth")),
     )

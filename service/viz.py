@@ -6,20 +6,24 @@ actuator, under ``/<vehicle>/<actuator>/`` (docs/contracts.md):
 =================================  ===================================================================
 ``signals/{r,u,y}``                 samples decimated for display (:func:`display_rows`; identification
                                     always uses every sample), ``send_columns`` per model update
-``model/poles``                     z-plane poles (``Points2D``), with ``model/poles/unit_circle``
+``model/poles``                     z-plane poles (``Points2D``), ``…/spread`` their ±2σ ellipses,
+                                    ``…/unit_circle``, ``…/truth`` the true poles when known
 ``model/bode/magnitude_db``         Bode curves (``LineStrips2D`` in a 2-D view, x = 20·log10 of the
 ``model/bode/phase_deg``            frequency [Hz], y = −dB / −degrees·2/9 since the view's y points down): the
-                                    model, its 95 % band (``…/band``, two dimmer curves) and a labelled grid
-                                    (``…/grid``: decades, 20 dB, 90°); MIMO: one child per pair ``y<i>_u<j>``
-``model/singular_values``           all singular values of the order selection (``BarChart``)
+                                    model, its 95 % band (``…/band``), a labelled grid (``…/grid``) and the
+                                    true response (``…/truth``) when known; MIMO: one child per pair ``y<i>_u<j>``
+``model/singular_values``           singular values in dB below the largest, the chosen order marked
 ``model/fit``                       held-out fit [%] of every model with matrices (``Scalars``)
 ``model/status``                    status and message of each identification (``TextLog``)
-``params/<name>``                   dominant pole (slowest, largest ``|z|``): ``natural_frequency_hz``,
-                                    ``damping``, ``time_constant_s``; and ``order`` (``Scalars``)
+``params/<name>``                   the dominant pole (below): ``natural_frequency_hz``, ``damping``,
+                                    ``time_constant_s``; and ``order`` (``Scalars``)
 =================================  ===================================================================
 
-Timeline ``vehicle_time`` (a duration) comes from the samples' own clock; a model is logged at its
-window's end. Bode and pole views show the model at the time cursor (latest-at).
+Timelines: ``vehicle_time`` (a duration) from the samples' own clock. A stream whose clock is an
+epoch clock (DroneCAN samples are stamped with the host's UNIX time) is re-based to its first sample
+on ``vehicle_time``, so that every actuator of a run shares one ruler, and is also logged on
+``wall_time`` (a timestamp). A model is logged at its window's end; the views show the model at the
+time cursor, and the layout opens on the latest models.
 """
 
 from __future__ import annotations
@@ -32,25 +36,35 @@ from pathlib import Path
 
 import numpy as np
 
-from servoid.core.lti import pole_summary
+from servoid.core.lti import PoleSummary, pole_spreads, pole_summary
+from servoid.core.model import Model
 from servoid.core.trust import frequency_grid_log
 from servoid.core.wire import SampleBatch
-from servoid.edge.recording import (RecordingError, log_bode_part, log_unit_circle, open_recording, pole_points, rr,
-                                    rrb, unit_circle_bounds)
+from servoid.edge.recording import (RecordingError, log_bode_part, log_pole_spreads, log_singular_values,
+                                    log_unit_circle, open_recording, pole_points, rr, rrb, unit_circle_bounds)
 
 from servoid.service.pipeline import ModelUpdate
 
-__all__ = ["APPLICATION_ID", "TIMELINE", "Recorder", "RecordingError", "blueprint", "bode_curves", "display_rows",
-           "log_model", "open_service_recording"]
+__all__ = ["APPLICATION_ID", "TIMELINE", "WALL_TIMELINE", "Recorder", "RecordingError", "blueprint", "bode_curves",
+           "display_rows", "dominant_pole", "log_model", "open_service_recording"]
 
 log = logging.getLogger(__name__)
 
 APPLICATION_ID = "servoid"
 TIMELINE = "vehicle_time"
+WALL_TIMELINE = "wall_time"
 SIGNAL_NAMES = ("r", "u", "y")
+SIGNAL_TITLES = {"r": "r: exogenous excitation / setpoint", "u": "u: plant input (command)",
+                 "y": "y: plant output (measured)"}
 SIGNAL_COLORS = {"r": (120, 120, 120), "u": (230, 90, 40), "y": (40, 120, 230)}
 PARAMS = ("natural_frequency_hz", "damping", "time_constant_s", "order")
+PARAM_TITLES = {"natural_frequency_hz": "dominant pole: natural frequency [Hz]",
+                "damping": "dominant pole: damping ratio [-]", "time_constant_s": "dominant pole: time constant [s]",
+                "order": "model order"}
+MODEL_COLOUR, REJECTED_COLOUR, TRUTH_COLOUR = (40, 120, 230), (150, 150, 150), (230, 60, 60)
 BODE_POINTS = 200
+#: Stamps beyond ten years [µs] are an epoch clock (UNIX time), not time since the vehicle booted.
+EPOCH_CLOCK_US = int(10 * 365.25 * 86400 * 1e6)
 #: Display points kept per stream before a send is forced (bounds memory between model updates).
 MAX_BUFFERED_ROWS = 20_000
 #: Beyond this many actuators the layout is re-sent only at the end of the run (sending one for
@@ -79,36 +93,80 @@ def param_path(vehicle: str, actuator: str, name: str) -> str:
 
 # --- layout ---------------------------------------------------------------------------------------
 def actuator_layout(vehicle: str, actuator: str) -> rrb.Container:
-    """One tab: signals and parameter trends on top, poles, Bode and singular values below."""
-    params = [rrb.TimeSeriesView(origin=param_path(vehicle, actuator, p), name=p) for p in PARAMS[:3]]
-    unit = unit_circle_bounds()
+    """One tab: Bode and poles on top; signals, dominant pole and fit in the middle; singular values
+    and the status log below. Every plot names its quantity and unit."""
+    hidden = rrb.PlotLegend(visible=False)
+
+    def series(path: str, title: str, legend=hidden) -> rrb.TimeSeriesView:
+        return rrb.TimeSeriesView(origin=path, name=title, plot_legend=legend)
+
+    signals = [series(signal_path(vehicle, actuator, s), SIGNAL_TITLES[s], rrb.PlotLegend(visible=True))
+               for s in SIGNAL_NAMES]
+    params = [series(param_path(vehicle, actuator, p), PARAM_TITLES[p]) for p in PARAMS]
     return rrb.Vertical(
         rrb.Horizontal(
-            rrb.TimeSeriesView(origin=f"{base_path(vehicle, actuator)}/signals", name="signals r, u, y"),
-            rrb.Vertical(*params, name="dominant pole"),
-            rrb.TimeSeriesView(origin=model_path(vehicle, actuator, "fit"), name="held-out fit [%]"),
-            column_shares=[3, 2, 1],
+            rrb.Spatial2DView(origin=model_path(vehicle, actuator, "bode/magnitude_db"),
+                              name="Bode |G| [dB] over log f, 95 % band (red: truth)"),
+            rrb.Spatial2DView(origin=model_path(vehicle, actuator, "bode/phase_deg"),
+                              name="Bode phase [deg] over log f, 95 % band (red: truth)"),
+            rrb.Spatial2DView(origin=model_path(vehicle, actuator, "poles"), name="poles, z-plane (±2σ; red: truth)",
+                              visual_bounds=unit_circle_bounds()),
+            column_shares=[2, 2, 1.4],
         ),
         rrb.Horizontal(
-            rrb.Spatial2DView(origin=model_path(vehicle, actuator, "poles"), name="poles (z-plane)",
-                              visual_bounds=unit),
-            rrb.Spatial2DView(origin=model_path(vehicle, actuator, "bode/magnitude_db"),
-                              name="|G| [dB] vs 20·log10 f (0 = 1 Hz, 20 = 10 Hz), 95 % band"),
-            rrb.Spatial2DView(origin=model_path(vehicle, actuator, "bode/phase_deg"),
-                              name="phase [deg] vs 20·log10 f (0 = 1 Hz, 20 = 10 Hz), 95 % band"),
-            rrb.BarChartView(origin=model_path(vehicle, actuator, "singular_values"), name="singular values"),
+            rrb.Vertical(*signals),
+            rrb.Vertical(*params[:3]),
+            rrb.Vertical(series(model_path(vehicle, actuator, "fit"), "held-out fit [%]"), params[3]),
+            column_shares=[3, 2, 1.3],
         ),
+        rrb.Horizontal(
+            rrb.Spatial2DView(origin=model_path(vehicle, actuator, "singular_values"),
+                              name="singular values [dB below the largest], chosen order in red"),
+            rrb.TextLogView(origin=model_path(vehicle, actuator, "status"), name="status of each identification"),
+            column_shares=[1, 2],
+        ),
+        row_shares=[3, 3, 1.6],
         name=f"{vehicle}/{actuator}",
     )
 
 
 def blueprint(streams: list[tuple[str, str]]) -> rrb.Blueprint:
-    """The default layout: one tab per actuator (auto layout while none is known)."""
+    """The default layout: one tab per actuator (auto layout while none is known); the side panels
+    collapsed, the time panel following the latest data, so a finished recording opens on its
+    latest models and a live one follows them."""
+    panels = (rrb.BlueprintPanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"),
+              rrb.TimePanel(timeline=TIMELINE, play_state="following", state="collapsed"))
     if not streams:
-        return rrb.Blueprint(auto_views=True)
-    # "Following": a finished recording opens on its latest models, a live one follows them.
-    return rrb.Blueprint(rrb.Tabs(*(actuator_layout(v, a) for v, a in streams)),
-                         rrb.TimePanel(timeline=TIMELINE, play_state="following"), collapse_panels=False)
+        return rrb.Blueprint(*panels, auto_views=True)
+    return rrb.Blueprint(rrb.Tabs(*(actuator_layout(v, a) for v, a in streams)), *panels)
+
+
+# --- clocks ---------------------------------------------------------------------------------------
+@dataclass(frozen=True, slots=True)
+class StreamClock:
+    """How one stream's clock maps onto the timelines: ``vehicle_time = t − offset``; an epoch clock
+    (``epoch``) is also logged on ``wall_time``."""
+
+    offset_us: int = 0
+    epoch: bool = False
+
+    @classmethod
+    def of(cls, first_t_us: int) -> "StreamClock":
+        return cls(int(first_t_us), True) if first_t_us >= EPOCH_CLOCK_US else cls()
+
+    def set_time(self, rec: rr.RecordingStream, t_s: float) -> None:
+        """Put ``rec``'s time cursor at ``t_s`` [s of this stream's clock] on every timeline it uses."""
+        rec.reset_time()  # a time another stream set on a timeline this one does not use must not stick
+        rec.set_time(TIMELINE, duration=t_s - self.offset_us / 1e6)
+        if self.epoch:
+            rec.set_time(WALL_TIMELINE, timestamp=t_s)
+
+    def indexes(self, t_us: np.ndarray) -> list:
+        t = t_us.astype(np.int64)
+        out = [rr.TimeColumn(TIMELINE, duration=(t - self.offset_us) / 1e6)]
+        if self.epoch:
+            out.append(rr.TimeColumn(WALL_TIMELINE, timestamp=t / 1e6))
+        return out
 
 
 # --- pure logging functions ---------------------------------------------------------------------
@@ -136,21 +194,36 @@ def log_stream_styles(rec: rr.RecordingStream, vehicle: str, actuator: str, chan
 
 
 def log_signals(rec: rr.RecordingStream, vehicle: str, actuator: str, t_us: np.ndarray,
-                columns: dict[str, np.ndarray]) -> None:
-    """``columns[name] (n, k)`` over ``t_us (n,)`` [µs of vehicle time] as ``signals/<name>``."""
+                columns: dict[str, np.ndarray], clock: StreamClock = StreamClock()) -> None:
+    """``columns[name] (n, k)`` over ``t_us (n,)`` [µs of the stream's clock] as ``signals/<name>``."""
     if len(t_us) == 0:
         return
-    index = [rr.TimeColumn(TIMELINE, duration=t_us.astype(np.float64) / 1e6)]
+    index = clock.indexes(t_us)
     for name, values in columns.items():
         rec.send_columns(signal_path(vehicle, actuator, name), indexes=index,
                          columns=rr.Scalars.columns(scalars=values))
 
 
-def dominant_pole(update: ModelUpdate):
-    """The slowest pole (largest ``|z|``) as a :class:`~servoid.core.lti.PoleSummary`, or ``None``."""
-    if not update.model.ok or update.model.order == 0:
+#: A pole counts as resolved by a window when the window spans this many periods of its corner
+#: frequency 1/(2πτ), i.e. τ ≤ window / (2π · RESOLVED_CYCLES).
+RESOLVED_CYCLES = 3.0
+
+
+def dominant_pole(model: Model, window_s: float) -> PoleSummary | None:
+    """The slowest pole the window resolves: the largest time constant with at least
+    :data:`RESOLVED_CYCLES` periods of its corner frequency in the window.
+
+    A slower pole is an integrator as far as these data go (a rate loop's rigid body): its time
+    constant and its damping (±1 for a real pole on either side of ``z = 1``) are noise, and
+    following it would hide the actuator's own lag. Measured on the demo's quadrotor roll loop
+    (``quad-roll-rate``, 60 s, seeds 0–2, 20 s windows every 2 s, 81 ``ok`` models): the identified
+    integrator at |τ| 2.3–183 s or just outside the unit circle, the 25 ms motor lag at 22–42 ms;
+    the cut for 20 s windows is 1.06 s."""
+    if not model.ok or model.order == 0:
         return None
-    return max(pole_summary(update.model), key=lambda p: abs(p.z))
+    longest = window_s / (2 * np.pi * RESOLVED_CYCLES)
+    resolved = [p for p in pole_summary(model) if p.s.real < 0 and p.time_constant_s <= longest]
+    return max(resolved, key=lambda p: p.time_constant_s) if resolved else None
 
 
 def bode_curves(model) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple | None]:
@@ -168,22 +241,60 @@ def bode_curves(model) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple | None
     return freqs, mag, phase, (unc.mag_db_lo, unc.mag_db_hi, unc.phase_deg_lo + shift, unc.phase_deg_hi + shift)
 
 
-def log_model(rec: rr.RecordingStream, update: ModelUpdate, *, detail: bool = True) -> None:
+def _pair(mag: np.ndarray, i: int, j: int) -> str:
+    return "" if mag.shape[1:] == (1, 1) else f"/y{i + 1}_u{j + 1}"
+
+
+def _log_bode(rec: rr.RecordingStream, v: str, a: str, model: Model) -> None:
+    freqs, mag, phase, band = bode_curves(model)
+    colour = MODEL_COLOUR if model.ok else REJECTED_COLOUR
+    for i in range(mag.shape[1]):
+        for j in range(mag.shape[2]):
+            for part, curve, edges in (("magnitude", mag, (0, 1)), ("phase", phase, (2, 3))):
+                path = model_path(v, a, f"bode/{part}_{'db' if part == 'magnitude' else 'deg'}{_pair(mag, i, j)}")
+                lo_hi = None if band is None else tuple(band[k][:, i, j] for k in edges)
+                log_bode_part(rec, path, freqs, curve[:, i, j], part=part, band=lo_hi, colour=colour)
+
+
+def log_truth(rec: rr.RecordingStream, vehicle: str, actuator: str, truth: Model, freqs_hz) -> None:
+    """The true model, static: its Bode curves (``…/truth`` under each Bode part) and poles."""
+    g = truth.frequency_response(freqs_hz)
+    mag = 20 * np.log10(np.maximum(np.abs(g), np.finfo(float).tiny))
+    phase = np.degrees(np.unwrap(np.angle(g), axis=0))
+    for i in range(mag.shape[1]):
+        for j in range(mag.shape[2]):
+            for part, curve in (("magnitude", mag), ("phase", phase)):
+                path = model_path(vehicle, actuator, f"bode/{part}_{'db' if part == 'magnitude' else 'deg'}"
+                                                     f"{_pair(mag, i, j)}/truth")
+                log_bode_part(rec, path, freqs_hz, curve[:, i, j], part=part, colour=TRUTH_COLOUR, grid=False,
+                              static=True)
+    rec.log(model_path(vehicle, actuator, "poles/truth"),
+            rr.Points2D(pole_points(truth.poles()), radii=0.03, colors=[TRUTH_COLOUR]), static=True)
+
+
+def log_model(rec: rr.RecordingStream, update: ModelUpdate, *, detail: bool = True,
+              clock: StreamClock = StreamClock()) -> None:
     """Status, poles, fit and dominant-pole parameters at the window end; with ``detail`` also the
-    Bode plot and the singular values (bar charts cost ~0.6 ms each to log)."""
+    Bode plot and the singular values (each costs ~0.6 ms to log)."""
     v, a, model = update.vehicle, update.actuator, update.model
-    rec.set_time(TIMELINE, duration=update.window.end)
+    clock.set_time(rec, update.window.end)
     level = "INFO" if model.ok else "WARN"
     text = f"{model.status}: order {model.order}, {update.window.samples} samples"
     rec.log(model_path(v, a, "status"), rr.TextLog(text + (f" — {model.message}" if model.message else ""),
                                                    level=level))
     if detail and len(model.singular_values):
-        rec.log(model_path(v, a, "singular_values"), rr.BarChart(model.singular_values))
+        log_singular_values(rec, model_path(v, a, "singular_values"), model.singular_values, model.order)
     if model.order == 0:
         rec.log(model_path(v, a, "poles"), rr.Points2D(np.zeros((0, 2))))
+        rec.log(model_path(v, a, "poles/spread"), rr.Clear(recursive=False))
         return
-    rec.log(model_path(v, a, "poles"), rr.Points2D(pole_points(model.poles()), radii=0.025,
-                                                   colors=[(230, 60, 60) if model.ok else (150, 150, 150)]))
+    colour = MODEL_COLOUR if model.ok else REJECTED_COLOUR
+    rec.log(model_path(v, a, "poles"), rr.Points2D(pole_points(model.poles()), radii=0.025, colors=[colour]))
+    spreads = pole_spreads(model)  # one per conjugate pair: the lower half mirrors the upper
+    mirrored = [(ps.z.conjugate(), sd) for ps, sd in spreads if ps.z.imag > 1e-12]
+    upper = [(ps.z, sd) for ps, sd in spreads]
+    log_pole_spreads(rec, model_path(v, a, "poles/spread"), [z for z, _ in upper + mirrored],
+                     [sd for _, sd in upper + mirrored], colour=colour)
     if detail:
         _log_bode(rec, v, a, model)
     fit = model.fit.get("holdout_fit_pct", model.fit.get("correlation_fit_pct"))
@@ -192,25 +303,12 @@ def log_model(rec: rr.RecordingStream, update: ModelUpdate, *, detail: bool = Tr
     if not model.ok:
         return
     rec.log(param_path(v, a, "order"), rr.Scalars(float(model.order)))
-    pole = dominant_pole(update)
+    pole = dominant_pole(model, update.window.end - update.window.start)
     if pole is not None:
         for name in PARAMS[:3]:
             value = getattr(pole, name)
             if np.isfinite(value):
                 rec.log(param_path(v, a, name), rr.Scalars(value))
-
-
-def _log_bode(rec: rr.RecordingStream, v: str, a: str, model) -> None:
-    freqs, mag, phase, band = bode_curves(model)
-    colour = (40, 120, 230) if model.ok else (150, 150, 150)
-    siso = mag.shape[1:] == (1, 1)
-    for i in range(mag.shape[1]):
-        for j in range(mag.shape[2]):
-            child = "" if siso else f"/y{i + 1}_u{j + 1}"
-            for part, curve, edges in (("magnitude", mag, (0, 1)), ("phase", phase, (2, 3))):
-                path = model_path(v, a, f"bode/{part}_{'db' if part == 'magnitude' else 'deg'}{child}")
-                lo_hi = None if band is None else tuple(band[k][:, i, j] for k in edges)
-                log_bode_part(rec, path, freqs, curve[:, i, j], part=part, band=lo_hi, colour=colour)
 
 
 # --- the recorder used by the service -------------------------------------------------------------
@@ -236,14 +334,18 @@ class Recorder:
     blueprint_period_s : least host time between layout re-sends when new actuators appear (up to
         :data:`LIVE_BLUEPRINT_MAX` actuators; the final layout is always sent by :meth:`close`).
     streams : actuators known in advance (their tabs exist from the start).
+    truths : true models by ``(vehicle, actuator)`` (a simulation's, a test bench's), drawn with the
+        first model of that actuator.
     """
 
     def __init__(self, rec: rr.RecordingStream, *, display_hz: float = 100.0, blueprint_period_s: float = 2.0,
-                 streams: list[tuple[str, str]] = ()):
+                 streams: list[tuple[str, str]] = (), truths: dict[tuple[str, str], Model] | None = None):
         self.rec, self.display_hz, self.blueprint_period_s = rec, float(display_hz), float(blueprint_period_s)
         self._buffers: dict[tuple[str, str], _SignalBuffer] = {}
+        self._clocks: dict[tuple[str, str], StreamClock] = {}
         self._models: dict[tuple[str, str], int] = {}
-        self._streams: list[tuple[str, str]] = list(streams)
+        self._truths = dict(truths or {})
+        self._streams: list[tuple[str, str]] = list(dict.fromkeys([*streams, *self._truths]))
         self._blueprint_dirty = True
         self._blueprint_sent = 0.0
         self.send_blueprint()
@@ -253,7 +355,9 @@ class Recorder:
         buf = self._buffers.get(key)
         if buf is None:
             buf = self._buffers[key] = _SignalBuffer()
-            log_stream_styles(self.rec, *key, {"r": batch.r.shape[1], "u": batch.u.shape[1], "y": batch.y.shape[1]})
+            if key not in self._clocks and len(batch):
+                self._clocks[key] = StreamClock.of(int(batch.t_us[0]))
+            log_stream_styles(self.rec, *key, {"r": batch.n_r, "u": batch.n_u, "y": batch.n_y})
             if key not in self._streams:
                 self._streams.append(key)
                 self._blueprint_dirty = True
@@ -270,11 +374,19 @@ class Recorder:
     def on_model(self, update: ModelUpdate) -> None:
         key = (update.vehicle, update.actuator)
         self._flush_signals(key)
+        clock = self._clocks.get(key)
+        if clock is None:  # a model before any batch (a restored state): its window tells the clock
+            clock = self._clocks[key] = StreamClock.of(int(update.window.start * 1e6))
         count = self._models[key] = self._models.get(key, 0) + 1
+        truth = self._truths.pop(key, None)
+        if truth is not None and update.model.order:
+            log_truth(self.rec, *key, truth, bode_curves(update.model)[0])
+        elif truth is not None:
+            self._truths[key] = truth
         # Full detail for every model of up to DETAIL_STREAMS actuators; beyond, every k-th model
         # of each, so that recording costs about the same per update period whatever the fleet.
         stride = max(1, math.ceil(len(self._streams) / DETAIL_STREAMS))
-        log_model(self.rec, update, detail=(count - 1) % stride == 0)
+        log_model(self.rec, update, detail=(count - 1) % stride == 0, clock=clock)
 
     def maybe_send_blueprint(self, *, force: bool = False) -> None:
         if not self._blueprint_dirty:
@@ -293,7 +405,7 @@ class Recorder:
         if buf is None or not buf.count:
             return
         log_signals(self.rec, *key, np.concatenate(buf.t_us),
-                    {name: np.vstack(buf.rows[name]) for name in SIGNAL_NAMES})
+                    {name: np.vstack(buf.rows[name]) for name in SIGNAL_NAMES}, self._clocks.get(key, StreamClock()))
         self._buffers[key] = _SignalBuffer()
 
     def close(self, timeout_s: float = 10.0) -> None:

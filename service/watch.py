@@ -9,6 +9,7 @@ redraws every ``--refresh`` seconds. ``--once`` prints one table from the ``get`
 from __future__ import annotations
 
 import json
+import shutil
 import sys
 import threading
 import time
@@ -21,7 +22,7 @@ import zenoh
 from servoid.core.errors import DataShapeError, UsageError
 from servoid.core.lti import PoleSummary, pole_summary
 from servoid.core.model import Model
-from servoid.core.wire import parse_stream_key
+from servoid.core.wire import MODEL_KEYS, STATUS_KEYS, parse_stream_key
 from servoid.edge.bus import add_bus_arguments, config_from_args
 from servoid.edge.cli import CommandParser, stop_on_signals, usage_failure
 
@@ -106,13 +107,28 @@ def row(obj: dict[str, Any], status: dict[str, Any] | None, now: float) -> tuple
             band, "-" if not isinstance(fit, (int, float)) else f"{fit:.1f}", span, age, lost)
 
 
-def render(models: dict[str, dict], statuses: dict[str, dict], now: float) -> str:
-    """The table (one header line, one line per actuator, sorted)."""
-    rows = [COLUMNS]
-    for stream in sorted(models):
-        rows.append(row(models[stream], statuses.get(stream), now))
+def render(models: dict[str, dict], statuses: dict[str, dict], now: float, width: int | None = None) -> str:
+    """The table (one header line, one line per actuator, sorted); when it is wider than ``width``
+    characters, two short lines per actuator instead (the second: poles and band, or why the model
+    is not to be used), each cut to ``width``."""
+    rows = [COLUMNS] + [row(models[s], statuses.get(s), now) for s in sorted(models)]
     widths = [max(len(r[i]) for r in rows) for i in range(len(COLUMNS))]
-    return "\n".join("  ".join(cell.ljust(w) for cell, w in zip(r, widths)).rstrip() for r in rows)
+    table = ["  ".join(cell.ljust(w) for cell, w in zip(r, widths)).rstrip() for r in rows]
+    if width is None or max(map(len, table)) <= width:
+        return "\n".join(table)
+    lines = []
+    for stream, (name, status, order, poles, band, fit, span, age, lost) in zip(sorted(models), rows[1:]):
+        lines.append(f"{name}  {status}  order {order}  fit {fit} %  age {age} s  lost {lost}")
+        message = models[stream].get("message") if status != "ok" else None
+        lines.append(f"  {message}" if message else f"  poles {poles} · band {band} · window {span} s")
+    return "\n".join(line if len(line) <= width else line[:width - 1] + "…" for line in lines)
+
+
+def _width(out: TextIO) -> int | None:
+    """The terminal's width when ``out`` is one (None: a pipe or file gets the whole table)."""
+    if not out.isatty():
+        return None
+    return shutil.get_terminal_size((80, 24)).columns
 
 
 # --- bus ------------------------------------------------------------------------------------------
@@ -124,11 +140,12 @@ class _Board:
         self.statuses: dict[str, dict] = {}
         self._lock = threading.Lock()
 
-    def take(self, key: str, text: str) -> None:
+    def take(self, key: str, payload: bytes) -> None:
+        """One model or status put (anything else on the bus, e.g. a malformed put, is ignored)."""
         try:
             vehicle, actuator, kind = parse_stream_key(key)
-            obj = json.loads(text)
-        except (DataShapeError, ValueError):
+            obj = json.loads(payload.decode("utf-8"))
+        except (DataShapeError, ValueError):  # UnicodeDecodeError and JSONDecodeError are ValueErrors
             return
         if not isinstance(obj, dict):
             return
@@ -146,7 +163,7 @@ class _Board:
 def _fetch(session: zenoh.Session, keys: str, timeout_s: float, board: _Board) -> None:
     for reply in session.get(keys, timeout=timeout_s):
         if reply.ok is not None:
-            board.take(str(reply.ok.key_expr), reply.ok.payload.to_string())
+            board.take(str(reply.ok.key_expr), reply.ok.payload.to_bytes())
 
 
 def _draw(out: TextIO, text: str) -> None:
@@ -165,16 +182,23 @@ def run_watch(config: WatchConfig, stop: threading.Event, *, out: TextIO = sys.s
             if not models:
                 print(f"{PROG}: no model answered under {config.keys}", file=sys.stderr)
                 return 1
-            _draw(out, render(models, statuses, time.time()))
+            _draw(out, render(models, statuses, time.time(), width=_width(out)))
             return 0
-        subscriber = session.declare_subscriber(
-            config.keys, lambda s: board.take(str(s.key_expr), s.payload.to_string()))
+        wanted = zenoh.KeyExpr(config.keys)
+
+        def on_sample(sample) -> None:  # only model and status keys: sample batches are binary
+            if wanted.intersects(sample.key_expr):
+                board.take(str(sample.key_expr), sample.payload.to_bytes())
+
+        subscribers = [session.declare_subscriber(keys, on_sample) for keys in (MODEL_KEYS, STATUS_KEYS)]
         _fetch(session, config.keys, config.timeout_s, board)
         while not stop.is_set():
             models, statuses = board.snapshot()
-            _draw(out, render(models, statuses, time.time()) if models else f"(no models under {config.keys} yet)")
+            _draw(out, render(models, statuses, time.time(), width=_width(out)) if models
+                  else f"(no models under {config.keys} yet)")
             stop.wait(config.refresh_s)
-        subscriber.undeclare()
+        for subscriber in subscribers:
+            subscriber.undeclare()
     return 0
 
 

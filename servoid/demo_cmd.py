@@ -167,6 +167,21 @@ def _print(t0: float, text: str) -> None:
     print(f"[{time.monotonic() - t0:5.1f} s] {text}", flush=True)
 
 
+def _truth_files(args: DemoArgs, work: Path) -> list[Path]:
+    """The emulated plants' true models, for the service to draw beside what it identifies."""
+    from servoid.sim import flight_plant, plant
+
+    out = []
+    if args.source in ("mavlink", "both"):
+        fp = flight_plant("quad-roll-rate")
+        out.append(work / "uav1-truth.json")
+        out[-1].write_text(fp.spec.truth.to_json(vehicle="uav1", actuator=fp.actuator) + "\n")
+    if args.source in ("can", "both"):
+        out.append(work / "bench-truth.json")
+        out[-1].write_text(plant("servo").truth.to_json(vehicle="bench", actuator="servo3") + "\n")
+    return out
+
+
 def _run_mavlink(args: DemoArgs, procs: _Processes, work: Path, hub: str, t0: float) -> dict[str, Path]:
     port = _free_port(socket.SOCK_DGRAM)
     mapping, truth = work / "mavlink.toml", work / "mavlink-truth.json"
@@ -266,8 +281,9 @@ def run_online(args: DemoArgs) -> int:
         zport = _free_port(socket.SOCK_STREAM)
         hub = f"tcp/127.0.0.1:{zport}"
         try:
+            truth_args = [x for path in _truth_files(args, work) for x in ("--truth", str(path))]
             service = procs.start("serve", "serve", "--listen", hub, "--rrd", str(args.rrd.resolve()),
-                                  "--state-dir", str(work / "state"))
+                                  "--state-dir", str(work / "state"), *truth_args)
             session = _wait_for_service(hub, service, procs)
             _print(t0, f"servoid serve listening on {hub}, recording to {args.rrd}")
             truths = {}

@@ -36,7 +36,7 @@ def test_dataset_and_identify_json_round_trip(servo_csv):
     assert proc.returncode == 0, proc.stderr
     obj = json.loads(proc.stdout)  # exactly one object: json.loads rejects trailing data
     assert obj["schema"] == "servoid.model/1" and obj["status"] == "ok" and obj["order"] == 2
-    assert obj["ts"] == pytest.approx(0.005)
+    assert obj["ts"] == 0.005  # not 0.004999999999999005: rounded to the digits the t column supports
     assert set(obj) >= {"method", "a", "b", "c", "d", "poles", "singular_values", "fit"}
     model, truth = Model.from_dict(obj), Model.from_json(truth_path.read_text())
     assert frequency_response_error(model, truth) < 0.15
@@ -145,3 +145,18 @@ def test_gap_in_time_column_becomes_a_segment(tmp_path, capsys):
     sig = load_signals(path, r=["r"], u=["u"], y=["y"])
     assert sig.ts == pytest.approx(0.01)
     assert sig.segment_bounds() == [(0, 100), (100, 200)]
+
+
+def test_sample_period_from_a_t_column_keeps_only_supported_digits():
+    from pathlib import Path
+
+    from servoid.edge.files import sample_period
+
+    rng = np.random.default_rng(5)
+    exact = np.arange(5000) * 0.005  # steps like 0.004999999999999005 after the subtraction
+    assert sample_period(exact, Path("x.csv"))[0] == 0.005
+    jittered = exact + rng.normal(0.0, 2e-6, exact.size)  # a logger's µs jitter: four digits are real
+    ts = sample_period(jittered, Path("x.csv"))[0]
+    assert ts == pytest.approx(0.005, rel=1e-5) and len(repr(ts)) <= len("0.005001")
+    odd = np.arange(300) * 0.0123456789  # every digit of an odd period survives
+    assert sample_period(odd, Path("x.csv"))[0] == 0.0123456789

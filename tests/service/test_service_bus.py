@@ -51,6 +51,12 @@ def test_serve_identifies_streams_across_processes_and_stops_cleanly(serve, clie
     statuses: dict[str, dict] = {}
     sub = session.declare_subscriber("servoid/*/*/status",
                                      lambda s: statuses.__setitem__(str(s.key_expr), json.loads(s.payload.to_string())))
+    # A live watch beside the traffic: it sees the binary sample batches go by and must ignore them.
+    watch_out, watch_err = tmp_path / "watch.out", tmp_path / "watch.err"
+    with open(watch_out, "wb") as out, open(watch_err, "wb") as err:
+        live_watch = subprocess.Popen([sys.executable, "-m", "servoid.cli", "watch", "--zenoh-connect", svc.endpoint,
+                                       "--refresh", "0.2"], stdout=out, stderr=err)
+    wait_for(lambda: "no models" in watch_out.read_text(), what="servoid watch to be subscribed")
     publish(session, servo_batches("uav1", "roll", 40_000, seed=1) + servo_batches("uav2", "yaw", 20_000, seed=2))
 
     roll = model_ending_at(session, "servoid/uav1/roll/model", 200.0)
@@ -69,6 +75,13 @@ def test_serve_identifies_streams_across_processes_and_stops_cleanly(serve, clie
     assert (status["batches"], status["lost_batches"], status["queue_drops"], status["models"]) == (80, 0, 0, 8)
     assert status["model_status"] == "ok" and status["latency_ms"] >= 0
     sub.undeclare()
+
+    wait_for(lambda: "uav2/yaw" in watch_out.read_text(), what="servoid watch to show the models")
+    live_watch.send_signal(signal.SIGINT)
+    assert live_watch.wait(timeout=TIMEOUT_S) == 0
+    assert watch_err.read_text() == ""  # no traceback from its subscriber callbacks
+    last = watch_out.read_text().splitlines()[-3:]
+    assert last[0].startswith("ACTUATOR") and "uav1/roll" in last[1] and " ok " in last[1], last
 
     watch = subprocess.run([sys.executable, "-m", "servoid.cli", "watch", "--zenoh-connect", svc.endpoint, "--once"],
                            capture_output=True, text=True, timeout=TIMEOUT_S)

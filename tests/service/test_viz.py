@@ -122,3 +122,108 @@ def test_unwritable_recording_is_a_clear_error(tmp_path):
     blocker.write_text("")
     with pytest.raises(viz.RecordingError, match="cannot write recording"):
         viz.open_service_recording(rrd=blocker / "run.rrd", connect_url=None, recording_id="x")
+
+
+# --- clocks, layout, what each view shows --------------------------------------------------------
+EPOCH_T0_US = 1_797_554_585_290_000  # a DroneCAN stream: stamped with the host's UNIX time
+
+
+@pytest.fixture(scope="module")
+def mixed_clocks(tmp_path_factory):
+    """A boot-clock stream (MAVLink) and an epoch-clock one (DroneCAN) in one run, with the truth of one."""
+    path = tmp_path_factory.mktemp("rrd") / "mixed.rrd"
+    spec = dataclasses.replace(plant("servo"), output_noise_std=0.02, input_noise_std=0.01)
+    pipeline = Pipeline(PipelineConfig(window_s=10.0, update_s=5.0))
+    rec = viz.open_service_recording(rrd=path, connect_url=None, recording_id="mixed")
+    recorder = viz.Recorder(rec, display_hz=20.0, truths={("bench", "servo3"): spec.truth})
+    for k, (vehicle, actuator, t0) in enumerate((("uav1", "roll", 0), ("bench", "servo3", EPOCH_T0_US))):
+        data = simulate_closed_loop(spec, 4000, np.random.default_rng(10 + k)).signals
+        for b in to_batches(data, vehicle, actuator, 250, t0_us=t0):
+            recorder.on_batch(b)
+            for update in pipeline.on_batch(b, now=0.0).models:
+                recorder.on_model(update)
+    recorder.close()
+    return path
+
+
+def test_every_stream_shares_one_vehicle_time_ruler_and_epoch_clocks_keep_their_wall_time(mixed_clocks):
+    paths = chunks_by_path(mixed_clocks)
+    for actuator in ("/uav1/roll", "/bench/servo3"):
+        t = seconds(table(paths[f"{actuator}/signals/y"]))
+        assert t.min() == pytest.approx(0.0, abs=0.05) and t.max() == pytest.approx(20.0 - 0.05, abs=0.06), actuator
+        status = np.sort(seconds(table(paths[f"{actuator}/model/status"])))  # updates on the stream's own 5 s grid
+        assert len(status) == 4 and np.allclose(np.diff(status), 5.0) and 0 < status[0] <= 5.0 and status[-1] <= 20.0
+    can = table(paths["/bench/servo3/signals/y"])
+    wall = can["wall_time"].to_numpy().astype("datetime64[ns]").astype(np.int64) / 1e9
+    assert wall.min() == pytest.approx(EPOCH_T0_US / 1e6)  # the UNIX time is still there, as a timestamp
+    assert "wall_time" not in table(paths["/uav1/roll/signals/y"]).column_names
+
+
+def blueprint_views(path) -> dict[str, dict]:
+    """The views of the blueprint sent last (a run sends one per change of its actuators):
+    origin → {class, name}; and the panels."""
+    reader = RrdReader(str(path))
+    found: dict[str, dict] = {}
+    latest = -1
+    for store in reader.blueprints():
+        views, panels, sent = {}, {}, -1
+        for chunk in reader.stream(store=store).to_chunks():
+            rb = chunk.to_record_batch()
+            cols = {f.name.split(":")[-1]: f.name for f in rb.schema}
+            if "log_time" in cols:
+                sent = max(sent, int(rb.column(cols["log_time"]).cast("int64").to_numpy().max()))
+            if chunk.entity_path.startswith("/view/") and "display_name" in cols:
+                views[rb.column(cols["space_origin"]).to_pylist()[0][0]] = {
+                    "class": rb.column(cols["class_identifier"]).to_pylist()[0][0],
+                    "name": rb.column(cols["display_name"]).to_pylist()[0][0]}
+            for key in ("state", "play_state", "timeline"):
+                if key in cols and chunk.entity_path in ("/time_panel", "/blueprint_panel", "/selection_panel"):
+                    panels[f"{chunk.entity_path}:{key}"] = rb.column(cols[key]).to_pylist()[0][0]
+        if views and sent > latest:
+            found, latest = {**views, "_panels": panels}, sent
+    return found
+
+
+def test_the_layout_names_every_quantity_and_opens_on_the_latest_models(mixed_clocks):
+    views = blueprint_views(mixed_clocks)
+    panels = views.pop("_panels")
+    origins = {origin: (v["name"], v["class"]) for origin, v in views.items()}
+    for a in ("/uav1/roll", "/bench/servo3"):
+        assert origins[f"{a}/model/bode/magnitude_db"][1] == "2D" and "[dB]" in origins[f"{a}/model/bode/magnitude_db"][0]
+        assert "[deg]" in origins[f"{a}/model/bode/phase_deg"][0]
+        assert origins[f"{a}/model/status"][1] == "TextLog"
+        assert origins[f"{a}/model/singular_values"][1] == "2D" and "[dB" in origins[f"{a}/model/singular_values"][0]
+        for name in ("r", "u", "y"):  # one plot per signal: u is not squashed beside a larger r
+            assert origins[f"{a}/signals/{name}"][1] == "TimeSeries"
+        for p, unit in (("natural_frequency_hz", "[Hz]"), ("damping", "[-]"), ("time_constant_s", "[s]")):
+            assert unit in origins[f"{a}/params/{p}"][0]
+        assert f"{a}/params/order" in origins
+    assert panels["/time_panel:timeline"] == "vehicle_time"
+    assert panels["/time_panel:play_state"] == 3  # following: a finished file opens at its end
+    assert panels["/blueprint_panel:state"] == panels["/selection_panel:state"] == 2  # collapsed
+
+
+def test_truth_and_singular_values_with_the_chosen_order(mixed_clocks):
+    paths = chunks_by_path(mixed_clocks)
+    truth = [c for c in paths["/bench/servo3/model/bode/magnitude_db/truth"] if c.is_static]
+    assert truth and "/bench/servo3/model/poles/truth" in paths
+    assert "/uav1/roll/model/bode/magnitude_db/truth" not in paths  # no truth given for it
+    order = table(paths["/uav1/roll/model/singular_values/order"])
+    stems = table(paths["/uav1/roll/model/singular_values"])
+    x_order = np.array(order["LineStrips2D:strips"].to_pylist()[-1][0])[0, 0]
+    tops = np.array([s[1] for s in stems["LineStrips2D:strips"].to_pylist()[-1]])  # [x, −dB] per value
+    n = int(table(paths["/uav1/roll/params/order"])["Scalars:scalars"].to_pylist()[-1][0])
+    assert tops[0, 1] == pytest.approx(0.0) and np.all(np.diff(tops[:, 1]) >= 0)  # 0 dB, then lower and lower
+    assert tops[n - 1, 0] < x_order < tops[n, 0]  # the red line between the n-th and the (n+1)-th
+    assert tops[2, 1] - tops[1, 1] > 20.0  # the servo's two states stand 20 dB above the rest
+
+
+def test_the_dominant_pole_is_the_slowest_the_window_resolves():
+    """A rate loop: an integrator-like pole (τ 5 s) and the actuator's 29 ms lag. In a 20 s window the
+    integrator's τ and damping are noise (not 3 periods of 1/(2π·5 s) in it); the plots follow the lag."""
+    from servoid.core.lti import from_continuous
+
+    model = from_continuous([[-1 / 5.0, 0.0], [0.0, -1 / 0.029]], [[1.0], [1.0]], [[1.0, 1.0]], [[0.0]], 0.004)
+    pole = viz.dominant_pole(model, window_s=20.0)
+    assert pole.time_constant_s == pytest.approx(0.029, rel=1e-6) and pole.damping == pytest.approx(1.0)
+    assert viz.dominant_pole(model, window_s=200.0).time_constant_s == pytest.approx(5.0, rel=1e-6)

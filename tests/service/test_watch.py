@@ -51,3 +51,27 @@ def test_the_band_of_a_served_model_is_shown():
     row = render({"uav1/servo": obj}, {}, 10.0).splitlines()[1]
     band = model.uncertainty
     assert f"±{band.width_db:.1f} dB/±{band.width_deg:.0f}°" in row
+
+
+def test_an_80_column_terminal_gets_two_short_lines_per_actuator():
+    now = 1000.0
+    rejected = Model.failed("uncertain", "the 95 % band is ±7.8 dB / ±65°: too little data or excitation for "
+                            "order 3; record longer, excite more, or fix a lower --order", ts=0.005, n_u=1, n_y=1,
+                            method="corr")
+    models = {
+        "fleet-alpha-uav17/left-aileron": {**servo_model(12.0, 0.5).to_dict(vehicle="fleet-alpha-uav17",
+                                                                            actuator="left-aileron"),
+                                           "identified_at": now - 1.0,
+                                           "window": {"start": 1200.0, "end": 1220.0, "samples": 4000},
+                                           "fit": {"holdout_fit_pct": 91.23}},
+        "fleet-alpha-uav17/rudder": rejected.to_dict(vehicle="fleet-alpha-uav17", actuator="rudder"),
+    }
+    wide = render(models, {}, now)
+    assert max(map(len, wide.splitlines())) > 80  # the case at hand: the table does not fit
+    lines = render(models, {}, now, width=80).splitlines()
+    assert len(lines) == 4 and all(len(line) <= 80 for line in lines), lines
+    assert lines[0].startswith("fleet-alpha-uav17/left-aileron  ok  order 2  fit 91.2 %")
+    assert "12 Hz ζ0.50" in lines[1] and "1200.0–1220.0" in lines[1]
+    assert lines[2].startswith("fleet-alpha-uav17/rudder  uncertain")
+    assert lines[3].startswith("  the 95 % band is ±7.8 dB") and lines[3].endswith("…")  # why, cut to the width
+    assert render(models, {}, now, width=400) == wide  # a wide terminal keeps the table

@@ -30,6 +30,20 @@ def test_montecarlo_command_writes_figures_summary_and_recording(tmp_path, capsy
             assert key in s
     printed = capsys.readouterr().out
     assert "| method |" in printed and all(f"| {m} |" in printed for m in paper.MC_METHODS)
+    # The recording: the truth and every method's Bode curves per 1-based pair, and a layout (one tab per method).
+    from rerun.chunk import RrdReader
+
+    reader = RrdReader(str(out / "montecarlo.rrd"))
+    paths = {c.entity_path for c in reader.stream().to_chunks()}
+    pairs = {f"y{i}_u{j}" for i in (1, 2) for j in (1, 2)}
+    assert {f"/truth/bode/magnitude_db/{p}" for p in pairs} <= paths
+    assert {f"/{m}/bode/magnitude_db/{p}" for m in paper.MC_METHODS for p in pairs} <= paths
+    assert not any("y0_" in p or "_u0" in p for p in paths)
+    tabs = [c for store in reader.blueprints() for c in reader.stream(store=store).to_chunks()
+            if c.entity_path.startswith("/container/")]
+    names = {n[0] for c in tabs for f in c.to_record_batch().schema if f.name.endswith("display_name")
+             for n in c.to_record_batch().column(f.name).to_pylist()}
+    assert set(paper.MC_METHODS) <= names
 
 
 def test_montecarlo_is_deterministic_and_run_k_uses_seed_k():
