@@ -179,6 +179,9 @@ def test_driver_may_only_publish_samples_and_client_only_read_models(bus):
     # service, reached the client
     publish(driver, stream("uav1", "pitch", seed=2))
     wait_for(lambda: "servoid/uav1/pitch/model" in models_seen.seen(), what="the pitch model put to the client")
+    # and its last batch was identified (the 50 s model), so that stopping now loses nothing in flight
+    wait_for(lambda: get_models(client, "servoid/uav1/pitch/model").get("servoid/uav1/pitch/model", {})
+             .get("window", {}).get("end") == pytest.approx(50.0), what="the client to get the 50 s pitch model")
     assert not any("forged" in body for _, body in models_seen.got)
     assert driver_reads.got == []  # the driver's subscriber on models was never served either
     bodies = [r.ok.payload.to_string() for r in client.get("servoid/*/*/model", timeout=5.0) if r.ok is not None]
