@@ -213,6 +213,18 @@ class SlidingCorrelations:
         self._width = self.layout.width
         self.reset()
 
+    @property
+    def piece_bytes(self) -> int:
+        """Memory one closed piece holds [bytes]: its internal and crossing sums and its edge rows."""
+        lags = self._hi - self._lo + 1
+        sums = 2 * 8 * (lags * (self.layout.n_s + 1) * (self.layout.n_q + 1) + self.layout.n_s)
+        return sums + 8 * self._width * (2 * self._reach + 1)
+
+    @property
+    def pieces_held(self) -> int:
+        """Pieces kept now (closed and open): one per (block, segment) inside the window."""
+        return len(self._pieces) + (self._open is not None)
+
     def reset(self) -> None:
         """Forget everything (e.g. after a clock reset)."""
         self._pieces: list[Piece] = []
@@ -283,12 +295,16 @@ class SlidingCorrelations:
                                   crossing(piece.pre, piece.head, self._lo, self._hi, self.layout),
                                   piece.pre, piece.head, piece.shift))
 
-    def window(self, block: int) -> WindowSums | None:
-        """Close the open piece, evict blocks older than the window ending at ``block``, and freeze
-        the window's pieces. ``None`` when the window holds no samples."""
+    def evict(self, block: int) -> None:
+        """Close the open piece and drop the blocks older than the window ending at ``block``."""
         self.close()
         first_block = block - self.blocks + 1
         self._pieces = [p for p in self._pieces if p.block >= first_block]
+
+    def window(self, block: int) -> WindowSums | None:
+        """Close the open piece, evict blocks older than the window ending at ``block``, and freeze
+        the window's pieces. ``None`` when the window holds no samples."""
+        self.evict(block)
         inside = tuple(p for p in self._pieces if p.block <= block)
         if not inside:
             return None

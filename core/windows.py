@@ -101,6 +101,25 @@ class SlidingWindow:
         else:
             span[1] = int(t_us[-1])
 
+    @property
+    def pieces_held(self) -> int:
+        return self._sums.pieces_held
+
+    @property
+    def pieces_in_window(self) -> int:
+        """Pieces a window holds when every sub-block is one segment."""
+        return self.blocks * self.sub
+
+    @property
+    def piece_bytes(self) -> int:
+        return self._sums.piece_bytes
+
+    def evict(self, block: int) -> None:
+        """Drop what falls out of the window ending at ``block`` without freezing it (no model)."""
+        self._sums.evict((block + 1) * self.sub - 1)
+        first_block = block - self.blocks + 1
+        self._times = {b: span for b, span in self._times.items() if b >= first_block}
+
     def snapshot(self, block: int) -> Snapshot | None:
         """Close the open piece, evict blocks older than the window ending at ``block``, and freeze it."""
         window = self._sums.window((block + 1) * self.sub - 1)
@@ -130,6 +149,21 @@ class ForgettingWindow:
 
     def reset(self) -> None:
         self.__init__(self.lw, self.forgetting, self.update_s)
+
+    @property
+    def pieces_held(self) -> int:
+        return self._recent.pieces_held
+
+    @property
+    def pieces_in_window(self) -> int:
+        return self._recent.pieces_in_window
+
+    @property
+    def piece_bytes(self) -> int:
+        return self._recent.piece_bytes
+
+    def evict(self, block: int) -> None:
+        self._recent.evict(block)
 
     def push(self, rows: np.ndarray, t_us: np.ndarray, block: int, segment: int) -> None:
         if len(rows) == 0:

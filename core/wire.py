@@ -48,6 +48,9 @@ HEADER = struct.Struct("<4sHHIHHHBBQQd")
 #: Decoding refuses batches larger than this (a hostile length field must not allocate gigabytes).
 MAX_SAMPLES = 1_000_000
 MAX_CHANNELS = 64
+#: Sample rates a stream may declare [Hz]: one sample per 1 000 s to 1 MHz (a rate of 5e-324 Hz
+#: would make a sampling period of 1e308 µs, and every time computed from it overflow).
+MIN_RATE_HZ, MAX_RATE_HZ = 1e-3, 1e6
 _NAME = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
 
 
@@ -143,8 +146,8 @@ class SampleBatch:
         if values.ndim != 2 or len(values) != len(t) or not all(1 <= c <= MAX_CHANNELS for c in (n_r, n_u, n_y)):
             raise DataShapeError(f"values: expected ({len(t)}, n_r + n_u + n_y) with 1..{MAX_CHANNELS} channels "
                                  f"each, got {values.shape} for n_r={n_r}, n_u={n_u}")
-        if not (np.isfinite(self.rate_hz) and self.rate_hz > 0):
-            raise DataShapeError(f"rate_hz must be positive, got {self.rate_hz}")
+        if not (np.isfinite(self.rate_hz) and MIN_RATE_HZ <= self.rate_hz <= MAX_RATE_HZ):
+            raise DataShapeError(f"rate_hz must be in [{MIN_RATE_HZ:g}, {MAX_RATE_HZ:g}], got {self.rate_hz}")
         if not (0 <= int(self.segment_id) < 2**64 and 0 <= int(self.seq) < 2**64):
             raise DataShapeError("segment_id and seq must fit in uint64")
         t.setflags(write=False)

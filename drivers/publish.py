@@ -18,6 +18,7 @@ from collections.abc import Iterable
 import zenoh
 
 from servoid.core.wire import ENCODING, LinkStatus, SampleBatch, liveliness_key, link_status_key, samples_key
+from servoid.edge.bus import endpoints
 from servoid.drivers.mapping import ActuatorMapping
 
 
@@ -71,9 +72,8 @@ def describe_publishing(prog: str, actuators: Iterable[ActuatorMapping], zconf: 
         lines.append(f"{prog}: publishing {samples_key(m.vehicle, m.name)} at {m.rate_hz:g} Hz ({sel})")
     for v in sorted({m.vehicle for m in actuators}):
         lines.append(f"{prog}: publishing {link_status_key(v)} every 1 s")
-    mode = json.loads(zconf.get_json("mode") or "null") or "peer"
-    connect = json.loads(zconf.get_json("connect/endpoints") or "[]")
-    listen = json.loads(zconf.get_json("listen/endpoints") or "[]")
+    mode = json.loads(zconf.get_json("mode"))
+    connect, listen = endpoints(zconf, "connect"), endpoints(zconf, "listen")
     where = ", ".join([f"connect {e}" for e in connect] + [f"listen {e}" for e in listen]) or "no endpoints"
     lines.append(f"{prog}: zenoh {mode} ({where}), liveliness {liveliness_key('driver', driver_id)}")
     return lines

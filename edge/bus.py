@@ -1,7 +1,8 @@
 """Zenoh session configuration shared by drivers, service and clients.
 
-Every config built here has explicit endpoints and multicast scouting **off** (zenoh's default is on,
-and peers listen on all interfaces by default). The embedded default: ``servoid serve`` listens on
+Every config built here, from flags or from a user's JSON5 file, has the role's mode, explicit
+endpoints (never a wildcard address) and multicast scouting **off** (zenoh's defaults are the
+opposite: scouting on, peers listening on every interface). The embedded default: ``servoid serve`` listens on
 ``tcp/127.0.0.1:7447``; drivers and clients connect to it in client mode.
 """
 
@@ -9,12 +10,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
+import socket
 from pathlib import Path
 
 import zenoh
 
 from servoid.core.errors import UsageError
-from servoid.edge.net import loopback_zenoh_endpoint
+from servoid.edge.net import is_loopback, loopback_zenoh_endpoint
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
@@ -25,7 +28,14 @@ class BusConfigError(UsageError):
 
 def make_config(*, mode: str = "client", connect: list[str] | tuple[str, ...] = (),
                 listen: list[str] | tuple[str, ...] = (), config_file: str | Path | None = None) -> zenoh.Config:
-    """A zenoh config: from ``config_file`` (JSON5) if given, endpoints overridden by ``connect``/``listen``."""
+    """A zenoh config for a session of the role ``mode``: from ``config_file`` (JSON5) if given,
+    endpoints overridden by ``connect``/``listen``.
+
+    Whatever the file says, the result has the role's mode, scouting off, no wildcard address
+    (``0.0.0.0``, ``[::]``: every interface), and explicit endpoints: a peer with none listens on
+    :data:`DEFAULT_ENDPOINT`, a client with none connects to it. A listening port ``0`` is resolved
+    to a free loopback port here, so that what is printed is what the session listens on.
+    """
     if config_file is not None:
         try:
             config = zenoh.Config.from_file(str(config_file))
@@ -33,18 +43,63 @@ def make_config(*, mode: str = "client", connect: list[str] | tuple[str, ...] = 
             raise BusConfigError(f"{config_file}: not a usable zenoh config ({exc})") from None
     else:
         config = zenoh.Config()
-        config.insert_json5("mode", json.dumps(mode))
-        config.insert_json5("listen/endpoints", json.dumps([]))
-        config.insert_json5("connect/endpoints", json.dumps([]))
-    if connect:
-        config.insert_json5("connect/endpoints", json.dumps([loopback_zenoh_endpoint(e) for e in connect]))
-    if listen:
-        config.insert_json5("listen/endpoints", json.dumps([loopback_zenoh_endpoint(e) for e in listen]))
+    where = f"{config_file}: " if config_file is not None else ""
+    connect = [loopback_zenoh_endpoint(e) for e in connect] or _file_endpoints(config, "connect", mode, where)
+    listen = [loopback_zenoh_endpoint(e) for e in listen] or _file_endpoints(config, "listen", mode, where)
+    if mode == "client":
+        listen = []  # a client never accepts connections
+    if not connect and not listen:
+        connect, listen = ([DEFAULT_ENDPOINT], []) if mode == "client" else ([], [DEFAULT_ENDPOINT])
+    config.insert_json5("mode", json.dumps(mode))
+    config.insert_json5("listen/endpoints", json.dumps([_resolve_port(e) for e in listen]))
+    config.insert_json5("connect/endpoints", json.dumps(connect))
     config.insert_json5("scouting/multicast/enabled", "false")
     config.insert_json5("scouting/gossip/enabled", "false")
     if json.loads(config.get_json("scouting/multicast/enabled")) is not False:
         raise BusConfigError("could not disable zenoh multicast scouting")
     return config
+
+
+def endpoints(config: zenoh.Config, what: str) -> list[str]:
+    """The ``listen`` or ``connect`` endpoints of a config built by :func:`make_config`."""
+    return [str(e) for e in json.loads(config.get_json(f"{what}/endpoints")) or []]
+
+
+_ENDPOINT = re.compile(r"^(?P<proto>[a-z0-9]+)/(?P<host>\[[^\]]*\]|[^:/\[]*):(?P<port>\d+)(?P<rest>[?#].*)?$")
+_WILDCARDS = {"", "0.0.0.0", "[::]", "[0:0:0:0:0:0:0:0]", "*"}
+
+
+def _file_endpoints(config: zenoh.Config, what: str, mode: str, where: str) -> list[str]:
+    """The file's endpoints for this role (the plain list, or the per-mode ``{"peer": [...]}`` form)."""
+    value = json.loads(config.get_json(f"{what}/endpoints") or "[]")
+    if isinstance(value, dict):
+        value = value.get(mode, [])
+    if not isinstance(value, list) or not all(isinstance(e, str) for e in value):
+        raise BusConfigError(f"{where}{what}/endpoints must be a list of endpoint strings")
+    for endpoint in value:
+        match = _ENDPOINT.match(endpoint)
+        if match is None:
+            raise BusConfigError(f"{where}{what} endpoint {endpoint!r} is not PROTO/HOST:PORT")
+        if match["host"] in _WILDCARDS:
+            raise BusConfigError(f"{where}{what} endpoint {endpoint!r} names every interface; name one address "
+                                 "(tcp/127.0.0.1:7447 on this machine)")
+    return value
+
+
+def _resolve_port(endpoint: str) -> str:
+    """``tcp/127.0.0.1:0`` → ``tcp/127.0.0.1:<a free port>`` (loopback only; other hosts must name a port)."""
+    match = _ENDPOINT.match(endpoint)
+    if match is None or match["port"] != "0":
+        return endpoint
+    host = match["host"].strip("[]")
+    if not is_loopback(host):
+        raise BusConfigError(f"listen endpoint {endpoint!r}: name a port (0 is resolved on loopback only)")
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    kind = socket.SOCK_DGRAM if match["proto"] in ("udp", "quic") else socket.SOCK_STREAM
+    with socket.socket(family, kind) as probe:
+        probe.bind(("127.0.0.1" if host == "localhost" else host, 0))
+        port = probe.getsockname()[1]
+    return f"{match['proto']}/{match['host']}:{port}{match['rest'] or ''}"
 
 
 def add_bus_arguments(parser: argparse.ArgumentParser, *, listen_default: str | None = None,

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import sys
 import threading
 import time
@@ -35,7 +36,7 @@ from servoid.core.errors import DataShapeError, UsageError
 from servoid.core.model import model_json
 from servoid.core.wire import (MODEL_KEYS, DecodeError, SampleBatch, StreamStatus, liveliness_key, model_key,
                                parse_stream_key, samples_key, status_key)
-from servoid.edge.bus import make_config
+from servoid.edge.bus import endpoints, make_config
 from servoid.edge.cli import stop_on_signals, usage_failure
 
 from servoid.service.config import ServeConfig, from_args
@@ -71,31 +72,79 @@ class _BoundedCounter:
         with self._lock:
             return self._counts.get(key, 0)
 
+    def items(self) -> list:
+        with self._lock:
+            return list(self._counts.items())
+
 
 class _BatchQueue:
-    """Bounded hand-over of received batches from zenoh callbacks to the worker.
+    """Bounded hand-over of received batches from zenoh callbacks to the worker: at most ``maxsize``
+    batches and ``max_bytes`` bytes of payload wait.
 
     A deque: the callback's append takes no lock and wakes nobody; the worker polls, sleeping
     :data:`POLL_ACTIVE_S` when empty (a thread wake-up per batch would cost more than the batch
-    itself at thousands of batches per second) and :data:`POLL_IDLE_S` after a quiet second.
+    itself at thousands of batches per second) and :data:`POLL_IDLE_S` after a quiet second. The
+    byte count is updated by both threads without a lock: it may be off by a batch or two, never
+    by more (CPython's ``+=`` on an attribute is not atomic, but each side only adds its own).
     """
 
-    def __init__(self, maxsize: int):
-        self.maxsize = maxsize
+    def __init__(self, maxsize: int, max_bytes: int):
+        self.maxsize, self.max_bytes = maxsize, max_bytes
         self._items: deque = deque()
+        self._in = 0  # bytes ever queued (callback thread)
+        self._out = 0  # bytes ever taken (worker thread)
 
-    def offer(self, item) -> bool:
+    @property
+    def bytes(self) -> int:
+        return self._in - self._out
+
+    def offer(self, item, size: int) -> bool:
         """Append unless full (``False``: the caller counts the drop)."""
-        if len(self._items) >= self.maxsize:
+        if len(self._items) >= self.maxsize or self.bytes + size > self.max_bytes:
             return False
-        self._items.append(item)
+        self._in += size
+        self._items.append((item, size))
         return True
 
     def take(self):
         try:
-            return self._items.popleft()
+            item, size = self._items.popleft()
         except IndexError:
             return None
+        self._out += size
+        return item
+
+    def drain(self) -> list:
+        """Everything still waiting (at shutdown: counted, never silently lost)."""
+        out = []
+        while (item := self.take()) is not None:
+            out.append(item)
+        return out
+
+
+class _KindLog:
+    """One log line per kind of rejection per interval, with the count since the last line."""
+
+    def __init__(self, interval_s: float = 10.0):
+        self.interval_s = interval_s
+        self._pending: Counter = Counter()
+        self._next = 0.0
+
+    def add(self, kind: str, where: str) -> None:
+        self._pending[(kind, where)] += 1
+
+    def flush(self, now: float, *, force: bool = False) -> None:
+        if not self._pending or (now < self._next and not force):
+            return
+        by_kind: dict[str, list] = {}
+        for (kind, where), n in sorted(self._pending.items()):
+            by_kind.setdefault(kind, []).append((where, n))
+        for kind, rows in by_kind.items():
+            total = sum(n for _, n in rows)
+            shown = ", ".join(f"{w} ×{n}" for w, n in rows[:3]) + (" …" if len(rows) > 3 else "")
+            log.warning("rejected %d batch(es): %s (%s)", total, kind, shown)
+        self._pending.clear()
+        self._next = now + self.interval_s
 
 
 class _ModelTable:
@@ -128,7 +177,9 @@ class Service:
         self.config = config
         self.out, self.err = out, err
         self.pipeline = Pipeline(config.pipeline)
-        self._queue = _BatchQueue(config.queue_size)
+        self._queue = _BatchQueue(config.queue_size, config.queue_bytes)
+        self.rejections = _BoundedCounter()  # by (kind, vehicle/actuator): oversized payloads, limits
+        self._kind_log = _KindLog()
         self.drops = _BoundedCounter()
         self.decode_errors = _BoundedCounter()
         self.latest, self.latest_ok = _ModelTable(), _ModelTable()
@@ -142,6 +193,7 @@ class Service:
         self.batches = 0
         self.models = 0
         self.internal_errors = 0
+        self.unprocessed = 0
         self._state_errors = 0
 
     # --- setup ---------------------------------------------------------------------------------
@@ -152,35 +204,42 @@ class Service:
         print(f"{PROG}: {text}", file=self.err, flush=True)
 
     def __enter__(self) -> "Service":
+        try:
+            self._start()
+        except BaseException:  # a broken stdout, a bad state dir, SIGTERM: nothing may stay open
+            self._abandon()
+            raise
+        return self
+
+    def _start(self) -> None:
         cfg = self.config
         zconf = make_config(mode="peer", listen=cfg.listen, connect=cfg.connect, config_file=cfg.zenoh_config)
         self._open_state()
         self._open_recording()  # before the subscriber: the first batches are recorded too
-        try:
-            self.session = s = zenoh.open(zconf)
-            self._declared = [
-                s.declare_subscriber(cfg.keys, self._on_sample, allowed_origin=zenoh.Locality.REMOTE),
-                s.declare_queryable(MODEL_KEYS, self._on_query, complete=False),
-                s.liveliness().declare_token(liveliness_key("service", cfg.service_id)),
-            ]
-        except BaseException:
-            self._abandon()
-            raise
+        self.session = s = zenoh.open(zconf)
+        self._declared = [
+            s.declare_subscriber(cfg.keys, self._on_sample, allowed_origin=zenoh.Locality.REMOTE),
+            s.declare_queryable(MODEL_KEYS, self._on_query, complete=False),
+            s.liveliness().declare_token(liveliness_key("service", cfg.service_id)),
+        ]
         mode = json.loads(zconf.get_json("mode"))
-        self._say(f"zenoh {mode} listening on {', '.join(_endpoints(zconf, 'listen')) or 'nothing'}"
-                  + (f", connecting to {', '.join(_endpoints(zconf, 'connect'))}" if _endpoints(zconf, "connect")
-                     else "") + " (multicast scouting off)")
+        listening, connecting = endpoints(zconf, "listen"), endpoints(zconf, "connect")
+        self._say(f"zenoh {mode} listening on {', '.join(listening) or 'nothing'}"
+                  + (f", connecting to {', '.join(connecting)}" if connecting else "") + " (multicast scouting off)")
         self._say(f"samples from {cfg.keys} (…/samples); models on servoid/<vehicle>/<actuator>/model "
                   f"(put + get), health on …/status; liveliness {liveliness_key('service', cfg.service_id)}")
         self._say(_describe_pipeline(cfg))
-        return self
 
     def _abandon(self) -> None:
-        """Undo a half-done ``__enter__``."""
+        """Undo a half-done ``__enter__`` (declarations go with the session)."""
         if self.session is not None:
             self.session.close()
+            self.session = None
         if self.recorder is not None:
-            self.recorder.close()
+            try:
+                self.recorder.close()
+            except Exception as error:
+                log.warning("closing the recording failed: %s", error)
 
     def _open_state(self) -> None:
         if self.config.state_dir is None:
@@ -229,8 +288,14 @@ class Service:
             pub.undeclare()
         if self.session is not None:
             self.session.close()
+        by_kind = Counter()
+        for key, n in self.rejections.items():
+            by_kind[key[0] if isinstance(key, tuple) else key] += n  # "other": past the counted keys
+        rejected = ", ".join(f"{kind} {n}" for kind, n in sorted(by_kind.items()))
         self._say(f"stopped: {self.batches} batches, {self.models} models, {self.decode_errors.total} decode "
                   f"errors, {self.drops.total} queue drops"
+                  + (f" ({self.unprocessed} still queued at the stop)" if self.unprocessed else "")
+                  + (f", {self.rejections.total} rejected by limits ({rejected})" if self.rejections.total else "")
                   + (f", {self.internal_errors} internal errors (see the log)" if self.internal_errors else ""))
 
     # --- zenoh callbacks (short: enqueue or read a table) ----------------------------------------
@@ -238,7 +303,12 @@ class Service:
         key = str(sample.key_expr)
         if not key.endswith("/samples"):
             return
-        if not self._queue.offer((key, sample.payload.to_bytes(), time.time())):
+        size = len(sample.payload)
+        if size > self.config.max_payload_bytes:  # refused before it is copied or queued
+            self.rejections.add(("too_large", key))
+            self._kind_log.add("too_large", key)
+            return
+        if not self._queue.offer((key, sample.payload.to_bytes(), time.time()), size):
             self.drops.add(key)
 
     def _on_query(self, query: zenoh.Query) -> None:
@@ -263,12 +333,19 @@ class Service:
                 last_item = now
                 try:
                     self._handle(*item)
-                except Exception:  # one bad batch or a bug must not stop the service
+                except Exception as exc:  # one bad batch or a bug must not stop the service
                     self.internal_errors += 1
-                    log.exception("internal error on a batch from %s", item[0])
+                    if self.internal_errors == 1:  # the first with its traceback, the rest counted
+                        log.exception("internal error on a batch from %s", item[0])
+                    self._kind_log.add(f"internal error ({type(exc).__name__})", item[0])
             if now >= next_status:
                 self._publish_dirty_statuses()
+                self._kind_log.flush(now)
                 next_status = now + period
+        for key, _, _ in self._queue.drain():  # arrived but never taken: counted as drops
+            self.drops.add(key)
+            self.unprocessed += 1
+        self._kind_log.flush(time.monotonic(), force=True)
 
     def _handle(self, key: str, payload: bytes, received: float) -> None:
         try:
@@ -281,6 +358,10 @@ class Service:
         vehicle, actuator = batch.vehicle, batch.actuator
         self.batches += 1
         result = self.pipeline.on_batch(batch, now=received)
+        if not result.accepted or result.rejected:
+            kind = result.refused or result.rejected
+            self.rejections.add((kind, key))
+            self._kind_log.add(kind, f"{vehicle}/{actuator}")
         if not result.accepted:
             return
         self._dirty.add((vehicle, actuator))
@@ -299,7 +380,9 @@ class Service:
             self.decode_errors.add("unknown")
             return
         self.decode_errors.add((vehicle, actuator))
-        self._dirty.add((vehicle, actuator))
+        if self.pipeline.status(vehicle, actuator) is not None:  # only a known stream has a status to update
+            self._dirty.add((vehicle, actuator))
+        self._kind_log.add("undecodable", f"{vehicle}/{actuator}")
         log.debug("decode error on %s: %s", key, exc)
 
     def _publisher(self, key: str, *, reliable: bool) -> zenoh.Publisher:
@@ -329,13 +412,15 @@ class Service:
         last, worst = self._latency_ms.get(stream, (None, None))
         body = status.to_dict(decode_errors=self.decode_errors.get(stream),
                               queue_drops=self.drops.get(samples_key(*stream)),
+                              too_large=self.rejections.get(("too_large", samples_key(*stream))),
                               latency_ms=last, latency_max_ms=worst, service=self.config.service_id,
                               time=time.time())
         self._publisher(status_key(*stream), reliable=False).put(json.dumps(body))
         self._dirty.discard(stream)
 
     def _publish_dirty_statuses(self) -> None:
-        for stream in sorted(self._dirty):
+        dirty, self._dirty = sorted(self._dirty), set()
+        for stream in dirty:
             status = self.pipeline.status(*stream)
             if status is not None:
                 self._publish_status(status)
@@ -359,13 +444,6 @@ class Service:
             if self._state_errors == 1 or self._state_errors % 1000 == 0:
                 self._complain(f"error: cannot write the state dir ({exc}); {self._state_errors} failed writes, "
                                "still serving")
-
-
-def _endpoints(zconf: zenoh.Config, what: str) -> list[str]:
-    value = json.loads(zconf.get_json(f"{what}/endpoints"))
-    if isinstance(value, dict):  # per-mode form {"peer": [...], ...}
-        value = value.get("peer", [])
-    return [str(v) for v in value or []]
 
 
 def _describe_pipeline(cfg: ServeConfig) -> str:
@@ -395,7 +473,19 @@ def run_service(config: ServeConfig, stop: threading.Event, *, ready: threading.
     except zenoh.ZError as exc:
         print(f"{PROG}: cannot open the zenoh session: {exc}", file=err, flush=True)
         return 1
+    except BrokenPipeError:  # stdout closed (``servoid serve | head``): everything is closed already
+        _silence_broken(out)
+        print(f"{PROG}: output closed; stopped", file=err, flush=True)
+        return 1
     return 0
+
+
+def _silence_broken(stream: TextIO) -> None:
+    """Point a broken stdout at /dev/null, so that the interpreter's last flush cannot fail again."""
+    if stream is sys.stdout:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
 
 
 def main(argv: list[str] | None = None) -> int:

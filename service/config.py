@@ -9,6 +9,10 @@ TOML (``--config FILE.toml``)::
     order = "auto"
     state_dir = "state"
 
+    [limits]                     # optional; what a batch, a stream, the service may cost (docs/resources.md)
+    batch_rows = 100000
+    stream_bytes = 67108864
+
     [[actuator]]                 # optional; the mapping file's shape (other keys are ignored)
     vehicle = "uav1"
     name = "roll"
@@ -21,11 +25,9 @@ Listed actuators appear in the recording's layout from the start.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
-import tomllib
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -35,9 +37,10 @@ from servoid.core.trust import IdentifyOptions
 from servoid.core.wire import SAMPLES_KEYS, check_name
 from servoid.edge.cli import CommandParser
 from servoid.edge.bus import DEFAULT_ENDPOINT
+from servoid.edge.documents import DocumentError, loads_json, loads_toml, read_text
 from servoid.edge.net import loopback_url, loopback_zenoh_endpoint
 
-from servoid.service.pipeline import PipelineConfig
+from servoid.service.pipeline import Limits, PipelineConfig
 
 DEFAULT_KEYS = "servoid/**"
 
@@ -56,7 +59,9 @@ class ServeConfig:
     rrd / rerun_connect : recording file / viewer URL (``None``: no recording).
     state_dir : where the latest models persist (``None``: not persisted).
     service_id : name of the liveliness token ``servoid/@live/service/<id>``.
-    queue_size : batches buffered between zenoh callbacks and the worker (overflow is counted).
+    queue_size / queue_bytes : batches / payload bytes buffered between zenoh callbacks and the
+        worker (overflow is counted as queue drops).
+    max_payload_bytes : larger sample payloads are refused before they are queued (counted).
     status_period_s : host-time period of status puts for streams without model updates.
     display_hz : display rate of the recorded signals.
     actuators : ``(vehicle, actuator)`` pairs known in advance (recording layout).
@@ -74,6 +79,8 @@ class ServeConfig:
     state_dir: Path | None = None
     service_id: str = field(default_factory=lambda: f"serve-{os.getpid()}")
     queue_size: int = 4096
+    queue_bytes: int = 256 << 20
+    max_payload_bytes: int = 16 << 20
     status_period_s: float = 1.0
     display_hz: float = 100.0
     actuators: tuple[tuple[str, str], ...] = ()
@@ -101,6 +108,12 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--state-dir", type=Path, metavar="DIR", help="persist the latest models in DIR, reload at start")
     p.add_argument("--id", dest="service_id", metavar="NAME", help="service id (liveliness token) [serve-<pid>]")
     p.add_argument("--queue", dest="queue_size", type=int, metavar="N", help="batch queue length [4096]")
+    p.add_argument("--queue-mib", type=float, metavar="MIB", help="payload bytes the queue may hold [256]")
+    p.add_argument("--max-streams", type=int, metavar="N", help="streams served at most [4096]")
+    p.add_argument("--max-memory-mib", type=float, metavar="MIB",
+                   help="correlation sums all streams may hold together [4096]")
+    p.add_argument("--max-stream-mib", type=float, metavar="MIB", help="correlation sums one stream may hold [64]")
+    p.add_argument("--max-payload-mib", type=float, metavar="MIB", help="largest sample payload taken [16]")
     p.add_argument("--display-hz", type=float, metavar="HZ", help="display rate of recorded signals [100]")
     p.add_argument("--truth", action="append", type=Path, metavar="FILE.json",
                    help="true model (servoid.model/1 with vehicle and actuator) to draw in the recording; repeatable")
@@ -119,16 +132,14 @@ def _order(value: Any) -> int | str:
 
 def _read_toml(path: Path) -> dict[str, Any]:
     try:
-        with open(path, "rb") as f:
-            return tomllib.load(f)
-    except OSError as exc:
-        raise ConfigError(f"{path}: {exc.strerror or exc}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+        return loads_toml(read_text(path, "--config"), str(path))
+    except DocumentError as exc:
+        raise ConfigError(str(exc)) from None
 
 
 _FILE_KEYS = {"keys", "listen", "connect", "zenoh_config", "window_s", "update_s", "forgetting", "order", "horizon",
-              "rrd", "rerun_connect", "state_dir", "service_id", "id", "queue_size", "display_hz", "truth"}
+              "rrd", "rerun_connect", "state_dir", "service_id", "id", "queue_size", "display_hz", "truth",
+              "queue_mib", "max_streams", "max_memory_mib", "max_stream_mib", "max_payload_mib"}
 
 
 def _file_options(doc: dict[str, Any], path: Path) -> dict[str, Any]:
@@ -192,16 +203,44 @@ def _truths(paths) -> tuple[tuple[tuple[str, str], Model], ...]:
     out = []
     for path in paths or ():
         try:
-            obj = json.loads(Path(path).read_text())
+            obj = loads_json(read_text(path, "--truth"), f"--truth {path}")
+        except DocumentError as exc:
+            raise ConfigError(str(exc)) from None
+        try:
             model = Model.from_dict(obj)
             key = (check_name(obj.get("vehicle"), "vehicle"), check_name(obj.get("actuator"), "actuator"))
-        except OSError as exc:
-            raise ConfigError(f"--truth {path}: {exc.strerror or exc}") from None
-        except (ValueError, DataShapeError, AttributeError) as exc:  # JSON, schema or names
+        except (ValueError, DataShapeError, AttributeError) as exc:  # schema or names
             raise ConfigError(f"--truth {path}: not a servoid.model/1 object with vehicle and actuator "
                               f"({exc})") from None
         out.append((key, model))
     return tuple(out)
+
+
+def _mib(value, what: str) -> int:
+    """MiB from a flag or the file, as bytes (finite, positive, at most 1 TiB)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not (0 < value <= 1 << 20):
+        raise ConfigError(f"--{what.replace('_', '-')} must be a number of MiB in (0, 1048576], got {value!r}")
+    return int(value * (1 << 20))
+
+
+def _limits(doc: dict[str, Any], path: Path | None, opts: dict[str, Any]) -> Limits:
+    table = doc.get("limits", {})
+    if not isinstance(table, dict):
+        raise ConfigError(f"{path}: [limits] must be a table")
+    known = {f.name for f in fields(Limits)}
+    unknown = sorted(set(table) - known)
+    if unknown:
+        raise ConfigError(f"{path}: unknown [limits] option(s): {', '.join(unknown)} "
+                          f"(known: {', '.join(sorted(known))})")
+    values = dict(table)
+    if opts.get("max_memory_mib") is not None:
+        values["total_bytes"] = _mib(opts["max_memory_mib"], "max_memory_mib")
+    if opts.get("max_stream_mib") is not None:
+        values["stream_bytes"] = _mib(opts["max_stream_mib"], "max_stream_mib")
+    try:
+        return Limits(**values)
+    except (DataShapeError, TypeError) as exc:
+        raise ConfigError(f"{path or '[limits]'}: {exc}") from None
 
 
 def _positive(name: str, value: float | None) -> None:
@@ -224,7 +263,7 @@ def from_args(argv: list[str] | None = None) -> ServeConfig:
     else:
         file_opts = {}
     opts = {**file_opts, **{k: v for k, v in args.items() if v is not None and k != "config"}}
-    for name in ("window_s", "update_s", "display_hz", "horizon", "queue_size"):
+    for name in ("window_s", "update_s", "display_hz", "horizon", "queue_size", "max_streams"):
         _positive(name, opts.get(name))
     try:
         horizon = opts.get("horizon")
@@ -239,7 +278,9 @@ def from_args(argv: list[str] | None = None) -> ServeConfig:
     try:
         pipeline = PipelineConfig(window_s=None if forgetting is not None else float(opts.get("window_s", 20.0)),
                                   update_s=float(opts.get("update_s", 1.0)), forgetting=forgetting,
-                                  identification=ident, overrides=tuple(overrides))
+                                  identification=ident, overrides=tuple(overrides),
+                                  max_streams=int(opts.get("max_streams", 4096)),
+                                  limits=_limits(doc, args["config"], opts))
     except DataShapeError as exc:
         raise ConfigError(str(exc)) from None
     try:
@@ -260,5 +301,7 @@ def from_args(argv: list[str] | None = None) -> ServeConfig:
         rrd=opts.get("rrd"), rerun_connect=None if url is None else loopback_url(url, '--rerun-connect'),
         state_dir=opts.get("state_dir"), service_id=str(service_id),
         queue_size=int(opts.get("queue_size", 4096)), display_hz=float(opts.get("display_hz", 100.0)),
+        queue_bytes=_mib(opts.get("queue_mib", 256), "queue_mib"),
+        max_payload_bytes=_mib(opts.get("max_payload_mib", 16), "max_payload_mib"),
         actuators=tuple(names), truths=_truths(opts.get("truth")),
     )

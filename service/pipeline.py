@@ -43,6 +43,44 @@ GAP_TOLERANCE = 0.5
 
 
 @dataclass(frozen=True, slots=True)
+class Limits:
+    """What one message and one stream may cost, and all streams together (docs/resources.md).
+
+    batch_rows : rows one batch may carry.
+    batch_runs : segments one batch may start (a valid run after a clock gap or a missing row; each
+        one opens a new piece of sums).
+    batch_blocks : update blocks one batch may span.
+    batch_models : models one batch may trigger; the blocks it closes beyond the first
+        ``batch_models - 1`` are *coalesced* (their data kept, no model of their own) and the last
+        model is made at the newest of them.
+    stream_pieces : pieces of sums a stream may hold, as a multiple of its window's sub-blocks;
+        batches that would add more are rejected until the window moves on.
+    stream_bytes : the most a stream's sums may hold (its window with ``stream_pieces`` pieces per
+        sub-block); a stream whose lag window and channels need more is refused.
+    total_bytes : the most all streams' sums may hold together; further streams are refused.
+    """
+
+    batch_rows: int = 100_000
+    batch_runs: int = 16
+    batch_blocks: int = 64
+    batch_models: int = 2
+    stream_pieces: int = 4
+    stream_bytes: int = 64 << 20
+    total_bytes: int = 4 << 30
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise DataShapeError(f"limit {f.name} must be a positive integer, got {value!r}")
+
+
+#: Kinds of rejected batches (per stream) and refused streams (per service), as counted in status.
+BATCH_REJECTIONS = ("too_many_rows", "fragmented", "time_span", "too_many_pieces")
+STREAM_REFUSALS = ("too_many_streams", "stream_too_large", "service_full")
+
+
+@dataclass(frozen=True, slots=True)
 class PipelineConfig:
     """What to identify and how often.
 
@@ -54,7 +92,8 @@ class PipelineConfig:
     overrides : ``((vehicle, actuator, IdentifyOptions), …)`` per-actuator identification options.
     structure_every : updates between two structure searches (module docstring).
     trust : how data are judged and models bounded.
-    max_streams : streams kept at most (memory bound); batches of further streams are rejected.
+    max_streams : streams kept at most; batches of further streams are rejected.
+    limits : what a batch, a stream and all streams may cost (:class:`Limits`).
     """
 
     window_s: float | None = 20.0
@@ -65,6 +104,7 @@ class PipelineConfig:
     structure_every: int = 10
     trust: TrustConfig = DEFAULT_TRUST
     max_streams: int = 4096
+    limits: Limits = field(default_factory=Limits)
 
     def __post_init__(self) -> None:
         if not (isinstance(self.update_s, (int, float)) and math.isfinite(self.update_s) and self.update_s > 0):
@@ -162,15 +202,46 @@ class StreamCounters:
     missing_samples: int = 0
     segments: int = 0
     models: int = 0
+    coalesced_blocks: int = 0
+    rejected_too_many_rows: int = 0
+    rejected_fragmented: int = 0
+    rejected_time_span: int = 0
+    rejected_too_many_pieces: int = 0
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Runs:
+    """A batch cut into runs of rows in one block, all valid or all missing, without a clock gap
+    inside: run ``k`` is rows ``first[k]:end[k]`` of ``block[k]``; ``after_gap[k]``: a gap precedes it."""
+
+    first: np.ndarray
+    end: np.ndarray
+    block: np.ndarray
+    valid: np.ndarray
+    after_gap: np.ndarray
+
+    @classmethod
+    def one(cls, n: int, block: int) -> "Runs":
+        return cls(np.array([0]), np.array([n]), np.array([block]), np.array([True]), np.array([False]))
+
+    def segment_starts(self) -> int:
+        """Valid runs that start a segment: after a gap or a missing run (a block edge alone does not)."""
+        after_missing = np.zeros(len(self.valid), dtype=bool)
+        after_missing[1:] = ~self.valid[:-1]
+        return int((self.valid & (self.after_gap | after_missing)).sum())
 
 
 @dataclass(frozen=True, slots=True, eq=False)
 class BatchResult:
-    """What one batch produced: zero or more model updates; ``accepted`` is false when the batch was
-    refused (stream limit). The stream's status is :meth:`Pipeline.status`."""
+    """What one batch produced: zero or more model updates; ``accepted`` is false when its stream was
+    refused (``refused`` says why, one of :data:`STREAM_REFUSALS`); ``rejected`` names the limit a
+    batch of a known stream broke (one of :data:`BATCH_REJECTIONS`), or is empty. The stream's
+    status is :meth:`Pipeline.status`."""
 
     models: tuple[ModelUpdate, ...]
     accepted: bool = True
+    refused: str = ""
+    rejected: str = ""
 
 
 def _identify(snapshot: Snapshot, options: IdentifyOptions, trust: TrustConfig, structure: Structure | None) -> Model:
@@ -211,34 +282,54 @@ class _Stream:
         self.closed = False
         self.last_batch_host: float | None = None
         self.last_update: ModelUpdate | None = None
+        self._batch_models = 0
+        self._deferred: int | None = None  # the last block this batch closed without a model
 
     def accepts(self, batch: SampleBatch) -> bool:
         return batch.channels == self.shape and batch.rate_hz == self.rate_hz
 
     # --- batch intake ------------------------------------------------------------------------
-    def feed(self, batch: SampleBatch, now: float) -> list[ModelUpdate]:
-        c = self.counters
+    def feed(self, batch: SampleBatch, now: float) -> tuple[list[ModelUpdate], str]:
+        """Take one batch: the model updates it completed, and the limit it broke (``""``: none)."""
+        c, limits = self.counters, self.config.limits
         c.batches += 1
         self.last_batch_host = now
+        if len(batch) > limits.batch_rows:
+            return [], self._reject(batch, "too_many_rows")
         t = batch.t_us.astype(np.int64)
         steps = t[1:] - t[:-1]
         if len(steps) and steps.min() <= 0:
             c.bad_batches += 1
             self.pending_break = True
             self.last_seq = batch.seq
-            return []
+            return [], ""
         if not self._check_continuity(batch, t):
-            return []
+            return [], ""
         self.last_seq, self.last_segment_id = batch.seq, batch.segment_id
         if len(t) == 0:
-            return []
+            return [], ""
+        runs = self._runs(batch.values, t, steps)
+        broken = self._over_limits(runs, t)
+        if broken:
+            return [], self._reject(batch, broken)
         c.samples += len(t)
-        models = self._take_rows(batch.values, t, steps, now)
+        self._batch_models, self._deferred = 0, None
+        models = self._take_runs(batch.values, t, runs, now)
         self.last_t = int(t[-1])
         # The block is complete when the next sample would fall in the next one (1 µs: grid rounding).
         if not self.closed and self.last_t + self.ts_us >= (self.block + 1) * self.update_us - 1.0:
             models += self._close_block(now)
-        return models
+        if self._deferred is not None:  # the last of the coalesced blocks gets the batch's final model
+            models += self._model_at(self._deferred, now)
+            c.coalesced_blocks -= 1
+        return models, ""
+
+    def _reject(self, batch: SampleBatch, kind: str) -> str:
+        """Count a batch that broke a limit; its samples are lost, so the next ones start a segment."""
+        setattr(self.counters, f"rejected_{kind}", getattr(self.counters, f"rejected_{kind}") + 1)
+        self.pending_break = True
+        self.last_seq, self.last_segment_id = batch.seq, batch.segment_id
+        return kind
 
     def _check_continuity(self, batch: SampleBatch, t: np.ndarray) -> bool:
         """Mark a segment break for lost, restarted or jumping input; ``False`` drops a stale batch."""
@@ -270,33 +361,48 @@ class _Stream:
                 self.pending_break = True
         return True
 
-    def _take_rows(self, rows: np.ndarray, t: np.ndarray, steps: np.ndarray, now: float) -> list[ModelUpdate]:
-        """Push the batch in runs of one block, one validity and no clock gap; close finished blocks."""
+    def _runs(self, rows: np.ndarray, t: np.ndarray, steps: np.ndarray) -> Runs:
+        """The batch cut into runs of one block, one validity and no clock gap."""
         n, update_us = len(t), self.update_us
         first_block = int(t[0]) // update_us
         gap = np.abs(steps - self.ts_us) > GAP_TOLERANCE * self.ts_us
-        plain = int(t[-1]) // update_us == first_block and not gap.any() and np.isfinite(rows).all()
-        if plain:  # the common case: one clean run inside one block
-            models = self._enter_block(first_block, now)
-            self._push(rows, t, first_block)
-            return models
-        c = self.counters
+        if int(t[-1]) // update_us == first_block and not gap.any() and np.isfinite(rows).all():
+            return Runs.one(n, first_block)  # the common case: one clean run inside one block
         valid = np.isfinite(rows).all(axis=1)
         block = t // update_us
-        c.time_gaps += int(gap.sum())
         cut = np.ones(n, dtype=bool)
         cut[1:] = gap | (valid[1:] != valid[:-1]) | (block[1:] != block[:-1])
         starts = np.flatnonzero(cut)
+        after_gap = np.zeros(len(starts), dtype=bool)
+        after_gap[1:] = gap[starts[1:] - 1]
+        return Runs(starts, np.r_[starts[1:], n], block[starts], valid[starts], after_gap)
+
+    def _over_limits(self, runs: Runs, t: np.ndarray) -> str:
+        """The limit this batch would break (``""``: none) — checked before any of it is taken."""
+        limits = self.config.limits
+        if int(t[-1]) // self.update_us - int(t[0]) // self.update_us + 1 > limits.batch_blocks:
+            return "time_span"
+        if runs.segment_starts() > limits.batch_runs:
+            return "fragmented"
+        if self.window.pieces_held + int(runs.valid.sum()) > limits.stream_pieces * self.window.pieces_in_window + 1:
+            return "too_many_pieces"
+        return ""
+
+    def _take_runs(self, rows: np.ndarray, t: np.ndarray, runs: Runs, now: float) -> list[ModelUpdate]:
+        """Push the valid runs (invalid ones are missing samples); close the blocks left behind."""
+        c = self.counters
         models: list[ModelUpdate] = []
-        for a, b in zip(starts, [*starts[1:], n]):
-            if a > 0 and gap[a - 1]:
+        for a, b, block, valid, after_gap in zip(runs.first.tolist(), runs.end.tolist(), runs.block.tolist(),
+                                                 runs.valid.tolist(), runs.after_gap.tolist()):
+            if after_gap:
+                c.time_gaps += 1
                 self.pending_break = True
-            models += self._enter_block(int(block[a]), now)
-            if not valid[a]:
-                c.missing_samples += int(b - a)
+            models += self._enter_block(block, now)
+            if not valid:
+                c.missing_samples += b - a
                 self.pending_break = True
                 continue
-            self._push(rows[a:b], t[a:b], int(block[a]))
+            self._push(rows[a:b], t[a:b], block)
         return models
 
     def _enter_block(self, block: int, now: float) -> list[ModelUpdate]:
@@ -315,19 +421,31 @@ class _Stream:
         self.window.push(rows, t, block, self.segment)
 
     def _close_block(self, now: float) -> list[ModelUpdate]:
+        """The current block is complete: a model of the window ending with it, unless this batch has
+        made :attr:`Limits.batch_models` already (the block is then coalesced: see :meth:`feed`)."""
         self.closed = True
-        snap = self.window.snapshot(self.block)
+        if self._batch_models >= self.config.limits.batch_models - 1:  # the last one is kept for the newest
+            self.window.evict(self.block)
+            self._deferred = self.block
+            self.counters.coalesced_blocks += 1
+            return []
+        self._deferred = None
+        return self._model_at(self.block, now)
+
+    def _model_at(self, block: int, now: float) -> list[ModelUpdate]:
+        snap = self.window.snapshot(block)
+        self._batch_models += 1
         if snap is None:
             return []
-        model = self._identify(snap)
+        model = self._identify(snap, block)
         info = WindowInfo(snap.start_us / 1e6, (snap.end_us + self.ts_us) / 1e6, snap.samples, snap.segments,
                           snap.effective_samples, self.config.mode)
         self.counters.models += 1
-        update = ModelUpdate(self.vehicle, self.actuator, model, info, self.block, now)
+        update = ModelUpdate(self.vehicle, self.actuator, model, info, block, now)
         self.last_update = update
         return [update]
 
-    def _identify(self, snap: Snapshot) -> Model:
+    def _identify(self, snap: Snapshot, block: int) -> Model:
         """Search the structure now and then (module docstring), reuse it in between."""
         searching = (self.structure is None or self.since_search + 1 >= self.config.structure_every
                      or self.last_update is None or not self.last_update.model.ok)
@@ -337,7 +455,7 @@ class _Stream:
             if model.structure is not None and model.structure.selection == "holdout":
                 self.structure = Structure(model.structure.horizon, model.structure.order, "holdout",
                                            model.structure.candidates,
-                                           f"{model.structure.reason} (searched at block {self.block})")
+                                           f"{model.structure.reason} (searched at block {block})")
             return model
         self.since_search += 1
         return _identify(snap, self.options, self.config.trust, self.structure)
@@ -372,8 +490,20 @@ class Pipeline:
     def __init__(self, config: PipelineConfig):
         self.config = config
         self._streams: dict[tuple[str, str], _Stream] = {}
+        self._budgets: dict[tuple[str, str], int] = {}
         self.rejected_batches = 0
+        self.refusals: dict[str, int] = dict.fromkeys(STREAM_REFUSALS, 0)
         self.stream_resets = 0
+
+    @property
+    def bytes_budgeted(self) -> int:
+        """The most all streams' sums may hold now [bytes] (each stream's :meth:`budget`)."""
+        return sum(self._budgets.values())
+
+    def budget(self, stream: _Stream) -> int:
+        """The most one stream's sums may hold [bytes]: its window with every piece it may keep."""
+        w = stream.window
+        return w.piece_bytes * (self.config.limits.stream_pieces * w.pieces_in_window + 1)
 
     def on_batch(self, batch: SampleBatch, now: float) -> BatchResult:
         """Take one batch; returns the model updates it completed.
@@ -384,13 +514,29 @@ class Pipeline:
         stream = self._streams.get(key)
         if stream is not None and not stream.accepts(batch):
             self.stream_resets += 1  # channels or rate changed: a different stream under the same name
+            del self._streams[key], self._budgets[key]
             stream = None
         if stream is None:
-            if key not in self._streams and len(self._streams) >= self.config.max_streams:
+            stream, refused = self._admit(key, batch)
+            if stream is None:
                 self.rejected_batches += 1
-                return BatchResult((), accepted=False)
-            stream = self._streams[key] = _Stream(batch, self.config)
-        return BatchResult(tuple(stream.feed(batch, now)))
+                self.refusals[refused] += 1
+                return BatchResult((), accepted=False, refused=refused)
+        models, rejected = stream.feed(batch, now)
+        return BatchResult(tuple(models), rejected=rejected)
+
+    def _admit(self, key: tuple[str, str], batch: SampleBatch) -> tuple[_Stream | None, str]:
+        """A new stream within the limits, or ``None`` and why (one of :data:`STREAM_REFUSALS`)."""
+        if len(self._streams) >= self.config.max_streams:
+            return None, "too_many_streams"
+        stream = _Stream(batch, self.config)
+        budget = self.budget(stream)
+        if budget > self.config.limits.stream_bytes:
+            return None, "stream_too_large"
+        if self.bytes_budgeted + budget > self.config.limits.total_bytes:
+            return None, "service_full"
+        self._streams[key], self._budgets[key] = stream, budget
+        return stream, ""
 
     def streams(self) -> list[tuple[str, str]]:
         return sorted(self._streams)

@@ -25,7 +25,7 @@ FLOOR = {"servoid.core": 0, "servoid.edge": 1, "servoid.sim": 2, "servoid.driver
 #: Third-party packages each floor may import (core: numerics only).
 THIRD_PARTY = {
     "servoid.core": {"numpy", "scipy"},
-    "servoid.edge": {"numpy", "scipy", "zenoh", "rerun", "pymavlink", "can", "dronecan"},
+    "servoid.edge": {"numpy", "scipy", "zenoh", "rerun", "pymavlink", "can", "dronecan", "pyulog"},
     "servoid.sim": {"numpy", "scipy", "can", "dronecan", "rerun", "matplotlib"},
     "servoid.drivers": {"numpy", "zenoh", "can", "dronecan"},
     "servoid.service": {"numpy", "zenoh", "pyarrow"},

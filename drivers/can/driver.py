@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import logging
 import re
 import socket
@@ -43,6 +42,7 @@ from servoid.core.wire import check_name, link_status_key, liveliness_key, sampl
 from servoid.edge.bus import add_bus_arguments
 from servoid.edge.cli import CommandParser, stop_on_signals, usage_failure
 from servoid.edge.bus import config_from_args as zenoh_config_from_args
+from servoid.edge.bus import endpoints
 from servoid.edge.dronecan import SOCKETCAND_DEFAULT_PORT, CanBusConfig, open_node
 from servoid.edge.net import loopback_host
 
@@ -103,11 +103,11 @@ def _announce(config: DriveConfig, mapping: Mapping, zconfig: zenoh.Config, out)
           file=out, flush=True)
     for line in _describe_mapping(mapping):
         print(f"{PROG}:   {line}", file=out, flush=True)
-    endpoints = json.loads(zconfig.get_json("connect/endpoints")) or json.loads(zconfig.get_json("listen/endpoints"))
+    connected = endpoints(zconfig, "connect")
     keys = [samples_key(a.vehicle, a.name) for a in mapping.actuators]
     keys += [link_status_key(v) for v in sorted({a.vehicle for a in mapping.actuators})]
     print(f"{PROG}: publishing {', '.join(keys)} and liveliness {liveliness_key('driver', config.driver_id)} "
-          f"on zenoh {', '.join(endpoints) or '(config file endpoints)'}", file=out, flush=True)
+          f"on zenoh {', '.join(connected)}", file=out, flush=True)
 
 
 class _Link:

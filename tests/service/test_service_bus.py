@@ -7,6 +7,7 @@ import dataclasses
 
 import io
 import json
+import re
 import signal
 import subprocess
 import sys
@@ -178,7 +179,10 @@ def test_get_serves_the_latest_model_or_the_latest_ok_one(client):
                  for b in servo_batches("uav1", "roll", 2000, seed=8, t0_us=10_000_000, seq0=len(good))]
         publish(session, good + quiet)  # 10 s excited, then 10 s without excitation (r = 0)
         latest = model_ending_at(session, "servoid/uav1/roll/model", 20.0)
-        assert latest["status"] == "insufficient_excitation" and "r[0] is constant" in latest["message"]
+        # r is zero inside the window but the segment runs on from the excited block, so its lagged
+        # products still see the last excited rows: "constant" or "does not reach u" depending on rounding
+        assert latest["status"] == "insufficient_excitation"
+        assert re.match(r"r\[0\] is constant|r does not reach u", latest["message"]), latest["message"]
         ok = get_models(session, "servoid/uav1/roll/model?status=ok")["servoid/uav1/roll/model"]
         assert ok["status"] == "ok" and ok["window"]["end"] == pytest.approx(10.0)
     finally:

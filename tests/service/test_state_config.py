@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 
 import numpy as np
 import pytest
@@ -60,6 +61,36 @@ def test_atomic_write_replaces_whole_files(tmp_path):
     atomic_write(path, "one")
     atomic_write(path, "two")
     assert path.read_text() == "two" and [p.name for p in path.parent.iterdir()] == ["m.json"]
+
+
+def test_store_follows_no_symbolic_link_and_reads_only_regular_files(tmp_path):
+    outside = tmp_path / "outside"
+    outside.mkdir()
+    (outside / "roll.json").write_text(model_body("uav1", "roll"))
+    root = tmp_path / "state"
+    store = ModelStore(root)
+    (root / "uav1").symlink_to(outside, target_is_directory=True)
+    (root / "uav2").mkdir()
+    os.mkfifo(root / "uav2" / "roll.json")  # would block a plain open() forever
+    (root / "uav2" / "pitch.json").symlink_to(outside / "roll.json")
+    (root / "uav2" / "yaw.json").write_text(model_body("uav2", "yaw"))
+    assert [(s.vehicle, s.actuator) for s in store.load()] == [("uav2", "yaw")]
+    with pytest.raises(OSError):  # a write never lands outside the state dir through the link
+        store.save("uav1", "roll", model_body("uav1", "roll"), ok=True)
+    assert (outside / "roll.json").read_text() == model_body("uav1", "roll") and store.write_errors == 1
+    assert sorted(p.name for p in outside.iterdir()) == ["roll.json"]
+
+
+def test_store_skips_deep_and_huge_files_and_removes_stale_temporaries(tmp_path):
+    store = ModelStore(tmp_path)
+    (tmp_path / "uav1").mkdir()
+    (tmp_path / "uav1" / "deep.json").write_text("[" * 200_000 + "]" * 200_000)
+    (tmp_path / "uav1" / "wide.json").write_text('{"pad": "' + "x" * (5 << 20) + '"}')
+    stale = tmp_path / "uav1" / ".roll.json.0123456789ab.tmp"
+    stale.write_text("half a wri")
+    (tmp_path / "uav1" / "roll.json").write_text(model_body("uav1", "roll"))
+    assert [(s.vehicle, s.actuator) for s in store.load()] == [("uav1", "roll")]
+    assert not stale.exists()
 
 
 def test_options_from_command_line_and_file(tmp_path):
