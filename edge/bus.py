@@ -72,6 +72,8 @@ _WILDCARDS = {"", "0.0.0.0", "[::]", "[0:0:0:0:0:0:0:0]", "*"}
 def _file_endpoints(config: zenoh.Config, what: str, mode: str, where: str) -> list[str]:
     """The file's endpoints for this role (the plain list, or the per-mode ``{"peer": [...]}`` form)."""
     value = json.loads(config.get_json(f"{what}/endpoints") or "[]")
+    if value == json.loads(zenoh.Config().get_json(f"{what}/endpoints") or "[]"):
+        return []  # zenoh's own default (a peer on every interface), not endpoints the user named
     if isinstance(value, dict):
         value = value.get(mode, [])
     if not isinstance(value, list) or not all(isinstance(e, str) for e in value):

@@ -28,7 +28,7 @@ from service_helpers import (
     to_batches,
     wait_for,
 )
-from servoid.core.wire import samples_key
+from servoid.core.wire import SampleBatch, samples_key
 from servoid.edge.bus import make_config
 from servoid.sim import plant, simulate_closed_loop
 
@@ -191,6 +191,37 @@ def test_driver_may_only_publish_samples_and_client_only_read_models(bus):
 
     assert hub.stop() == 0
     # exactly the driver's batches were identified (20 + 20); the client's 20 never arrived
+    assert re.search(r"stopped: 40 batches, 4 models, 0 decode errors", hub.stdout), hub.stdout
+
+
+def test_a_driver_may_publish_only_under_its_own_vehicle(bus):
+    """``driver-uav1`` cannot put on uav2's keys: no reset of uav2's stream (another shape and rate
+    would make a new stream under that name), no batch of it counted by the service."""
+    hub = bus.hub("hub.json5")
+    uav1 = bus.open("driver.json5")
+    uav2 = bus.open("driver.json5", **{"transport/auth/usrpwd/user": "driver-uav2",
+                                       "transport/auth/usrpwd/password": "change-me-uav2"})
+    client = bus.open("client.json5")
+    publish(uav2, stream("uav2", "roll", seed=3))
+    wait_for(lambda: get_models(client, "servoid/uav2/roll/model").get("servoid/uav2/roll/model", {})
+             .get("window", {}).get("end") == pytest.approx(50.0), what="uav2's 50 s model")
+    before = get_models(client, "servoid/uav2/roll/model")["servoid/uav2/roll/model"]
+
+    # uav1's login puts a different shape under uav2's name, then a legitimate stream of its own
+    rng = np.random.default_rng(0)
+    t = 60_000_000 + np.arange(100, dtype=np.int64) * 1000
+    forged = SampleBatch.of("uav2", "roll", 7, 0, 1000.0, t, rng.standard_normal(100),
+                            rng.standard_normal((100, 2)), rng.standard_normal((100, 2)))
+    for _ in range(5):
+        uav1.put(samples_key("uav2", "roll"), forged.encode())
+    publish(uav1, stream("uav1", "roll", seed=4))  # barrier: after the forged puts on the same link
+    wait_for(lambda: get_models(client, "servoid/uav1/roll/model").get("servoid/uav1/roll/model", {})
+             .get("window", {}).get("end") == pytest.approx(50.0), what="uav1's own 50 s model")
+
+    after = get_models(client, "servoid/uav2/roll/model")["servoid/uav2/roll/model"]
+    assert after == before  # uav2's stream was not reset nor touched
+    assert hub.stop() == 0
+    # exactly the two legitimate streams (20 + 20 batches); the 5 forged puts never arrived
     assert re.search(r"stopped: 40 batches, 4 models, 0 decode errors", hub.stdout), hub.stdout
 
 
