@@ -37,7 +37,7 @@ def read_text(path: str | Path, what: str, *, max_bytes: int = MAX_DOCUMENT_BYTE
     try:
         fd = os.open(path, flags, dir_fd=dir_fd)
     except OSError as exc:
-        raise DocumentError(f"{what} {path}: cannot open ({exc.strerror or exc})") from None
+        raise DocumentError(f"cannot read {what} {path}: {exc.strerror or exc}") from None
     try:
         info = os.fstat(fd)
         if not stat.S_ISREG(info.st_mode):
@@ -48,7 +48,7 @@ def read_text(path: str | Path, what: str, *, max_bytes: int = MAX_DOCUMENT_BYTE
         if len(data) > max_bytes:  # grew since fstat
             raise DocumentError(f"{what} {path}: more than the {max_bytes} bytes allowed")
     except OSError as exc:
-        raise DocumentError(f"{what} {path}: cannot read ({exc.strerror or exc})") from None
+        raise DocumentError(f"cannot read {what} {path}: {exc.strerror or exc}") from None
     finally:
         os.close(fd)
     try:
@@ -86,6 +86,6 @@ def loads_toml(text: str, what: str, *, max_depth: int = MAX_DEPTH) -> dict[str,
         doc = tomllib.loads(text)
     except RecursionError:
         raise DocumentError(f"{what}: nested deeper than {max_depth} levels") from None
-    except tomllib.TOMLDecodeError as exc:
+    except ValueError as exc:  # TOMLDecodeError, or an integer literal too long to convert
         raise DocumentError(f"{what}: not valid TOML ({exc})") from None
     return check_depth(doc, what, max_depth)

@@ -20,6 +20,9 @@ from servoid.core.errors import DataFileError
 GAP_FACTOR = 1.5
 #: Steps in ``t`` may deviate this much (relative) from the median before the file is "not uniform".
 JITTER_TOLERANCE = 0.05
+#: The most an ``.npz`` may decompress to, all members together [bytes] (counted while reading the
+#: members themselves: a zip's size fields are claims; 146 kB of deflated zeros can unpack to 7 GB).
+MAX_NPZ_BYTES = 1 << 30
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -77,6 +80,8 @@ def _read_csv(path: Path) -> dict[str, np.ndarray]:
                         ) from None
     except UnicodeDecodeError:
         raise DataFileError(f"{path}: not a text CSV file") from None
+    except csv.Error as exc:  # e.g. a cell over the csv module's 128 KiB field limit
+        raise DataFileError(f"{path}: not a readable CSV file ({exc})") from None
     return {n: np.asarray(v, dtype=np.float64) for n, v in zip(names, values)}
 
 
@@ -84,8 +89,9 @@ def _read_npz(path: Path) -> dict[str, np.ndarray]:
     try:
         with path.open("rb") as fh, np.load(fh, allow_pickle=False) as npz:  # fh: closed even when not a zip
             out = {}
+            budget = MAX_NPZ_BYTES
             for name in npz.files:
-                _check_npy_size(npz.zip, name, path)
+                budget -= _check_npy_size(npz.zip, name, path, budget)
                 arr = npz[name]
                 if arr.dtype.kind not in "biuf":
                     raise DataFileError(f"{path}: array {name!r} is not numeric (dtype {arr.dtype})")
@@ -106,17 +112,25 @@ def _read_npz(path: Path) -> dict[str, np.ndarray]:
         raise DataFileError(f"{path}: not a readable .npz file ({exc})") from None
 
 
-def _check_npy_size(archive: zipfile.ZipFile, name: str, path: Path) -> None:
-    """Refuse a member whose header claims more data than the member holds (before numpy allocates it)."""
+def _check_npy_size(archive: zipfile.ZipFile, name: str, path: Path, budget: int) -> int:
+    """The bytes a member really decompresses to (read through once, at most ``budget``), after
+    refusing a header that claims more data than that (before numpy allocates it)."""
     member = name if name in archive.namelist() else f"{name}.npy"
     with archive.open(member) as fh:
         version = np.lib.format.read_magic(fh)
         read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
         shape, _fortran, dtype = read_header(fh)
-        held = archive.getinfo(member).file_size - fh.tell()
-        # A dimension larger than the data (or 4096 for empty arrays) is a hostile header, e.g. (0, 10**12).
-        if math.prod(shape) * dtype.itemsize > held or any(d > max(held, 4096) for d in shape):
-            raise DataFileError(f"{path}: array {name!r} claims shape {shape} ({dtype}) but holds less data")
+        header = total = fh.tell()
+        while chunk := fh.read(1 << 20):
+            total += len(chunk)
+            if total > budget:
+                raise DataFileError(f"{path}: decompresses to more than {MAX_NPZ_BYTES >> 20} MiB "
+                                    f"(at array {name!r})")
+    held = total - header
+    # A dimension larger than the data (or 4096 for empty arrays) is a hostile header, e.g. (0, 10**12).
+    if math.prod(shape) * dtype.itemsize > held or any(d > max(held, 4096) for d in shape):
+        raise DataFileError(f"{path}: array {name!r} claims shape {shape} ({dtype}) but holds less data")
+    return total
 
 
 def sample_period(t: np.ndarray, path: Path) -> tuple[float, np.ndarray]:
