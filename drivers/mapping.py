@@ -13,26 +13,35 @@
 
 Selector grammar (docs/contracts.md): ``MSG.field``, ``MSG.field[i]``, ``NAMED_VALUE_FLOAT:NAME``, the table
 form ``{ sel = "SERVO_OUTPUT_RAW.servo1_raw", scale = 0.002, offset = -3.0 }`` (value·scale + offset),
-and DroneCAN selectors ``uavcan.equipment.actuator.Status[actuator_id=3].position``,
-``uavcan.protocol.debug.KeyValue:SID_R``. Parsing is pure; the drivers check selectors against
-their message definitions and name the selector in any error.
+DroneCAN selectors ``uavcan.equipment.actuator.Status[actuator_id=3].position``,
+``uavcan.protocol.debug.KeyValue:SID_R``, and the named-field log forms: a PX4 ULog field as pyulog
+flattens it, ``esc_status.esc[0].esc_rpm``, ``actuator_outputs[multi_id=1].output[0]``, and an ArduPilot
+DataFlash instance, ``CSRV[1].Pos``. Parsing is pure; the drivers check selectors against their
+message definitions (or the log's own schema) and name the selector in any error.
 """
 
 from __future__ import annotations
 
 import math
 import re
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
 from servoid.core.errors import DataShapeError
-from servoid.core.wire import SampleBatch, check_name
+from servoid.core.wire import MIN_RATE_HZ, SampleBatch, check_name
+from servoid.edge.documents import DocumentError, loads_toml, read_text
 
 ROLES = ("r", "u", "y")
 _FIELD = re.compile(r"^(?P<msg>[A-Za-z_][A-Za-z0-9_.]*?)(?:\[(?P<key>[A-Za-z_][A-Za-z0-9_]*)=(?P<kval>-?\d+)\])?"
                     r"\.(?P<field>[A-Za-z_][A-Za-z0-9_]*)(?:\[(?P<index>\d+)\])?$")
 _NAMED = re.compile(r"^(?P<msg>[A-Za-z_][A-Za-z0-9_.]*):(?P<name>[^\s\[\]]{1,64})$")
+_IDENT = r"[A-Za-z_][A-Za-z0-9_]*"
+# Named-field logs: an instance ``MSG[k]`` and nested paths ``field[i].sub`` (tried after _FIELD, whose
+# lazy dotted message name would otherwise swallow DroneCAN type names).
+_PATH = re.compile(rf"^(?P<msg>{_IDENT})(?:\[(?:(?P<key>{_IDENT})=(?P<kval>-?[0-9]+)|(?P<inst>[0-9]+))\])?"
+                   rf"\.(?P<path>(?P<field>{_IDENT})(?:\[(?P<index>[0-9]+)\])?(?:\.{_IDENT}(?:\[[0-9]+\])?)*)$")
+#: Digits beyond this in an index, instance or filter value are not a number a log can hold.
+_MAX_DIGITS = 20
 
 
 class MappingError(DataShapeError):
@@ -43,9 +52,11 @@ class MappingError(DataShapeError):
 class Selector:
     """One signal source.
 
-    ``message`` (MAVLink name or DroneCAN full type name), ``field`` and optional array ``index``;
-    or ``name`` for keyed messages (``NAMED_VALUE_FLOAT:NAME``, ``…KeyValue:KEY``); optional
-    ``filter_field = filter_value`` (``[actuator_id=3]``). Value = raw·``scale`` + ``offset``.
+    ``message`` (MAVLink name, DroneCAN full type name, ULog topic or DataFlash message), ``field``
+    and optional array ``index``; or ``name`` for keyed messages (``NAMED_VALUE_FLOAT:NAME``,
+    ``…KeyValue:KEY``); optional ``filter_field = filter_value`` (``[actuator_id=3]``,
+    ``[multi_id=1]``) or ``instance`` (``CSRV[1]``). ``path`` is the whole field part as named-field
+    logs flatten it (``xyz[0]``, ``esc[0].esc_rpm``). Value = raw·``scale`` + ``offset``.
     """
 
     text: str
@@ -57,10 +68,26 @@ class Selector:
     filter_value: int | None = None
     scale: float = 1.0
     offset: float = 0.0
+    instance: int | None = None
+    path: str | None = None
 
     @property
     def is_dronecan(self) -> bool:
         return "." in self.message
+
+    @property
+    def is_nested(self) -> bool:
+        """A path into an array of structs (``esc[0].esc_rpm``): named-field logs only."""
+        return self.path is not None and "." in self.path
+
+    @property
+    def log_only(self) -> str | None:
+        """Why a message decoder (MAVLink, DroneCAN) cannot read this selector, or None if it can."""
+        if self.instance is not None:
+            return "an instance [k] selects a DataFlash message instance"
+        if self.is_nested:
+            return "a nested field path is a PX4 ULog field"
+        return None
 
     def apply(self, raw: float) -> float:
         return raw * self.scale + self.offset
@@ -87,7 +114,8 @@ class ActuatorMapping:
 
     def batch(self, segment_id: int, seq: int, t_us, values) -> SampleBatch:
         """A sample batch of this actuator from aligned ``values (n, r|u|y)``."""
-        return SampleBatch(self.vehicle, self.name, segment_id, seq, self.rate_hz, t_us, values, len(self.r), len(self.u))
+        return SampleBatch(self.vehicle, self.name, segment_id, seq, self.rate_hz, t_us, values, len(self.r),
+                           len(self.u))
 
 
 @dataclass(frozen=True, slots=True)
@@ -117,15 +145,20 @@ def parse_selector(entry, where: str) -> Selector:
     m = _NAMED.match(text)
     if m:
         return Selector(text, m["msg"], name=m["name"], scale=scale, offset=offset)
-    m = _FIELD.match(text)
-    if m and max(len(m["index"] or ""), len(m["kval"] or "")) > 20:
+    m = _FIELD.match(text) or _PATH.match(text)
+    groups = m.groupdict() if m else {}
+    if any(len(digits) > _MAX_DIGITS for g in ("index", "kval", "inst", "path")
+           for digits in re.findall(r"\d+", groups.get(g) or "")):
         raise MappingError(f"{where}: selector {_shown(text)} has an index or filter value too long to be a number")
     if m:
-        return Selector(text, m["msg"], field=m["field"], index=None if m["index"] is None else int(m["index"]),
+        index = None if m["index"] is None else int(m["index"])
+        path = groups.get("path") or (m["field"] if index is None else f"{m['field']}[{index}]")
+        return Selector(text, m["msg"], field=m["field"], index=index,
                         filter_field=m["key"], filter_value=None if m["kval"] is None else int(m["kval"]),
-                        scale=scale, offset=offset)
-    raise MappingError(f"{where}: selector {_shown(text)} is not MSG.field, MSG.field[i], MSG:NAME "
-                       "or TYPE[key=value].field")
+                        scale=scale, offset=offset, instance=None if groups.get("inst") is None else int(m["inst"]),
+                        path=path)
+    raise MappingError(f"{where}: selector {_shown(text)} is not MSG.field, MSG.field[i], MSG:NAME, "
+                       "TYPE[key=value].field, MSG[k].field or topic.field[i].sub")
 
 
 def _shown(value, limit: int = 60) -> str:
@@ -179,9 +212,9 @@ def _actuator(table, where: str) -> ActuatorMapping:
     hold = table.get("hold", [])
     if not isinstance(hold, list) or not all(isinstance(h, str) for h in hold) or not set(hold) <= set(ROLES):
         raise MappingError(f"{where}: hold must be a list of roles among {ROLES}")
-    rate = _number(table, "rate_hz", None, where, minimum=1e-6)
-    if rate <= 0 or rate > 100_000:
-        raise MappingError(f"{where}: rate_hz must be in (0, 100000], got {rate}")
+    rate = _number(table, "rate_hz", None, where, minimum=MIN_RATE_HZ)
+    if rate > 100_000:
+        raise MappingError(f"{where}: rate_hz must be in [{MIN_RATE_HZ:g}, 100000], got {rate}")
     return ActuatorMapping(vehicle, name, float(rate), roles["r"], roles["u"], roles["y"],
                            _number(table, "system_id", None, where, integer=True),
                            _number(table, "component_id", None, where, integer=True),
@@ -192,9 +225,9 @@ def _actuator(table, where: str) -> ActuatorMapping:
 def parse_mapping(text: str, source: str = "<string>") -> Mapping:
     """Parse mapping TOML text; errors name ``source`` and the offending actuator/selector."""
     try:
-        doc = tomllib.loads(text)
-    except ValueError as exc:  # TOMLDecodeError, or an integer literal too long to convert
-        raise MappingError(f"{source}: not valid TOML ({exc})") from None
+        doc = loads_toml(text, source)
+    except DocumentError as exc:  # not TOML, or nested past the bound
+        raise MappingError(str(exc)) from None
     actuators = doc.get("actuator")
     if not isinstance(actuators, list) or not actuators:
         raise MappingError(f"{source}: no [[actuator]] tables")
@@ -213,11 +246,9 @@ def parse_mapping(text: str, source: str = "<string>") -> Mapping:
 def load_mapping(path: str | Path) -> Mapping:
     p = Path(path)
     try:
-        text = p.read_text()
-    except OSError as exc:
-        raise MappingError(f"{p}: cannot read mapping file ({exc.strerror or exc})") from None
-    except UnicodeDecodeError:
-        raise MappingError(f"{p}: mapping file is not UTF-8 text") from None
+        text = read_text(p, "mapping file")  # a regular file of bounded size (a FIFO would block)
+    except DocumentError as exc:
+        raise MappingError(str(exc)) from None
     return parse_mapping(text, str(p))
 
 

@@ -7,8 +7,9 @@ frame. Import ``mavutil`` and the dialect from here, never from pymavlink direct
 
     from servoid.edge.mavlink import mavlink, mavutil, connect
 
-Frames from datagrams: :mod:`servoid.edge.mavlink_frames`; tlog records: :mod:`servoid.edge.tlog`;
-loopback connection strings: :mod:`servoid.edge.net`.
+``DFReader`` (DataFlash logs, which loads ``mavutil``) comes from here too, for the same reason;
+:mod:`servoid.edge.dataflash` wraps it. Frames from datagrams: :mod:`servoid.edge.mavlink_frames`;
+tlog records: :mod:`servoid.edge.tlog`; loopback connection strings: :mod:`servoid.edge.net`.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import os
 
 os.environ["MAVLINK20"] = "1"
 
-from pymavlink import mavutil  # noqa: E402  (needs MAVLINK20 first)
+from pymavlink import DFReader, mavutil  # noqa: E402  (needs MAVLINK20 first)
 from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 
 from servoid.core.errors import UsageError  # noqa: E402
@@ -30,7 +31,8 @@ mavutil.set_dialect(DIALECT)
 #: Length of a MAVLink 2 signing key [bytes].
 SIGNING_KEY_BYTES = 32
 
-__all__ = ["DIALECT", "SIGNING_KEY_BYTES", "SigningKeyError", "connect", "mavlink", "mavutil", "parse_signing_key"]
+__all__ = ["DFReader", "DIALECT", "SIGNING_KEY_BYTES", "SigningKeyError", "connect", "mavlink", "mavutil",
+           "parse_signing_key"]
 
 
 class SigningKeyError(UsageError):

@@ -44,13 +44,17 @@ def _order(text: str) -> int | str:
     return text if text == "auto" else _int_at_least(text, 1, "order must be a positive integer or 'auto'")
 
 
+#: The latest ``--window`` end [s] (a year: past it, sample indices computed from it overflow).
+MAX_WINDOW_S = 3.2e7
+
+
 def _window(text: str) -> tuple[float, float]:
     try:
         start, end = (float(x) for x in text.split(":"))
     except ValueError:
         raise argparse.ArgumentTypeError(f"window must be START:END in seconds, got {text!r}") from None
-    if not 0 <= start < end:
-        raise argparse.ArgumentTypeError(f"window needs 0 <= START < END, got {text!r}")
+    if not 0 <= start < end <= MAX_WINDOW_S:  # also refuses inf and nan
+        raise argparse.ArgumentTypeError(f"window needs 0 <= START < END <= {MAX_WINDOW_S:g} s, got {text!r}")
     return start, end
 
 
@@ -87,7 +91,8 @@ class IdentifyArgs:
     def from_args(cls, argv: list[str] | None) -> "IdentifyArgs | int":
         """The arguments, or the exit status after a usage error or ``--help``."""
         p = CommandParser(prog=PROG, description=__doc__.splitlines()[0])
-        p.add_argument("file", type=Path, help=".csv (header row), .npz, or a recorded log (.tlog, CAN .log/.asc/.blf) with --mapping")
+        p.add_argument("file", type=Path, help=".csv (header row), .npz, or a recorded log (.tlog, PX4 .ulg, "
+                                               "ArduPilot .bin, CAN .log/.asc/.blf) with --mapping")
         p.add_argument("--r", type=_names, default=["r"], help="exogenous excitation column(s) [r]")
         p.add_argument("--u", type=_names, default=["u"], help="plant input column(s) [u]")
         p.add_argument("--y", type=_names, default=["y"], help="plant output column(s) [y]")
@@ -113,18 +118,19 @@ class IdentifyArgs:
                    a.estimate_d, a.holdout, a.truth, a.actuator, a.window)
 
 
-LOG_SUFFIXES = (".tlog", ".log", ".asc", ".blf")
+LOG_SUFFIXES = (".tlog", ".ulg", ".bin", ".log", ".asc", ".blf")
 
 
 def _load(args: IdentifyArgs) -> Signals:
     if args.file.suffix.lower() in LOG_SUFFIXES:
         if args.mapping is None:
             raise DataFileError(f"{args.file}: a recorded log needs --mapping MAPPING.toml")
-        from servoid.drivers.files.offline import load_log_signals  # MAVLink / CAN stay behind this import
+        from servoid.drivers.files.offline import load_log_signals  # the log readers stay behind this import
 
         return load_log_signals(args.file, args.mapping, args.actuator)
     if args.actuator is not None:
-        raise DataFileError(f"{args.file}: --actuator selects a mapped actuator of a recorded log; use --r/--u/--y here")
+        raise DataFileError(f"{args.file}: --actuator selects a mapped actuator of a recorded log; "
+                            "use --r/--u/--y here")
     return load_signals(args.file, r=args.r, u=args.u, y=args.y, ts=args.ts)
 
 

@@ -195,6 +195,8 @@ def _check_field(selector: Selector, holder: CompoundType, where: str) -> None:
 def resolve(selector: Selector, where: str) -> CanChannel:
     """Check a DroneCAN selector against dronecan's DSDL types; errors name the selector."""
     dtype = message_type(selector, where)
+    if selector.log_only:
+        raise MappingError(f"{where}: {selector.text!r}: {selector.log_only}, not a DroneCAN field")
     if selector.name is not None:
         return _resolve_keyed(selector, dtype, where)
     holder, elements = dtype, None

@@ -1,4 +1,4 @@
-"""``servoid replay FILE.tlog|FILE.log --mapping FILE.toml``: a recorded run onto zenoh, as a live driver.
+"""``servoid replay FILE.tlog|.ulg|.bin|.log --mapping FILE.toml``: a recorded run onto zenoh, as a live driver.
 
 A MAVLink telemetry log (``.tlog``, ``.mavlink``) goes through the same decoder as the live driver
 (:class:`~servoid.drivers.mavlink.link.LinkDecoder`), fed record by record with each record's stamp as receive
@@ -9,6 +9,11 @@ Link status is published every second of log time and once more at the end (``"f
 
 CAN logs (``.log`` candump, ``.asc``, ``.blf``) go through the CAN driver's decoding
 (:func:`servoid.drivers.files.canlog.replay_can_log`), which publishes the same way.
+
+PX4 ULogs (``.ulg``) and ArduPilot DataFlash logs (``.bin``) are resolved against their own schema
+(:mod:`servoid.drivers.files.ulog`, :mod:`servoid.drivers.files.dataflash`) and published a tick of
+100 ms log time at a time (:func:`servoid.drivers.files.fieldlog.publish_field_log`), paced the same
+way, with link status ``link`` = ``"ulog"`` / ``"dataflash"``.
 
 Exit status: 0 at the end of the log or on SIGINT/SIGTERM (after publishing what was decoded);
 2 for bad arguments, a mapping error or an unreadable log (one line on stderr); 1 when the zenoh
@@ -31,7 +36,10 @@ from servoid.core.wire import check_name
 from servoid.edge.bus import add_bus_arguments, config_from_args
 from servoid.edge.cli import CommandParser, configure, stop_on_signals, usage_failure
 
+from servoid.drivers.files.dataflash import open_dataflash
+from servoid.drivers.files.fieldlog import publish_field_log
 from servoid.drivers.files.tlog import TlogScan, read_records
+from servoid.drivers.files.ulog import open_ulog
 from servoid.drivers.mapping import load_mapping
 from servoid.drivers.mavlink.decode import build_streams
 from servoid.drivers.mavlink.link import LinkDecoder
@@ -41,6 +49,8 @@ from servoid.drivers.publish import BusPublisher, describe_publishing
 PROG = "servoid replay"
 MAVLINK_SUFFIXES = (".tlog", ".mavlink")
 CAN_SUFFIXES = (".log", ".asc", ".blf")
+ULOG_SUFFIXES = (".ulg",)
+DATAFLASH_SUFFIXES = (".bin",)
 
 
 @dataclass(frozen=True, slots=True)
@@ -55,8 +65,10 @@ class ReplayConfig:
 
     @classmethod
     def from_args(cls, argv: list[str] | None) -> "ReplayConfig":
-        p = CommandParser(prog=PROG, description="replay a .tlog / CAN log onto zenoh as a live driver would")
-        p.add_argument("file", type=Path, help="MAVLink telemetry log (.tlog) or CAN log (.log, .asc, .blf)")
+        p = CommandParser(prog=PROG, description="replay a .tlog / .ulg / .bin / CAN log onto zenoh as a live "
+                                                 "driver would")
+        p.add_argument("file", type=Path, help="MAVLink telemetry log (.tlog), PX4 ULog (.ulg), ArduPilot DataFlash "
+                                               "log (.bin) or CAN log (.log, .asc, .blf)")
         p.add_argument("--mapping", type=Path, required=True, help="mapping TOML")
         pace = p.add_mutually_exclusive_group()
         pace.add_argument("--speed", type=float, default=1.0, help="multiple of real time [1]")
@@ -89,9 +101,11 @@ def main(argv: list[str] | None = None) -> int:
         return _failure(f"{config.file}: no such file", 2)
     if suffix in CAN_SUFFIXES:
         return _replay_can(config)
+    if suffix in ULOG_SUFFIXES + DATAFLASH_SUFFIXES:
+        return _replay_field_log(config, open_ulog if suffix in ULOG_SUFFIXES else open_dataflash)
     if suffix not in MAVLINK_SUFFIXES:
-        return _failure(f"{config.file}: unknown log type {suffix or '(none)'!r}; expected "
-                      f"{', '.join(MAVLINK_SUFFIXES + CAN_SUFFIXES)}", 2)
+        known = MAVLINK_SUFFIXES + ULOG_SUFFIXES + DATAFLASH_SUFFIXES + CAN_SUFFIXES
+        return _failure(f"{config.file}: unknown log type {suffix or '(none)'!r}; expected {', '.join(known)}", 2)
     try:
         decoder = LinkDecoder(build_streams(load_mapping(config.mapping)))
         scan = TlogScan()
@@ -122,6 +136,21 @@ def _replay_can(config: ReplayConfig) -> int:
         return replay_can_log(config.file, mapping, publisher, speed=config.speed, stop=stop)
 
     return _run(config, replay, describe=[])
+
+
+def _replay_field_log(config: ReplayConfig, open_log) -> int:
+    """A ULog or DataFlash log: resolved (and read) before the session opens, so a bad mapping costs no bus."""
+    try:
+        mapping = load_mapping(config.mapping)
+        log = open_log(config.file, mapping)
+    except (DataShapeError, DataFileError) as exc:
+        return _failure(str(exc), 2)
+
+    def replay(publisher: BusPublisher, stop: threading.Event) -> ReplayReport:
+        return publish_field_log(log, publisher, speed=config.speed, stop=stop)
+
+    return _run(config, replay, describe=describe_publishing(PROG, mapping.actuators, config.zenoh_config,
+                                                             config.driver_id))
 
 
 def _run(config: ReplayConfig, replay, *, describe: list[str]) -> int:

@@ -68,6 +68,8 @@ def resolve(selector: Selector, where: str) -> ResolvedSelector:
     if selector.is_dronecan:
         raise MappingError(f"{where}: {selector.text!r} is a DroneCAN selector; the MAVLink driver reads "
                            "MAVLink messages (use `servoid drive can`)")
+    if selector.log_only:
+        raise MappingError(f"{where}: {selector.text!r}: {selector.log_only}, not a MAVLink field")
     cls = _message_class(selector.message)
     if cls is None:
         raise MappingError(f"{where}: unknown MAVLink message {selector.message!r} in selector {selector.text!r}")

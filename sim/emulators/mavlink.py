@@ -21,6 +21,12 @@ loop tick share it. ``SYSTEM_TIME.time_unix_usec`` and tlog stamps are the host'
 plus vehicle time. Message rates: ``--rate`` for the loop signals, ``--stream NAME=HZ`` per
 message (0 disables), and ``MAV_CMD_SET_MESSAGE_INTERVAL`` from the ground at run time.
 
+``--dataflash FILE.bin`` also writes the flight as ArduPilot logs it onboard (:mod:`.dataflash`): FMT
+records, a ``MSG``, ``PARM`` ``SCHED_LOOP_RATE``, then ``RATE`` at the loop-signal rate, stamped
+``TimeUS`` on the same vehicle clock — ``RDes`` / ``R`` the reference and the measured rate, ``ROut``
+the control, axes R, P, Y for channels 1–3 (in deg/s as ArduPilot logs rates, for the rate profile;
+other profiles in the plant's own units). ``--dataflash-mapping`` writes the mapping that reads it.
+
 Incoming traffic is read, never trusted: each datagram is parsed on its own; garbage, truncated
 frames, bad CRCs and (with ``--signing-key``) unsigned or wrongly signed frames are counted and
 dropped, and the counts are printed at exit.
@@ -50,6 +56,7 @@ from servoid.edge.mavlink_frames import parse_datagram
 from servoid.edge.net import UdpEndpoint, loopback_udp
 from servoid.edge.tlog import tlog_record
 
+from servoid.sim.emulators.dataflash import MSG, PARM, RATE, DataflashWriter
 from servoid.sim.plants.flight import (EXCITATION_KINDS, ExcitationSpec, FlightPlant, Profile, flight_plant,
                             plant_names)
 from servoid.sim.plants.stepping import LoopBlock
@@ -66,6 +73,8 @@ PROFILE_MESSAGES: dict[str, tuple[str, ...]] = {
     "array": ("DEBUG_FLOAT_ARRAY", "ACTUATOR_OUTPUT_STATUS"),
 }
 _AXES = ("roll", "pitch", "yaw")
+#: RATE columns of each axis (ArduPilot's rate-controller log): target, measured, output.
+_RATE_COLUMNS = (("RDes", "R", "ROut"), ("PDes", "P", "POut"), ("YDes", "Y", "YOut"))
 # PX4 quad-X motor order (front-right, rear-left, front-left, rear-right): roll/pitch/yaw signs.
 _QUAD_X_MIX = np.array([[-1.0, 1.0, 1.0], [1.0, -1.0, 1.0], [1.0, 1.0, -1.0], [-1.0, -1.0, -1.0]]) * 0.5
 _HOVER_THRUST = 0.5
@@ -105,6 +114,8 @@ class EmulatorConfig:
     component_id: int = 1
     vehicle: str = "uav1"
     boot_time_s: float = 0.0
+    dataflash: Path | None = None
+    dataflash_mapping: Path | None = None
 
     @classmethod
     def from_args(cls, argv: list[str] | None) -> "EmulatorConfig":
@@ -140,7 +151,8 @@ class EmulatorConfig:
                    truth=args.truth, mapping=args.mapping, speed=None if args.fast else args.speed or 1.0,
                    profile=args.profile, excitation=_excitation_from_args(args),
                    streams=tuple(_stream_rate(text) for text in args.stream), system_id=args.system_id,
-                   component_id=args.component_id, vehicle=args.vehicle, boot_time_s=args.boot_time)
+                   component_id=args.component_id, vehicle=args.vehicle, boot_time_s=args.boot_time,
+                   dataflash=args.dataflash, dataflash_mapping=args.dataflash_mapping)
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -157,6 +169,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--tlog", type=Path, help="write a tlog of every message sent")
     p.add_argument("--truth", type=Path, help="write the true model (servoid.model/1 JSON)")
     p.add_argument("--mapping", type=Path, help="write a servoid mapping TOML for the loop signals")
+    p.add_argument("--dataflash", type=Path, metavar="FILE.bin",
+                   help="write an ArduPilot DataFlash log of the flight (RATE messages of the loop signals)")
+    p.add_argument("--dataflash-mapping", type=Path, metavar="FILE.toml",
+                   help="write a servoid mapping TOML reading the --dataflash log")
     pace = p.add_mutually_exclusive_group()
     pace.add_argument("--realtime", dest="speed", action="store_const", const=1.0,
                       help="pace the vehicle clock at real time (default)")
@@ -289,8 +305,14 @@ class FlightStackEmulator:
         self.bad: dict[str, int] = {}
         self.unix0_us = time.time_ns() // 1000
         self._t_us = self.boot_us
-        self._tlog = None if config.tlog is None else open(config.tlog, "wb")
+        self._rate_stream = _Stream(self.streams[PROFILE_MESSAGES[self.profile][0]].default_us,
+                                    self.streams[PROFILE_MESSAGES[self.profile][0]].default_us)
+        self._rate_unit = 180.0 / math.pi if self.profile == "rate" else 1.0  # ArduPilot logs rates in deg/s
+        self._check_dataflash_axes()
+        self._tlog = self._dataflash = None
         try:
+            self._tlog = None if config.tlog is None else open(config.tlog, "wb")
+            self._dataflash = None if config.dataflash is None else self._open_dataflash(config.dataflash)
             self.conn = connect(config.out.device, source_system=config.system_id,
                                 source_component=config.component_id)
         except OSError:
@@ -312,6 +334,9 @@ class FlightStackEmulator:
         if self._tlog is not None:
             self._tlog.close()
             self._tlog = None
+        if self._dataflash is not None:
+            self._dataflash.close()
+            self._dataflash = None
         conn, self.conn = getattr(self, "conn", None), None
         if conn is not None:
             conn.close()
@@ -347,7 +372,8 @@ class FlightStackEmulator:
             f"{'for %g s' % c.duration_s if c.duration_s else 'until SIGINT/SIGTERM'}",
             f"{PROG}: streams {rates}",
         ]
-        for what, path in (("tlog", c.tlog), ("truth model", c.truth), ("mapping", c.mapping)):
+        for what, path in (("tlog", c.tlog), ("truth model", c.truth), ("mapping", c.mapping),
+                           ("DataFlash log", c.dataflash), ("DataFlash mapping", c.dataflash_mapping)):
             if path is not None:
                 lines.append(f"{PROG}: writing {what} {path}")
         return lines
@@ -360,6 +386,8 @@ class FlightStackEmulator:
                                                              plant=self.plant.name) + "\n")
         if c.mapping is not None:
             c.mapping.write_text(self.mapping_toml())
+        if c.dataflash_mapping is not None:
+            c.dataflash_mapping.write_text(self.dataflash_mapping_toml())
 
     def mapping_toml(self) -> str:
         """A servoid mapping file (docs/contracts.md) that reads this emulator's loop signals back."""
@@ -370,6 +398,21 @@ class FlightStackEmulator:
                 f"[[actuator]]\nvehicle = \"{self.config.vehicle}\"\nname = \"{self.plant.actuator}\"\n"
                 f"rate_hz = {rate:g}\nsystem_id = {self.config.system_id}\n"
                 f"component_id = {self.config.component_id}\nr = {quote(r)}\nu = {quote(u)}\ny = {quote(y)}\n")
+
+    def dataflash_mapping_toml(self) -> str:
+        """A servoid mapping file reading the loop signals back from the ``--dataflash`` log (RATE)."""
+        n = self.plant.spec.truth.n_u
+        rate = 1e6 / (self._rate_stream.interval_us or self.ts_us)
+        scale = 1.0 / self._rate_unit
+
+        def entries(slot: int, scaled: bool) -> str:
+            sels = [f"RATE.{_RATE_COLUMNS[i][slot]}" for i in range(n)]
+            return "[" + ", ".join(f'{{ sel = "{x}", scale = {scale!r} }}' if scaled and scale != 1.0 else f'"{x}"'
+                                   for x in sels) + "]"
+
+        return (f"# written by {PROG} --plant {self.plant.name} --dataflash (RATE: deg/s for rates, scaled back)\n"
+                f"[[actuator]]\nvehicle = \"{self.config.vehicle}\"\nname = \"{self.plant.actuator}\"\n"
+                f"rate_hz = {rate:g}\nr = {entries(0, True)}\nu = {entries(2, False)}\ny = {entries(1, True)}\n")
 
     def selectors(self) -> tuple[list[str], list[str], list[str]]:
         """Mapping selectors of ``r``, ``u`` and ``y`` for the active profile."""
@@ -436,6 +479,31 @@ class FlightStackEmulator:
         for name, stream in self.streams.items():
             if stream.due(t_us):
                 self._send(mav, name, t_us, ms, r, u, y)
+        if self._dataflash is not None and self._rate_stream.due(t_us):
+            self._log_rate(t_us, r, u, y)
+
+    # the DataFlash log
+    def _check_dataflash_axes(self) -> None:
+        if self.config.dataflash is None:
+            return
+        truth = self.plant.spec.truth
+        if not len(self._r_offset) == truth.n_u == truth.n_y <= 3:
+            raise UsageError(f"--dataflash logs RATE (one target, rate and output per axis, at most 3 axes); plant "
+                             f"{self.plant.name!r} has {len(self._r_offset)} references, {truth.n_u} inputs and "
+                             f"{truth.n_y} outputs")
+
+    def _open_dataflash(self, path: Path) -> DataflashWriter:
+        writer = DataflashWriter(open(path, "wb"), (PARM, MSG, RATE))
+        writer.write(MSG, self.boot_us, f"servoid sim mavlink: plant {self.plant.name}")
+        writer.write(PARM, self.boot_us, "SCHED_LOOP_RATE", float(round(1.0 / self.ts)))
+        return writer
+
+    def _log_rate(self, t_us: int, r, u, y) -> None:
+        columns = [0.0] * 12
+        for axis in range(len(u)):
+            columns[3 * axis:3 * axis + 3] = (float(r[axis]) * self._rate_unit, float(y[axis]) * self._rate_unit,
+                                              float(u[axis]))
+        self._dataflash.write(RATE, t_us, *columns)
 
     def _send(self, mav, name: str, t_us: int, ms: int, r, u, y) -> None:
         if name == "HEARTBEAT":
