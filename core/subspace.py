@@ -137,11 +137,24 @@ def _rfft_len(length: int) -> int:
     return sfft.next_fast_len(max(2 * length - 1, 1), real=True)
 
 
+#: Why a window whose projected output Hankel matrix vanishes has no model (:func:`no_dynamics`).
+NO_DYNAMICS = ("the projected output Hankel matrix is numerically zero: once the input's part is removed no "
+               "dynamics are left (is y a copy or a static function of u? check the mapping)")
+
+
+def no_dynamics(proj: "Projection") -> bool:
+    """The largest singular value is rounding (below 1e-12 of the output Hankel norm): nothing to identify."""
+    return bool(proj.singular_values[0][0] <= 1e-12 * max(float(proj.hy_norm[0]), np.finfo(float).tiny))
+
+
 def lstsq_stack(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Least squares ``argmin ‖a x − b‖`` per stack member (``a (S, m, n)`` of full column rank, via QR)."""
     q, r = np.linalg.qr(a)
     with np.errstate(all="ignore"):
-        return np.linalg.solve(r, np.swapaxes(q, -1, -2) @ b)
+        try:
+            return np.linalg.solve(r, np.swapaxes(q, -1, -2) @ b)
+        except np.linalg.LinAlgError:  # rank-deficient (degenerate data): the minimum-norm solution,
+            return np.linalg.pinv(a) @ b  # which the judge then refuses with a status, never a traceback
 
 
 def causal_matmul(h: np.ndarray, x: np.ndarray) -> np.ndarray:
@@ -297,7 +310,16 @@ def _lstsq_stack(phi: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.nd
     full = diag.min(axis=1) > 1e-12 * np.maximum(diag.max(axis=1), 1e-300)
     with np.errstate(all="ignore"):
         rhs = np.einsum("srp,sr->sp", q, target)
-        theta = np.linalg.solve(r + np.where(full, 0.0, 1.0)[:, None, None] * np.eye(r.shape[-1]), rhs[..., None])[..., 0]
+        lhs = r + np.where(full, 0.0, 1.0)[:, None, None] * np.eye(r.shape[-1])
+        try:
+            theta = np.linalg.solve(lhs, rhs[..., None])[..., 0]
+        except np.linalg.LinAlgError:  # an exactly singular member (degenerate data): that one is not valid
+            theta, full = np.full(rhs.shape, np.nan), full.copy()
+            for k in range(len(lhs)):
+                try:
+                    theta[k] = np.linalg.solve(lhs[k], rhs[k])
+                except np.linalg.LinAlgError:
+                    full[k] = False
     return theta / col, full
 
 
@@ -388,9 +410,8 @@ def identify_correlations(corr: Correlations, config: CorrConfig = CorrConfig())
     info["hu_condition"] = float(hu[0] / max(hu[-1], np.finfo(float).tiny))
     sv = proj.singular_values[0]
     max_order = min(config.max_order or max(1, (f * n_y) // 2), f * n_y - 1, f - 1)
-    if sv[0] <= 1e-12 * max(float(proj.hy_norm[0]), np.finfo(float).tiny):
-        return _failed("ill_conditioned", "the projected output Hankel matrix is numerically zero", corr,
-                       singular_values=sv, info=info)
+    if no_dynamics(proj):
+        return _failed("ill_conditioned", NO_DYNAMICS, corr, singular_values=sv, info=info)
     if config.order == "auto":
         n = select_order(sv, max_order)
         selection = f"auto: largest log gap of singular values 1..{max_order}"

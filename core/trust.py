@@ -38,7 +38,8 @@ from servoid.core.judge import (Finding, excitation_rank, feedback, feedback_lag
 from servoid.core.model import Band, Candidate, Model, Structure
 from servoid.core.resample import Resampling, group_blocks, jackknife, simultaneous_multiplier
 from servoid.core.sliding import WindowSums
-from servoid.core.subspace import Fit, causal_matmul, lstsq_stack, check_excitation, default_columns, fit_order, observability_powers, project
+from servoid.core.subspace import (NO_DYNAMICS, Fit, causal_matmul, check_excitation, default_columns, fit_order,
+                                   lstsq_stack, no_dynamics, observability_powers, project)
 
 #: Horizons tried by the automatic structure selection (about ×1.4 apart).
 HORIZONS: tuple[int, ...] = (4, 6, 8, 11, 16, 22, 32, 45)
@@ -431,6 +432,9 @@ def identify_window(window: WindowSums, *, order: int | str = "auto", horizon: i
     hu = proj.hu_singular_values[0]
     info.update(horizon=f, columns=proj.columns, tau0=proj.tau0, tau1=proj.tau0 + proj.horizon + proj.columns - 1,
                 samples=full.samples, segments=full.segments, hu_condition=float(hu[0] / max(hu[-1], 1e-300)))
+    if no_dynamics(proj):
+        return Model.failed("ill_conditioned", NO_DYNAMICS, ts=ts, n_u=n_u, n_y=n_y, method="corr",
+                            singular_values=sv, info=info, structure=chosen)
     if fit is None or not fit.valid[0]:
         return Model.failed("ill_conditioned", f"the fit at horizon {f}, order {n} failed numerically", ts=ts,
                             n_u=n_u, n_y=n_y, method="corr", singular_values=sv, info=info, structure=chosen)

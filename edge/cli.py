@@ -2,13 +2,14 @@
 
 The CLI contract (docs/contracts.md): bad arguments or input exit with status 2 and **one** line on
 stderr, never a usage block or a traceback; long-running commands stop cleanly on SIGINT/SIGTERM
-with status 0.
+with status 0; a closed stdout (``… | head``) ends a command with status 1 and one line.
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import os
 import signal
 import sys
 import threading
@@ -72,3 +73,10 @@ def stop_on_signals(stop: threading.Event | Callable[[], None]) -> Iterator[None
     finally:
         for signum, handler in previous.items():
             signal.signal(signum, handler)
+
+
+def silence_broken_stdout() -> None:
+    """Point a broken stdout at /dev/null, so that the interpreter's last flush cannot fail again."""
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, sys.stdout.fileno())
+    os.close(devnull)

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import sys
 import threading
 import time
@@ -37,7 +36,7 @@ from servoid.core.model import model_json
 from servoid.core.wire import (MODEL_KEYS, DecodeError, SampleBatch, StreamStatus, liveliness_key, model_key,
                                parse_stream_key, samples_key, status_key)
 from servoid.edge.bus import endpoints, make_config
-from servoid.edge.cli import stop_on_signals, usage_failure
+from servoid.edge.cli import silence_broken_stdout, stop_on_signals, usage_failure
 
 from servoid.service.config import ServeConfig, from_args
 from servoid.service.pipeline import ModelUpdate, Pipeline
@@ -474,18 +473,11 @@ def run_service(config: ServeConfig, stop: threading.Event, *, ready: threading.
         print(f"{PROG}: cannot open the zenoh session: {exc}", file=err, flush=True)
         return 1
     except BrokenPipeError:  # stdout closed (``servoid serve | head``): everything is closed already
-        _silence_broken(out)
+        if out is sys.stdout:
+            silence_broken_stdout()
         print(f"{PROG}: output closed; stopped", file=err, flush=True)
         return 1
     return 0
-
-
-def _silence_broken(stream: TextIO) -> None:
-    """Point a broken stdout at /dev/null, so that the interpreter's last flush cannot fail again."""
-    if stream is sys.stdout:
-        devnull = os.open(os.devnull, os.O_WRONLY)
-        os.dup2(devnull, sys.stdout.fileno())
-        os.close(devnull)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -47,7 +47,14 @@ def main(argv: list[str] | None = None) -> int:
             except ModuleNotFoundError as exc:
                 print(f"servoid {' '.join(words)}: not available ({exc})", file=sys.stderr)
                 return 2
-            return int(entry(args[len(words):]) or 0)
+            try:
+                return int(entry(args[len(words):]) or 0)
+            except BrokenPipeError:  # stdout closed (``servoid … | head``): stop, without a traceback
+                from servoid.edge.cli import silence_broken_stdout
+
+                silence_broken_stdout()
+                print(f"servoid {' '.join(words)}: output closed; stopped", file=sys.stderr)
+                return 1
     print(f"servoid: unknown command {' '.join(args[:2])!r}\n\n{_usage()}", file=sys.stderr)
     return 2
 

@@ -92,6 +92,20 @@ def test_r_not_reaching_u_is_insufficient_excitation(n):
         assert "r does not reach u" in m.message
 
 
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_y_mapped_to_the_same_signal_as_u_is_never_ok(seed):
+    """A mis-mapped sensor (y = u, or a static gain of it): no dynamics are left once the input's
+    part is projected out; this was ``ok`` with an order-1 model (and, on r = u = y, a traceback
+    from a singular least squares)."""
+    sig = servo_signals(20_000, seed)
+    for y in (sig.u, 2.5 * sig.u):
+        m = identify(Signals(r=sig.r, u=sig.u, y=y, ts=sig.ts))
+        assert m.status == "ill_conditioned" and "no dynamics" in m.message, (seed, m.status, m.message)
+    square = np.sign(np.sin(np.arange(2000) * 0.015))[:, None]
+    m = identify(Signals(r=square, u=square, y=square, ts=0.005))
+    assert not m.ok
+
+
 @pytest.mark.parametrize("horizon", [10, 15])
 def test_plain_fit_too_few_samples_boundary(horizon):
     """Plain fit: ``MIN_SAMPLES_PER_LAG`` x window length is where it refuses to compute at all (200

@@ -159,3 +159,18 @@ def test_random_state_files_are_skipped_or_loaded_never_fatal(tmp_path_factory, 
     for s in loaded:
         assert json.loads(s.body)["actuator"] == s.actuator
     assert not any(p.name.endswith(".tmp") for p in (root / "uav1").iterdir())
+
+
+def test_a_closed_stdout_is_one_line_not_a_traceback(tmp_path):
+    """``servoid identify … --json | head -c0``: every command, not only the service, stops with one line."""
+    path = tmp_path / "ok.csv"
+    t = np.arange(2000) * 0.005
+    square = np.sign(np.sin(t * 3))
+    np.savetxt(path, np.c_[t, square, square, square], delimiter=",", header="t,r,u,y", comments="")
+    proc = subprocess.Popen([sys.executable, "-m", "servoid.cli", "identify", str(path), "--r", "r", "--u", "u",
+                             "--y", "y", "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc.stdout.close()
+    code = proc.wait(timeout=60)
+    err = proc.stderr.read().decode()
+    proc.stderr.close()
+    assert code == 1 and err.strip().splitlines() == ["servoid identify: output closed; stopped"], err
