@@ -25,7 +25,8 @@ BLOCKS = 40
 
 def identify(signals: Signals, order: int | str = "auto", method: str = "corr", *, horizon: int | None = None,
              columns: int | None = None, tau0: int | None = None, estimate_d: bool = False,
-             max_order: int | None = None, trust: TrustConfig | None = DEFAULT_TRUST, blocks: int = BLOCKS) -> Model:
+             max_order: int | None = None, trust: TrustConfig | None = DEFAULT_TRUST, blocks: int = BLOCKS,
+             template: str | None = None, fixed_params: dict[str, float] | None = None) -> Model:
     """Identify the plant between ``signals.u`` and ``signals.y``.
 
     Parameters
@@ -44,6 +45,9 @@ def identify(signals: Signals, order: int | str = "auto", method: str = "corr", 
         (:func:`servoid.core.trust.identify_window`; the default); ``None``: one plain fit at
         ``horizon`` (default 10) with the order from the singular-value gap.
     blocks : ``corr`` with ``trust``: blocks the record is cut into for the resampling.
+    template, fixed_params : ``corr`` with ``trust``: a physical template (or ``"auto"``) fitted to the model,
+        its parameters with intervals in ``model.physical``; ``fixed_params`` are known parameters
+        (docs/physical.md).
     estimate_d : estimate the feedthrough ``D`` (default: ``D = 0``; ``pbsid`` is consistent in
         closed loop only with ``D = 0``).
     max_order : upper bound of the ``"auto"`` order search (and, for the baselines, of the number of
@@ -69,7 +73,10 @@ def identify(signals: Signals, order: int | str = "auto", method: str = "corr", 
             return Model.failed("insufficient_data", f"{signals.n_samples} sample(s)", ts=signals.ts, n_u=n_u,
                                 n_y=n_y, method="corr")
         window = window_sums(signals, lo, hi, blocks=min(blocks, signals.n_samples))
-        return identify_window(window, order=order, horizon=horizon, estimate_d=estimate_d, config=trust)
+        return identify_window(window, order=order, horizon=horizon, estimate_d=estimate_d, config=trust,
+                               template=template, fixed_params=fixed_params)
+    if template is not None:
+        raise DataShapeError("a template is fitted by the trusted correlation method only (method='corr', trust on)")
     horizon = 10 if horizon is None else horizon
     if method == "moesp":
         return identify_moesp(signals, order=order, horizon=horizon, estimate_d=estimate_d, max_order=max_order)

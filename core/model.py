@@ -118,6 +118,136 @@ class Band:
                    replicates=int(obj.get("replicates", 0)))
 
 
+def _finite_or_none(x: float) -> float | None:
+    return float(x) if x is not None and math.isfinite(x) else None
+
+
+def _float_or_nan(x) -> float:
+    return float("nan") if x is None else float(x)
+
+
+@dataclass(frozen=True, slots=True)
+class Estimate:
+    """A value with its interval: ``lo``/``hi`` bound the ``level`` interval (NaN when not computed)."""
+
+    value: float
+    lo: float = float("nan")
+    hi: float = float("nan")
+    unit: str = ""
+    description: str = ""
+
+    def to_dict(self) -> dict[str, Any]:
+        out = {"value": _finite_or_none(self.value), "unit": self.unit,
+               "lo": _finite_or_none(self.lo), "hi": _finite_or_none(self.hi)}
+        if self.description:
+            out["description"] = self.description
+        return out
+
+    @classmethod
+    def from_dict(cls, obj: dict[str, Any]) -> "Estimate":
+        return cls(_float_or_nan(obj.get("value")), _float_or_nan(obj.get("lo")), _float_or_nan(obj.get("hi")),
+                   str(obj.get("unit", "")), str(obj.get("description", "")))
+
+    def plus_minus(self) -> float:
+        """Half the interval's width (NaN when there is none)."""
+        return (self.hi - self.lo) / 2
+
+
+#: Statuses of a physical fit; only ``ok`` means "use these parameters".
+PHYSICAL_STATUSES = ("ok", "poor_fit", "uncertain", "not_identified", "failed")
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Physical:
+    """Physical parameters of a template fitted to the identified model (docs/physical.md).
+
+    params : every parameter in the template's order (fixed ones have ``lo == hi == value``)
+    holdout_fit_pct : the template's out-of-sample fit, on the same held-out folds as the model's
+    residual : the template's relative frequency-response misfit to the model
+    reason : why this template (``auto``) or that it was asked for; ``candidates`` — every template
+        tried with its held-out fit (``auto``); ``at_limit`` — parameters at the edge of what the window
+        resolves (an integrator fitted as a very slow lag, …); ``inside_band_pct`` — where the template's
+        response lies inside the model's band [% of the judged frequencies]
+    """
+
+    template: str
+    status: str
+    params: dict[str, Estimate]
+    holdout_fit_pct: float = float("nan")
+    residual: float = float("nan")
+    level: float = 0.95
+    message: str = ""
+    reason: str = ""
+    candidates: tuple[tuple[str, float], ...] = ()
+    fixed: tuple[str, ...] = ()
+    at_limit: tuple[str, ...] = ()
+    inside_band_pct: float = float("nan")
+
+    def __post_init__(self) -> None:
+        if self.status not in PHYSICAL_STATUSES:
+            raise DataShapeError(f"physical status must be one of {PHYSICAL_STATUSES}, got {self.status!r}")
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "ok"
+
+    def to_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"template": self.template, "status": self.status,
+                               "holdout_fit_pct": _finite_or_none(self.holdout_fit_pct),
+                               "residual": _finite_or_none(self.residual), "level": self.level,
+                               "inside_band_pct": _finite_or_none(self.inside_band_pct),
+                               "params": {k: v.to_dict() for k, v in self.params.items()}}
+        if self.fixed:
+            out["fixed"] = list(self.fixed)
+        if self.at_limit:
+            out["at_limit"] = list(self.at_limit)
+        if self.message:
+            out["message"] = self.message
+        if self.reason:
+            out["reason"] = self.reason
+        if self.candidates:
+            out["candidates"] = [{"template": t, "holdout_fit_pct": _finite_or_none(f)} for t, f in self.candidates]
+        return out
+
+    @classmethod
+    def from_dict(cls, obj: dict[str, Any]) -> "Physical":
+        return cls(str(obj["template"]), str(obj["status"]),
+                   {str(k): Estimate.from_dict(v) for k, v in (obj.get("params") or {}).items()},
+                   _float_or_nan(obj.get("holdout_fit_pct")), _float_or_nan(obj.get("residual")),
+                   float(obj.get("level", 0.95)), str(obj.get("message", "")), str(obj.get("reason", "")),
+                   tuple((str(c["template"]), _float_or_nan(c.get("holdout_fit_pct")))
+                         for c in obj.get("candidates") or ()),
+                   tuple(str(x) for x in obj.get("fixed") or ()), tuple(str(x) for x in obj.get("at_limit") or ()),
+                   _float_or_nan(obj.get("inside_band_pct")))
+
+
+@dataclass(frozen=True, slots=True)
+class Characteristics:
+    """What any model means in the time a user thinks in (docs/physical.md, "Bandwidth and delay").
+
+    bandwidth_hz : where the gain falls 3 dB below its low-frequency level — of ``s^k G`` when the model
+        integrates ``k`` times (an integrator's gain never has a low-frequency level)
+    phase_delay_s : ``−phase / (2π f)`` at ``at_hz`` (the bandwidth), integrators' −90° each removed
+    """
+
+    bandwidth_hz: Estimate
+    phase_delay_s: Estimate
+    at_hz: float
+    integrators: int
+    channel: tuple[int, int] = (0, 0)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"bandwidth_hz": self.bandwidth_hz.to_dict(), "phase_delay_s": self.phase_delay_s.to_dict(),
+                "at_hz": _finite_or_none(self.at_hz), "integrators": self.integrators,
+                "channel": [self.channel[0] + 1, self.channel[1] + 1]}
+
+    @classmethod
+    def from_dict(cls, obj: dict[str, Any]) -> "Characteristics":
+        ch = obj.get("channel") or [1, 1]
+        return cls(Estimate.from_dict(obj["bandwidth_hz"]), Estimate.from_dict(obj["phase_delay_s"]),
+                   _float_or_nan(obj.get("at_hz")), int(obj.get("integrators", 0)), (int(ch[0]) - 1, int(ch[1]) - 1))
+
+
 def _matrix(value, name: str, rows: int | None = None, cols: int | None = None) -> np.ndarray:
     arr = np.array(value, dtype=np.float64)
     if arr.size == 0 and arr.ndim != 2:
@@ -151,6 +281,8 @@ class Model:
     info : dict — extra JSON-serialisable diagnostics (lag window, condition numbers, …)
     structure : how horizon and order were chosen (:class:`Structure`), when known
     uncertainty : the frequency-response band and pole spread (:class:`Band`), when computed
+    physical : physical parameters of a template (:class:`Physical`), when asked for
+    characteristics : bandwidth and phase delay per SISO channel (:class:`Characteristics`), when computed
     """
 
     a: np.ndarray
@@ -167,6 +299,8 @@ class Model:
     info: dict[str, Any] = field(default_factory=dict)
     structure: Structure | None = None
     uncertainty: Band | None = None
+    physical: Physical | None = None
+    characteristics: tuple[Characteristics, ...] = ()
 
     def __post_init__(self) -> None:
         a = _matrix(self.a, "a")
@@ -247,6 +381,10 @@ class Model:
             out["structure"] = self.structure.to_dict()
         if self.uncertainty is not None:
             out["uncertainty"] = self.uncertainty.to_dict()
+        if self.physical is not None:
+            out["physical"] = self.physical.to_dict()
+        if self.characteristics:
+            out["characteristics"] = [c.to_dict() for c in self.characteristics]
         if self.info:
             out["info"] = self.info
         return out
@@ -272,7 +410,9 @@ class Model:
                        fit={k: float(v) for k, v in (obj.get("fit") or {}).items()},
                        message=str(obj.get("message", "")), info=dict(obj.get("info") or {}),
                        structure=Structure.from_dict(obj["structure"]) if obj.get("structure") else None,
-                       uncertainty=Band.from_dict(obj["uncertainty"]) if obj.get("uncertainty") else None)
+                       uncertainty=Band.from_dict(obj["uncertainty"]) if obj.get("uncertainty") else None,
+                       physical=Physical.from_dict(obj["physical"]) if obj.get("physical") else None,
+                       characteristics=tuple(Characteristics.from_dict(c) for c in obj.get("characteristics") or ()))
         except (KeyError, TypeError, ValueError, IndexError) as exc:
             if isinstance(exc, DataShapeError):
                 raise

@@ -12,8 +12,9 @@ Templates (:data:`TEMPLATES`)::
     dc-motor        voltage → speed (or position): L di/dt = V − R i − Kt ω, J dω/dt = Kt i − b ω
                     parameters R [Ω], L [H], Kt [N·m/A = V·s/rad], J [kg·m²], b [N·m·s/rad]
                     (the response depends on 3 combinations only: fix at least 2 of the 5)
-    second-order    gain · wn² / (s² + 2 ζ wn s + wn²) · e^{−s·delay}; wn = 2π·wn_hz
-    integrator-lag  gain / (s (tau s + 1))            (first order + integrator)
+    first-order     gain / (tau s + 1) · e^{−s·delay}                 (ESC/motor speed, servo rate)
+    second-order    gain · wn² / (s² + 2 ζ wn s + wn²) · e^{−s·delay}; wn = 2π·wn_hz  (position servo)
+    integrator-lag  gain / (s (tau s + 1)) · e^{−s·delay}             (rate axis)
     induction-motor stator voltage → stator current, stationary frame (She & Zhao 2018 eq. 34–36,
                     the model of :func:`servoid.sim.plants.flight.induction_motor_matrices`):
                     Rr [Ω], Lm [H] fitted; Rs [Ω], Ls, Lr [H], pole_pairs, omega_r [rad/s] known
@@ -34,16 +35,17 @@ estimates gives every free parameter's standard error (fixed parameters: 0).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable, Literal, Sequence
 
 import numpy as np
 import scipy.optimize
+import scipy.stats
 
 from servoid.core.correlation import Correlations, combine_correlations, correlations
 from servoid.core.errors import DataShapeError
 from servoid.core.lti import frequency_grid, pole_summary
-from servoid.core.model import Model
+from servoid.core.model import Characteristics, Estimate, Model, Physical
 from servoid.core.signals import Signals
 from servoid.core.subspace import CorrConfig, identify_correlations
 
@@ -126,7 +128,23 @@ def _second_order_guess(model: Model, values: dict) -> dict:
 def _integrator_lag(v):
     tau = v["tau"]
     a = np.array([[0.0, 1.0], [0.0, -1.0 / tau]])
-    return a, np.array([[0.0], [v["gain"] / tau]]), np.array([[1.0, 0.0]]), np.zeros((1, 1)), 0.0
+    return a, np.array([[0.0], [v["gain"] / tau]]), np.array([[1.0, 0.0]]), np.zeros((1, 1)), v["delay"]
+
+
+def _first_order(v):
+    tau = v["tau"]
+    return np.array([[-1.0 / tau]]), np.array([[v["gain"] / tau]]), np.array([[1.0]]), np.zeros((1, 1)), v["delay"]
+
+
+def _first_order_guess(model: Model, values: dict) -> dict:
+    out = {}
+    real = [p for p in pole_summary(model) if abs(p.z.imag) < 1e-12 and 0 < p.z.real < 1]
+    if real:  # the slowest real pole
+        out["tau"] = -model.ts / math.log(max(p.z.real for p in real))
+    dc = _dc_gain(model)
+    if dc is not None and dc != 0:
+        out["gain"] = dc
+    return out
 
 
 def _integrator_lag_guess(model: Model, values: dict) -> dict:
@@ -187,6 +205,7 @@ _DC_MOTOR_PARAMETERS = (
     Parameter("J", "kg m^2", 1e-5, description="rotor + load inertia"),
     Parameter("b", "N m s/rad", 1e-5, description="viscous friction"),
 )
+_DELAY = Parameter("delay", "s", 0.0, positive=False, description="input (transport) delay, >= 0")
 _DC_MOTOR_STARTS = ({}, {"Kt": 3.0, "J": 0.3}, {"Kt": 0.3, "J": 3.0}, {"b": 10.0})
 
 TEMPLATES: dict[str, Template] = {
@@ -196,20 +215,29 @@ TEMPLATES: dict[str, Template] = {
     "dc-motor-position": Template(
         "dc-motor-position", "DC-motor servo, armature voltage -> shaft angle [rad]",
         _DC_MOTOR_PARAMETERS, _dc_motor("position"), fixed_by_default=("R", "L"), starts=_DC_MOTOR_STARTS),
+    "first-order": Template(
+        "first-order", "first-order lag with input delay gain/(tau s + 1) e^{-s delay} (ESC/motor speed, servo rate)",
+        (Parameter("gain", "-", 1.0, positive=False, description="static gain [output unit per input unit]"),
+         Parameter("tau", "s", 0.05, description="time constant (bandwidth 1/(2 pi tau) Hz)"),
+         _DELAY),
+        _first_order, guess=_first_order_guess, bounds=lambda v: {"delay": (0.0, math.inf)},
+        starts=({"tau": 0.3}, {"tau": 3.0})),
     "second-order": Template(
         "second-order", "second-order servo gain wn^2/(s^2 + 2 zeta wn s + wn^2) e^{-s delay}",
         (Parameter("gain", "-", 1.0, positive=False, description="static gain"),
          Parameter("wn_hz", "Hz", 5.0, description="natural frequency"),
          Parameter("zeta", "-", 0.5, description="damping ratio"),
-         Parameter("delay", "s", 0.0, positive=False, description="input delay (>= 0)")),
+         _DELAY),
         _second_order, guess=_second_order_guess,
         bounds=lambda v: {"delay": (0.0, math.inf)}),
     "integrator-lag": Template(
-        "integrator-lag", "first order + integrator gain/(s (tau s + 1))",
-        (Parameter("gain", "1/s", 1.0, positive=False, description="integrator gain"),
-         Parameter("tau", "s", 0.05, description="time constant")),
-        _integrator_lag, guess=_integrator_lag_guess,
-        starts=({}, {"tau": 0.1}, {"tau": 10.0})),
+        "integrator-lag", "integrator with a first-order lag and input delay gain/(s (tau s + 1)) e^{-s delay} "
+        "(rate axis: torque lag, then the airframe integrates)",
+        (Parameter("gain", "1/s", 1.0, positive=False, description="integrator gain [output rate per input unit]"),
+         Parameter("tau", "s", 0.05, description="time constant of the lag"),
+         _DELAY),
+        _integrator_lag, guess=_integrator_lag_guess, bounds=lambda v: {"delay": (0.0, math.inf)},
+        starts=({"tau": 0.1}, {"tau": 10.0})),
     "induction-motor": Template(
         "induction-motor", "induction motor stator voltage -> stator current (She & Zhao 2018 eq. 34-36)",
         (Parameter("Rr", "ohm", 5.0, description="rotor resistance"),
@@ -233,6 +261,18 @@ def template(name: str | Template) -> Template:
         return TEMPLATES[name]
     except KeyError:
         raise DataShapeError(f"unknown template {name!r}; choose from {', '.join(TEMPLATES)}") from None
+
+
+def check_template(name: str, fixed: dict[str, float] | None = None) -> Template:
+    """The template, with ``fixed`` checked against its parameters (a ``DataShapeError`` naming the problem)."""
+    t = template(name)
+    names = [p.name for p in t.parameters]
+    for k, v in (fixed or {}).items():
+        if k not in names:
+            raise DataShapeError(f"template {t.name} has no parameter {k!r}; its parameters: {', '.join(names)}")
+        if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
+            raise DataShapeError(f"fixed {k} must be a finite number, got {v!r}")
+    return t
 
 
 # --- exact sampled response ----------------------------------------------------------------------
@@ -378,17 +418,20 @@ class PhysicalFit:
         return float(self.stderr[name] / abs(self.values[name])) if self.values[name] else float("inf")
 
 
-def _residual_vector(g_fit: np.ndarray, g_ref: np.ndarray, kind: str, scale: float) -> np.ndarray:
+def _residual_vector(g_fit: np.ndarray, g_ref: np.ndarray, kind: str, scale: float, weights=None) -> np.ndarray:
     if kind == "complex":
         diff = (g_fit - g_ref).reshape(-1) / scale
         return np.concatenate([diff.real, diff.imag])
     ratio = (g_fit / g_ref).reshape(-1)
-    return np.concatenate([np.log(np.abs(ratio)), np.angle(ratio)]) / math.sqrt(len(ratio))
+    w_mag, w_phase = (1.0, 1.0) if weights is None else (weights[0].reshape(-1), weights[1].reshape(-1))
+    return np.concatenate([w_mag * np.log(np.abs(ratio)), w_phase * np.angle(ratio)]) / math.sqrt(len(ratio))
 
 
 def fit_physical(model: Model, tmpl: str | Template, *, fixed: dict[str, float] | None = None,
                  initial: dict[str, float] | None = None, freqs_hz=None, residual: Residual = "complex",
-                 max_nfev: int = 400) -> PhysicalFit:
+                 max_nfev: int = 400, weights: tuple[np.ndarray, np.ndarray] | None = None,
+                 limits: dict[str, tuple[float, float]] | None = None, multistart: bool = True,
+                 tol: float = 1e-12) -> PhysicalFit:
     """Fit the template's sampled frequency response to ``model``'s.
 
     fixed : known parameters and their values (default: the template's ``fixed_by_default`` at their
@@ -398,12 +441,19 @@ def fit_physical(model: Model, tmpl: str | Template, *, fixed: dict[str, float] 
         its defaults); the template's extra ``starts`` are tried too and the lowest cost kept.
     freqs_hz : frequency grid (default :func:`servoid.core.lti.frequency_grid` of ``model.ts``).
     residual : ``"complex"`` or ``"log"`` (module docstring).
+    weights : ``(magnitude, phase)`` weights per frequency and entry for the ``"log"`` misfit (e.g. the
+        inverse half-widths of the model's band: frequencies the data pin down weigh more).
+    limits : ``{name: (lo, hi)}`` bounds of free parameters on top of the template's (e.g. time
+        constants the data resolve); a free ``delay`` is at most 50 samples unless given.
+    multistart : try the template's extra starts and delays of 1 and 3 samples (off for refits that
+        start at an earlier estimate).
+    tol : ``ftol``/``xtol``/``gtol`` of the solver.
 
-    Raises ``DataShapeError`` for an unknown template or parameter, a model that is not ok, or
+    Raises ``DataShapeError`` for an unknown template or parameter, a model without matrices, or
     channel counts that differ from the template's.
     """
     t = template(tmpl)
-    if not model.ok:
+    if model.order == 0:
         raise DataShapeError(f"model status is {model.status!r}, nothing to fit")
     if residual not in ("complex", "log"):
         raise DataShapeError(f"residual must be 'complex' or 'log', got {residual!r}")
@@ -426,6 +476,10 @@ def fit_physical(model: Model, tmpl: str | Template, *, fixed: dict[str, float] 
     scale = float(np.linalg.norm(g_ref))
     if not scale > 0:
         raise DataShapeError("the model's frequency response is zero on the grid")
+    limits = {"delay": (0.0, 50 * model.ts), **(limits or {})}
+    for p in free:  # initial values inside the limits
+        if p.name in limits:
+            values[p.name] = min(max(values[p.name], limits[p.name][0]), limits[p.name][1])
     # Positive parameters stay within 1e±6 of their initial value (keeps the exponentials finite).
     bounds = {p.name: (abs(values[p.name]) * 1e-6, abs(values[p.name]) * 1e6) if p.positive
               else (-math.inf, math.inf) for p in free}
@@ -433,6 +487,9 @@ def fit_physical(model: Model, tmpl: str | Template, *, fixed: dict[str, float] 
         for k, (b_lo, b_hi) in t.bounds(values).items():
             if k in bounds:
                 bounds[k] = (max(bounds[k][0], b_lo), min(bounds[k][1], b_hi))
+    for k, (b_lo, b_hi) in limits.items():
+        if k in bounds:
+            bounds[k] = (max(bounds[k][0], b_lo), min(bounds[k][1], b_hi))
     # Optimisation variables: log(value) for positive parameters, the value itself otherwise.
     lo = np.array([(math.log(bounds[p.name][0]) if bounds[p.name][0] > 0 else -math.inf) if p.positive
                    else bounds[p.name][0] for p in free])
@@ -459,20 +516,23 @@ def fit_physical(model: Model, tmpl: str | Template, *, fixed: dict[str, float] 
                 g = sampled_response(a, b, c, d, max(delay, 0.0), model.ts, freqs)
             except np.linalg.LinAlgError:
                 g = np.full_like(g_ref, np.nan)
-            r = _residual_vector(g, g_ref, residual, scale)
+            r = _residual_vector(g, g_ref, residual, scale, weights)
         return r if np.isfinite(r).all() else np.full_like(r, 1e6)
 
     if not free:
         return PhysicalFit(t.name, values, tuple(fixed), {k: 0.0 for k in values}, _misfit(t, values, model, freqs,
                            g_ref, scale), n_freq=len(freqs), model=model)
-    starts = [values] + [{**values, **{k: values[k] * m for k, m in s.items() if k in values and k not in fixed}}
-                         for s in t.starts if s]
+    starts = [values]
+    if multistart:
+        starts += [{**values, **{k: values[k] * m for k, m in s.items() if k in values and k not in fixed}}
+                   for s in t.starts if s]
+        if "delay" in values and "delay" not in fixed:
+            starts += [{**start, "delay": k * model.ts} for start in list(starts) for k in (1.0, 3.0)]
     best, messages = None, []
     for start in starts:
         try:
             sol = scipy.optimize.least_squares(fun, to_theta(start), bounds=(lo, hi), method="trf",
-                                               x_scale="jac", max_nfev=max_nfev, ftol=1e-12, xtol=1e-12,
-                                               gtol=1e-12)
+                                               x_scale="jac", max_nfev=max_nfev, ftol=tol, xtol=tol, gtol=tol)
         except (ValueError, np.linalg.LinAlgError) as exc:
             messages.append(str(exc))
             continue
@@ -561,3 +621,231 @@ def jackknife_physical(data: Signals | Sequence[Correlations], tmpl: str | Templ
                        full.residual, uncertainty=f"jackknife over {len(parts)} segments ({k} used)",
                        replicates=replicates, success=full.success, message=message, n_freq=full.n_freq,
                        model=model)
+
+
+# --- on a judged window: intervals, held-out fit, automatic choice --------------------------------
+
+#: Templates ``auto`` chooses among (the ones that need no known parameters).
+AUTO_TEMPLATES: tuple[str, ...] = ("first-order", "integrator-lag", "second-order")
+#: ``poor_fit``: the template's held-out error exceeds the model's by more than this factor plus 2 points.
+POOR_FIT_RATIO = 1.5
+#: ``poor_fit``: the template's response lies inside the model's band at fewer of the judged frequencies.
+MIN_INSIDE_BAND = 0.8
+#: ``uncertain``: a positive parameter's interval spans more than this factor (hi/lo), or a delay's half-width
+#: exceeds this many samples.
+MAX_SPAN_FACTOR = 3.0
+MAX_DELAY_HALF_WIDTH_SAMPLES = 2.0
+#: ``auto`` takes the template with the fewest free parameters whose held-out fit is within this many points
+#: of the best.
+AUTO_TIE_POINTS = 1.0
+
+
+def _interval(center: float, reps: np.ndarray, positive: bool, level: float) -> tuple[float, float]:
+    """Delete-one jackknife interval around ``center`` (log scale for positive quantities), Student-t
+    quantile with ``K − 1`` degrees of freedom."""
+    reps = reps[np.isfinite(reps) & ((reps > 0) if positive else True)]
+    k = len(reps)
+    if k < 3 or not np.isfinite(center) or (positive and center <= 0):
+        return float("nan"), float("nan")
+    x = np.log(reps) if positive else reps
+    se = math.sqrt((k - 1) / k * float(np.sum((x - x.mean()) ** 2)))
+    q = float(scipy.stats.t.ppf(0.5 + level / 2, k - 1)) * se
+    if positive:
+        return center * math.exp(-q), center * math.exp(q)
+    return center - q, center + q
+
+
+def _refit(model: Model, t: Template, start: dict, fixed: dict, freqs, weights, limits) -> dict | None:
+    try:
+        fit = fit_physical(model, t, fixed=fixed, initial=start, freqs_hz=freqs, residual="log", weights=weights,
+                           limits=limits, multistart=False, max_nfev=60, tol=1e-8)
+    except (DataShapeError, np.linalg.LinAlgError):
+        return None
+    return fit.values if np.isfinite(fit.residual) else None
+
+
+def resolved_limits(t: Template, ts: float, f_low_hz: float) -> dict[str, tuple[float, float]]:
+    """Bounds of the time constants [s] and frequencies [Hz] a window resolves: between a twentieth of a
+    sample and three times ``1/(2π f_low)`` (slower is an integrator to these data), natural frequencies
+    between ``f_low/3`` and Nyquist."""
+    out = {}
+    for p in t.parameters:
+        if p.unit == "s" and p.name != "delay":
+            out[p.name] = (ts / 20, 3.0 / (2 * math.pi * f_low_hz))
+        elif p.unit == "Hz":
+            out[p.name] = (f_low_hz / 3, 0.5 / ts)
+    return out
+
+
+def _at_limit(value: float, bounds: tuple[float, float]) -> bool:
+    lo, hi = bounds
+    return value <= lo * 1.02 or value >= hi / 1.02
+
+
+def estimate_physical(tmpl: str, model: Model, replicates: Sequence[Model], folds: Sequence[Model | None],
+                      holdout: Callable[[Sequence[Model | None]], float], *, freqs_hz, f_low_hz: float,
+                      weights=None, inside: Callable[[Model], float] | None = None,
+                      fixed: dict[str, float] | None = None, level: float = 0.95) -> Physical:
+    """One template on a judged window (docs/physical.md): fitted to the window's model, refitted to each
+    delete-one-group replicate (the intervals) and to each training fold's model (the held-out fit).
+
+    replicates : the models of the band's replicates; folds : each fold's training model (``None``: failed);
+    holdout(models per fold) -> held-out fit [%] of those models on the held-out folds; ``f_low_hz`` the
+    lowest frequency the window resolves (:func:`resolved_limits`: a parameter at such a limit is
+    ``uncertain`` and listed in ``at_limit``); ``inside(model)`` the fraction of judged frequencies where a
+    model's response lies inside the window model's band (below :data:`MIN_INSIDE_BAND`: ``poor_fit``).
+    """
+    t = template(tmpl)
+    if model.order == 0:
+        return Physical(t.name, "not_identified", {}, message=f"no model to fit ({model.status}): {model.message}")
+    try:
+        limits = resolved_limits(t, model.ts, f_low_hz)
+        full = fit_physical(model, t, fixed=fixed, freqs_hz=freqs_hz, residual="log", weights=weights, limits=limits)
+    except DataShapeError as exc:
+        return Physical(t.name, "failed", {}, message=str(exc))
+    fixed_values = {k: full.values[k] for k in full.fixed}
+    start = {k: full.values[k] for k in full.free}
+    fold_models = []
+    for m in folds:
+        v = None if m is None or m.order == 0 else _refit(m, t, start, fixed_values, freqs_hz, weights, limits)
+        fold_models.append(None if v is None else template_model(t, v, model.ts))
+    holdout_pct = holdout(fold_models)
+    reps = [_refit(m, t, start, fixed_values, freqs_hz, weights, limits) for m in replicates]
+    reps = [v for v in reps if v is not None]
+    params: dict[str, Estimate] = {}
+    spans = []
+    for p in t.parameters:
+        value = full.values[p.name]
+        if p.name in full.fixed:
+            params[p.name] = Estimate(value, value, value, p.unit, p.description)
+            continue
+        positive = p.positive and value > 0
+        lo, hi = _interval(value, np.array([r[p.name] for r in reps]), positive, level)
+        if p.name == "delay":
+            lo = max(lo, 0.0)
+            spans.append((hi - lo) / 2 > MAX_DELAY_HALF_WIDTH_SAMPLES * model.ts or not np.isfinite(hi))
+        elif positive:
+            spans.append(not hi / lo <= MAX_SPAN_FACTOR)
+        else:
+            spans.append(not (np.isfinite(lo) and lo * hi > 0 and max(abs(lo), abs(hi)) / min(abs(lo), abs(hi))
+                              <= MAX_SPAN_FACTOR))
+        params[p.name] = Estimate(value, lo, hi, p.unit, p.description)
+    at_limit = tuple(k for k in limits if k in full.free and _at_limit(full.values[k], limits[k]))
+    inside_pct = float("nan") if inside is None else 100.0 * inside(template_model(t, full.values, model.ts))
+    model_pct = model.fit.get("holdout_fit_pct", float("nan"))
+    err_t, err_m = 1 - holdout_pct / 100, 1 - model_pct / 100
+    status, message = "ok", ""
+    if not full.success:
+        status, message = "failed", f"the fit did not converge: {full.message}"
+    elif not err_t <= POOR_FIT_RATIO * err_m + 0.02:
+        status = "poor_fit"
+        message = (f"{t.name} predicts held-out data to {holdout_pct:.1f} % where the model reaches {model_pct:.1f} %: "
+                   f"the actuator is not this template (try --template auto or another template)")
+    elif inside_pct < 100 * MIN_INSIDE_BAND:
+        status = "poor_fit"
+        message = (f"{t.name}'s response leaves the model's 95 % band (inside at {inside_pct:.0f} % of the judged "
+                   f"frequencies, needs {100 * MIN_INSIDE_BAND:.0f} %): the actuator is not this template")
+    elif at_limit:
+        status = "uncertain"
+        message = (f"{', '.join(at_limit)} at the edge of what the window resolves "
+                   + ", ".join(f"({limits[k][0]:.3g}..{limits[k][1]:.3g} {t.parameters[t.names.index(k)].unit})"
+                               for k in at_limit) + ": the data do not support this template")
+    elif any(spans):
+        wide = [p.name for p, s in zip([p for p in t.parameters if p.name not in full.fixed], spans) if s]
+        status = "uncertain"
+        message = f"the data do not pin down {', '.join(wide)} (95 % interval too wide): record longer or excite more"
+    if status == "ok" and not model.ok:
+        status, message = "not_identified", f"the model is {model.status}: parameters for inspection only"
+    return Physical(t.name, status, params, holdout_pct, full.residual, level, message,
+                    fixed=tuple(full.fixed), at_limit=at_limit, inside_band_pct=inside_pct)
+
+
+def _label(e: Physical) -> str:
+    why = "" if e.status == "ok" else f" ({e.status}" + (f", {', '.join(e.at_limit)} at a limit" if e.at_limit
+                                                         else "") + ")"
+    return f"{e.template} {e.holdout_fit_pct:.1f} %{why}"
+
+
+def choose_template(estimates: Sequence[Physical]) -> Physical:
+    """``auto``: among the templates that fit (``ok``; else ``uncertain``/``not_identified`` with no parameter
+    at a limit; else all), the one with the fewest free parameters whose held-out fit is within
+    :data:`AUTO_TIE_POINTS` of the best of them."""
+    finite = [e for e in estimates if np.isfinite(e.holdout_fit_pct)] or list(estimates)
+    ok = [e for e in finite if e.status == "ok"]
+    usable = ok or [e for e in finite if e.status in ("uncertain", "not_identified") and not e.at_limit]
+    pool = usable or finite
+    best = max((e.holdout_fit_pct for e in pool), default=float("nan"))
+    tied = [e for e in pool if not e.holdout_fit_pct < best - AUTO_TIE_POINTS] or pool
+    pick = min(tied, key=lambda e: (len(e.params) - len(e.fixed), -e.holdout_fit_pct))
+    others = ", ".join(_label(e) for e in estimates if e is not pick)
+    status, message = pick.status, pick.message
+    if not usable:
+        reason = f"no template fits (held-out fit: {_label(pick)}, {others})"
+        if status == "ok":
+            status, message = "poor_fit", reason
+    else:
+        why = (f"the fewest parameters within {AUTO_TIE_POINTS:g} point of the best held-out fit" if len(tied) > 1
+               else "the best held-out fit")
+        if len(pool) < len(estimates):
+            why += " of the templates that fit" if ok else " (no template is ok)"
+        reason = f"auto: {pick.template} ({pick.holdout_fit_pct:.1f} %) has {why}; {others}"
+    return replace(pick, status=status, message=message, reason=reason,
+                   candidates=tuple((e.template, e.holdout_fit_pct) for e in estimates))
+
+
+# --- bandwidth and phase delay of any model -------------------------------------------------------
+
+
+def _integrating_poles(poles: np.ndarray, ts: float, f_low_hz: float) -> np.ndarray:
+    """Real poles slower than the lowest frequency the data resolve (at most 2): integrators to the data."""
+    real = poles[(np.abs(poles.imag) < 1e-9) & (poles.real > 0)].real
+    slow = np.sort(real[1 - real < 2 * np.pi * f_low_hz * ts])[::-1]
+    return slow[:2]
+
+
+def _bandwidth_delay(g: np.ndarray, freqs: np.ndarray, integrators: np.ndarray, ts: float) -> tuple[float, float]:
+    """(−3 dB bandwidth [Hz], phase delay [s] there) of one SISO response with ``integrators`` removed."""
+    z = np.exp(2j * np.pi * freqs * ts)
+    h = g * np.prod([(z - p) / ts for p in integrators], axis=0) if len(integrators) else g
+    mag = np.abs(h)
+    if not np.isfinite(mag).all() or mag[0] == 0:
+        return float("nan"), float("nan")
+    below = np.flatnonzero(mag < mag[0] * 10 ** (-3 / 20))
+    if not len(below) or below[0] == 0:
+        return float("nan"), float("nan")
+    i = below[0]
+    lf, lm = np.log(freqs[i - 1:i + 1]), np.log(mag[i - 1:i + 1])
+    target = math.log(mag[0]) - 3 / 20 * math.log(10)
+    f_bw = float(np.exp(lf[0] + (target - lm[0]) * (lf[1] - lf[0]) / (lm[1] - lm[0])))
+    phase = np.unwrap(np.angle(h * np.sign(h[0].real if h[0].real != 0 else 1.0)))
+    ph_bw = float(np.interp(math.log(f_bw), np.log(freqs), phase))
+    return f_bw, -ph_bw / (2 * np.pi * f_bw)
+
+
+def characteristics(model: Model, replicates: Sequence[Model], *, f_low_hz: float,
+                    level: float = 0.95) -> tuple[Characteristics, ...]:
+    """Bandwidth (−3 dB) and phase delay at the bandwidth, per diagonal channel, with jackknife intervals over
+    the replicates (docs/physical.md). Poles slower than ``f_low_hz`` (the lowest frequency the lag window
+    resolves) count as integrators and are removed first, so a rate axis reports its lag, not its integrator."""
+    if model.order == 0:
+        return ()
+    nyquist = 0.5 / model.ts
+    freqs = np.logspace(math.log10(nyquist) - 4, math.log10(nyquist * 0.999), 400)
+    k = len(_integrating_poles(model.poles(), model.ts, f_low_hz))
+    out = []
+    for ch in range(min(model.n_y, model.n_u)):
+        def one(m: Model) -> tuple[float, float]:
+            ints = _integrating_poles(m.poles(), m.ts, f_low_hz)
+            if len(ints) != k:  # same number of integrators as the model (the slowest k poles)
+                real = np.sort(m.poles()[np.abs(m.poles().imag) < 1e-9].real)[::-1]
+                ints = real[:k] if len(real) >= k else ints
+            with np.errstate(all="ignore"):
+                return _bandwidth_delay(m.frequency_response(freqs)[:, ch, ch], freqs, ints, m.ts)
+        bw, delay = one(model)
+        reps = np.array([one(m) for m in replicates]).reshape(-1, 2)
+        bw_lo, bw_hi = _interval(bw, reps[:, 0], True, level)
+        d_lo, d_hi = _interval(delay, reps[:, 1], False, level)
+        out.append(Characteristics(Estimate(bw, bw_lo, bw_hi, "Hz", "-3 dB bandwidth" + (
+            f" (of s^{k} G: {k} integrator(s) removed)" if k else "")),
+            Estimate(delay, d_lo, d_hi, "s", "phase delay at the bandwidth"), bw, k, (ch, ch)))
+    return tuple(out)

@@ -27,7 +27,8 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
@@ -35,7 +36,8 @@ from servoid.core.correlation import Correlations
 from servoid.core.errors import DataShapeError
 from servoid.core.judge import (Finding, excitation_rank, feedback, feedback_lag_window, lag_support, not_exciting,
                     output_reach, short_segments, MIN_LAG_SUPPORT)
-from servoid.core.model import Band, Candidate, Model, Structure
+from servoid.core.model import Band, Candidate, Model, Physical, Structure
+from servoid.core.physical import AUTO_TEMPLATES, characteristics, check_template, choose_template, estimate_physical
 from servoid.core.resample import Resampling, group_blocks, jackknife, simultaneous_multiplier
 from servoid.core.sliding import WindowSums
 from servoid.core.subspace import (NO_DYNAMICS, Fit, causal_matmul, check_excitation, default_columns, fit_order,
@@ -217,6 +219,9 @@ class Selection:
 
     errors: dict[tuple[int, int], np.ndarray]
     targets: np.ndarray
+    train: tuple = ()
+    held: tuple = ()
+    trains: tuple = ()
 
     def score(self, key) -> float:
         return float(self.errors[key].sum() / self.targets.sum())
@@ -247,7 +252,27 @@ def cross_validate(res: Resampling, candidates: dict[int, list[int]], estimate_d
         for n in orders:
             fit = None if proj is None else fit_order(proj, n, estimate_d)
             errors[(f, n)] = np.full(len(folds), np.inf) if fit is None else _held_out_errors(fit, train, held)
-    return Selection(errors, targets)
+    return Selection(errors, targets, train, held, tuple(trains))
+
+
+def _as_fit(model: Model, n_r: int) -> Fit:
+    n = model.order
+    return Fit(model.a[None], model.b[None], model.c[None], model.d[None], np.zeros((1, n, n_r)),
+               np.full(1, np.nan), np.ones(1, bool))
+
+
+def holdout_fit_pct(selection: Selection, fold_models) -> float:
+    """Held-out fit [%] of one model per fold (e.g. a physical template fitted to each training fold's
+    model) on the same held-out folds and lags as the structure's score (step 6)."""
+    n_r = selection.held[1].shape[-1]
+    err = 0.0
+    for k, m in enumerate(fold_models):
+        if m is None:
+            return float("-inf")
+        one = lambda arrays: tuple(a[k:k + 1] for a in arrays)  # noqa: E731
+        err += float(_held_out_errors(_as_fit(m, n_r), one(selection.train), one(selection.held))[0])
+    s = err / float(selection.targets.sum())
+    return 100.0 * (1.0 - math.sqrt(s)) if np.isfinite(s) else float("-inf")
 
 
 def choose(selection: Selection) -> tuple[tuple[int, int], str, list[tuple[int, int]]]:
@@ -313,20 +338,26 @@ def proj_columns(res: Resampling, horizon: int) -> int:
     return default_columns(horizon, n_r, n_u, n_y)
 
 
-def band(res: Resampling, fit: Fit, horizon: int, estimate_d: bool, ts: float,
-         config: TrustConfig = DEFAULT_TRUST, alternatives=()) -> tuple[Band | None, int]:
-    """The simultaneous band of ``fit`` (a stack of one) from delete-one-group refits (step 5), widened to
-    contain the responses of the ``alternatives`` (structures the held-out data could not tell apart from
-    the chosen one); also how many refits failed."""
-    freqs = frequency_grid_log(ts, config.frequencies)
-    mag0, ph0 = _mag_phase(_response(fit, ts, freqs)[0])
-    p0 = _poles(fit.a[0])
+def replicate_fits(res: Resampling, horizon: int, order: int, estimate_d: bool) -> Fit | None:
+    """The chosen structure fitted on every delete-one-group replicate (step 5), one stacked fit."""
     reps = [res.replicate(i) for i in range(res.size)]
     reps = [r for r in reps if r is not None]
     try:
-        fits = fit_order(project(reps, horizon), fit.order, estimate_d) if reps else None
+        return fit_order(project(reps, horizon), order, estimate_d) if reps else None
     except np.linalg.LinAlgError:
-        fits = None
+        return None
+
+
+def band(res: Resampling, fit: Fit, horizon: int, estimate_d: bool, ts: float,
+         config: TrustConfig = DEFAULT_TRUST, alternatives=(), fits: Fit | None = None) -> tuple[Band | None, int]:
+    """The simultaneous band of ``fit`` (a stack of one) from delete-one-group refits (step 5; ``fits``, or
+    computed here), widened to contain the responses of the ``alternatives`` (structures the held-out data
+    could not tell apart from the chosen one); also how many refits failed."""
+    freqs = frequency_grid_log(ts, config.frequencies)
+    mag0, ph0 = _mag_phase(_response(fit, ts, freqs)[0])
+    p0 = _poles(fit.a[0])
+    if fits is None:
+        fits = replicate_fits(res, horizon, fit.order, estimate_d)
     if fits is None:
         return None, res.size
     keep = np.flatnonzero(fits.valid)
@@ -379,15 +410,32 @@ def band(res: Resampling, fit: Fit, horizon: int, estimate_d: bool, ts: float,
 
 def identify_window(window: WindowSums, *, order: int | str = "auto", horizon: int | None = None,
                     estimate_d: bool = False, config: TrustConfig = DEFAULT_TRUST,
-                    structure: Structure | None = None, point: Correlations | None = None) -> Model:
+                    structure: Structure | None = None, point: Correlations | None = None,
+                    template: str | None = None, fixed_params: dict[str, float] | None = None) -> Model:
     """Judge, select, fit and bound one window (module docstring). Never raises on weak data.
 
     ``horizon``/``order`` fix the structure (``None``/``"auto"``: chosen from the data);
     ``structure`` reuses an earlier selection (the service re-runs the search only now and then: its
     ``reason`` says so); ``point`` are the correlations the final model is fitted on when they are
     not the window's own (exponential forgetting in the service; the judgement and the band still
-    come from the window's blocks).
+    come from the window's blocks). Every model with matrices carries its ``characteristics`` (bandwidth,
+    phase delay); ``template`` (a name of :data:`servoid.core.physical.TEMPLATES` or ``"auto"``) adds its
+    ``physical`` block, ``fixed_params`` holding known parameters (docs/physical.md).
     """
+    if template is not None and template != "auto":
+        check_template(template, fixed_params)
+    model = _identify_window(window, order=order, horizon=horizon, estimate_d=estimate_d, config=config,
+                             structure=structure, point=point, template=template, fixed_params=fixed_params)
+    if template is not None and model.physical is None:
+        model = replace(model, physical=Physical(template, "not_identified", {},
+                                                 message=f"no model to fit ({model.status}): {model.message}"))
+    return model
+
+
+def _identify_window(window: WindowSums, *, order: int | str = "auto", horizon: int | None = None,
+                    estimate_d: bool = False, config: TrustConfig = DEFAULT_TRUST,
+                    structure: Structure | None = None, point: Correlations | None = None,
+                    template: str | None = None, fixed_params: dict[str, float] | None = None) -> Model:
     n_r, n_u, n_y = window.layout.n_r, window.layout.n_u, window.layout.n_y
     fixed_how, fixed_reason = "fixed", "fixed by the caller"
     if structure is not None:
@@ -439,15 +487,33 @@ def identify_window(window: WindowSums, *, order: int | str = "auto", horizon: i
         return Model.failed("ill_conditioned", f"the fit at horizon {f}, order {n} failed numerically", ts=ts,
                             n_u=n_u, n_y=n_y, method="corr", singular_values=sv, info=info, structure=chosen)
     holdout = selection.holdout_fit_pct((f, n))
-    unc, failed = band(res, fit, f, estimate_d, ts, config, alternatives)
+    fits = replicate_fits(res, f, n, estimate_d)
+    unc, failed = band(res, fit, f, estimate_d, ts, config, alternatives, fits=fits)
     model = Model(fit.a[0], fit.b[0], fit.c[0], fit.d[0], ts, method="corr", singular_values=sv,
                   order_selection=how, fit={"correlation_fit_pct": float(fit.fit_pct[0]), "holdout_fit_pct": holdout},
                   info=info, structure=chosen, uncertainty=unc)
-    if verdict.finding is not None:
-        return model.rejected(verdict.finding.status, verdict.finding.message)
-    if unc is None or failed > res.size // 5:
-        return model.rejected("uncertain", f"{failed} of {res.size} block replicates could not be fitted at horizon "
-                              f"{f}, order {n}: the data do not pin this model down; record longer or excite more")
+    model = _verdict(model, verdict.finding, unc, failed, res.size, config)
+    replicates = [] if fits is None else [Model(fits.a[i], fits.b[i], fits.c[i], fits.d[i], ts)
+                                          for i in np.flatnonzero(fits.valid)]
+    f_low = 1.0 / ((f + proj.columns) * ts)
+    meaning = {"characteristics": characteristics(model, replicates, f_low_hz=f_low, level=config.level)}
+    if template is not None:
+        meaning["physical"] = _physical(template, model, replicates, selection, (f, n), estimate_d, f_low, config,
+                                        fixed_params)
+    return replace(model, **meaning)
+
+
+def _verdict(model: Model, finding: Finding | None, unc: Band | None, failed: int, replicates: int,
+             config: TrustConfig) -> Model:
+    """The model's status from the data's judgement, the band and the held-out fit (steps 2, 5, 6)."""
+    n = model.order
+    holdout = model.fit["holdout_fit_pct"]
+    if finding is not None:
+        return model.rejected(finding.status, finding.message)
+    if unc is None or failed > replicates // 5:
+        return model.rejected("uncertain", f"{failed} of {replicates} block replicates could not be fitted at "
+                              f"horizon {model.structure.horizon}, order {n}: the data do not pin this model "
+                              f"down; record longer or excite more")
     if unc.width_db > config.max_width_db or unc.width_deg > config.max_width_deg:
         return model.rejected("uncertain", f"the 95 % band is ±{unc.width_db:.1f} dB / ±{unc.width_deg:.0f}° "
                               f"(median where the gain is within 40 dB of its peak; usable: <= {config.max_width_db:g} "
@@ -458,6 +524,42 @@ def identify_window(window: WindowSums, *, order: int | str = "auto", horizon: i
                               f"{config.min_holdout_fit_pct:g} %): the data are not consistent with one linear model "
                               f"of this structure")
     return model
+
+
+def _physical(name: str, model: Model, replicates: list[Model], selection: Selection, key: tuple[int, int],
+              estimate_d: bool, f_low_hz: float, config: TrustConfig, fixed: dict[str, float] | None) -> Physical:
+    """A template (or ``auto``) on the window's model (docs/physical.md): fitted where the band says the data
+    speak (frequencies the lag window resolves, gain within 40 dB of its peak), each frequency weighted by
+    the inverse of the band's half-width there; intervals from the replicates, held-out fit from the folds."""
+    unc = model.uncertainty
+    freqs = frequency_grid_log(model.ts, config.frequencies) if unc is None else unc.freq_hz
+    g = model.frequency_response(freqs)
+    mag = 20 * np.log10(np.maximum(np.abs(g), 1e-300))
+    judged = (freqs >= f_low_hz) & (mag >= mag.max(axis=0, keepdims=True) - 40.0).all(axis=(1, 2))
+    if judged.sum() < 4:
+        judged = freqs >= f_low_hz
+    weights = None
+    if unc is not None:
+        half_mag = np.maximum((unc.mag_db_hi - unc.mag_db_lo) / 2 / 8.686, 0.01)
+        half_ph = np.maximum(np.radians(unc.phase_deg_hi - unc.phase_deg_lo) / 2, 0.01)
+        weights = (1.0 / half_mag[judged], 1.0 / half_ph[judged])
+    folds = None
+    try:
+        folds = fit_order(project(list(selection.trains), key[0]), key[1], estimate_d)
+    except np.linalg.LinAlgError:
+        pass
+    fold_models = [None if folds is None or not folds.valid[k] else
+                   Model(folds.a[k], folds.b[k], folds.c[k], folds.d[k], model.ts)
+                   for k in range(len(selection.trains))]
+    names = AUTO_TEMPLATES if name == "auto" else (name,)
+    estimates = [estimate_physical(t, model, replicates, fold_models, lambda ms: holdout_fit_pct(selection, ms),
+                                   freqs_hz=freqs[judged], f_low_hz=f_low_hz, weights=weights,
+                                   inside=None if unc is None else (lambda m: band_coverage(unc, m)), fixed=fixed,
+                                   level=config.level)
+                 for t in names]
+    if name != "auto":
+        return replace(estimates[0], reason="asked for")
+    return choose_template(estimates)
 
 
 def band_coverage(band: Band, truth: Model) -> float:

@@ -112,7 +112,13 @@ def test_exact_recovery_from_true_models():
         assert fit.values[k] == pytest.approx(v, rel=1e-6), (k, fit.values)
 
     fit = fit_physical(quad_roll_rate().spec.truth, "integrator-lag")
-    assert fit.values["gain"] == pytest.approx(150.0, rel=1e-8) and fit.values["tau"] == pytest.approx(0.025, rel=1e-8)
+    assert fit.values["gain"] == pytest.approx(150.0, rel=1e-6) and fit.values["tau"] == pytest.approx(0.025, rel=1e-6)
+    assert 0.0 <= fit.values["delay"] < 1e-7
+    for name, truth in {"first-order": {"gain": 20000.0, "tau": 0.05, "delay": 0.00375},
+                        "integrator-lag": {"gain": 120.0, "tau": 0.02, "delay": 0.008}}.items():
+        fit = fit_physical(template_model(name, truth, 0.0025), name)
+        for k, v in truth.items():
+            assert fit.values[k] == pytest.approx(v, rel=1e-6), (name, k, fit.values)
 
     true_dc = {"R": 1.2, "L": 2e-3, "Kt": 0.03, "J": 4e-6, "b": 2e-6}
     fit = fit_physical(template_model("dc-motor", true_dc, 1e-3), "dc-motor", fixed={"R": 1.2, "L": 2e-3})
