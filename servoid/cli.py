@@ -13,6 +13,7 @@ import sys
 #: ``subcommand words → (module, function, one-line help)``
 COMMANDS: dict[tuple[str, ...], tuple[str, str, str]] = {
     ("identify",): ("servoid.identify_cmd", "main", "identify a model from a CSV/NPZ/tlog file"),
+    ("templates",): ("servoid.templates_cmd", "main", "list the physical templates of --template"),
     ("demo",): ("servoid.demo_cmd", "main", "simulate, identify and compare with the truth"),
     ("sim", "dataset"): ("servoid.sim.dataset", "main", "write a simulated closed-loop dataset (CSV)"),
     ("sim", "mavlink"): ("servoid.sim.emulators.mavlink", "main", "MAVLink flight-stack emulator over UDP"),

@@ -2,19 +2,24 @@
 
 Exit status: 0 with an ``ok`` model; 2 for bad input or a model whose status is not ``ok``
 (one line on stderr; with ``--json`` the model object, status and message included, still goes to stdout).
+With ``--template``, a template that does not fit an ``ok`` model is said on stderr too (exit 0: the model
+itself is usable; ``physical.status`` says whether its parameters are).
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from servoid.core import METHODS, DataShapeError, Model, Signals, frequency_response_error, identify
+from servoid.core import METHODS, DataShapeError, Signals, frequency_response_error, identify
 from servoid.core.identify import correlation_fit
 from servoid.core.lti import pole_distance, pole_spreads
-from servoid.core.model import model_json
+from servoid.core.errors import UsageError
+from servoid.core.model import Model, model_json
+from servoid.core.physical import TEMPLATES, check_template
 from servoid.core.trust import band_coverage
 
 from servoid.edge.cli import CommandParser, parse_command, usage_failure
@@ -58,6 +63,24 @@ def _window(text: str) -> tuple[float, float]:
     return start, end
 
 
+def _template(text: str) -> str:
+    if text != "auto" and text not in TEMPLATES:
+        raise argparse.ArgumentTypeError(f"unknown template {text!r}; choose from auto, {', '.join(TEMPLATES)} "
+                                         "(servoid templates lists them)")
+    return text
+
+
+def _fix(text: str) -> tuple[str, float]:
+    name, sep, value = text.partition("=")
+    try:
+        number = float(value)
+    except ValueError:
+        number = float("nan")
+    if not sep or not name.strip() or not math.isfinite(number):
+        raise argparse.ArgumentTypeError(f"--fix needs NAME=VALUE with a finite number, got {text!r}")
+    return name.strip(), number
+
+
 def _horizon(text: str) -> int:
     return _int_at_least(text, 2, "horizon must be an integer >= 2")
 
@@ -86,6 +109,8 @@ class IdentifyArgs:
     truth: Path | None
     actuator: str | None = None
     window: tuple[float, float] | None = None
+    template: str | None = None
+    fixed: tuple[tuple[str, float], ...] = ()
 
     @classmethod
     def from_args(cls, argv: list[str] | None) -> "IdentifyArgs | int":
@@ -111,11 +136,25 @@ class IdentifyArgs:
                        help="use only this part of the data [s from the first sample; gaps not counted]")
         p.add_argument("--actuator", default=None, metavar="VEHICLE/NAME",
                        help="which mapped actuator of a recorded log (default: the mapping's first)")
+        p.add_argument("--template", type=_template, default=None, metavar="NAME|auto",
+                       help="fit a physical template (delay, time constants, gains with 95 %% intervals); "
+                            "'auto' picks by held-out fit; servoid templates lists them")
+        p.add_argument("--fix", type=_fix, action="append", default=[], metavar="NAME=VALUE",
+                       help="a known template parameter, held fixed (repeatable; SI units)")
         a = parse_command(p, argv)
         if isinstance(a, int):
             return a
+        try:
+            if a.fix and a.template in (None, "auto"):
+                raise UsageError("--fix needs --template NAME (the parameters are the template's)")
+            if a.template is not None and a.method != "corr":
+                raise UsageError("--template needs --method corr")
+            if a.template not in (None, "auto"):
+                check_template(a.template, dict(a.fix))
+        except (UsageError, DataShapeError) as exc:
+            return usage_failure(PROG, exc)
         return cls(a.file, a.r, a.u, a.y, a.ts, a.order, a.horizon, a.method, a.mapping, a.json,
-                   a.estimate_d, a.holdout, a.truth, a.actuator, a.window)
+                   a.estimate_d, a.holdout, a.truth, a.actuator, a.window, a.template, tuple(a.fix))
 
 
 LOG_SUFFIXES = (".tlog", ".ulg", ".bin", ".log", ".asc", ".blf")
@@ -151,7 +190,7 @@ def run(args: IdentifyArgs) -> tuple[Model, dict]:
         signals = signals[start:end]
     estimation, validation = signals.split(1 - args.holdout) if args.holdout else (signals, None)
     model = identify(estimation, order=args.order, method=args.method, horizon=args.horizon,
-                     estimate_d=args.estimate_d)
+                     estimate_d=args.estimate_d, template=args.template, fixed_params=dict(args.fixed) or None)
     if model.order and validation is not None and args.method == "corr":
         fit = dict(model.fit, holdout_correlation_fit_pct=correlation_fit(model, validation))
         model = model.with_(fit=fit)
@@ -196,6 +235,9 @@ def _report(model: Model, comparison: dict, args: IdentifyArgs) -> str:
             lines.append(f"95 % band: ±{band.width_db:.2f} dB, ±{band.width_deg:.1f}° (median over "
                          f"{band.freq_hz[0]:.3g}–{band.freq_hz[-1]:.3g} Hz where the gain is within 40 dB of its peak; "
                          f"{band.method})")
+        lines += _meaning_lines(model)
+    elif model.physical is not None:
+        lines.append(f"template {model.physical.template}: {model.physical.status}: {model.physical.message}")
     if comparison:
         for p in comparison["truth_poles"]:
             if p[1] >= 0:
@@ -205,6 +247,30 @@ def _report(model: Model, comparison: dict, args: IdentifyArgs) -> str:
         if "band_coverage" in comparison:
             lines.append(f"truth inside the 95 % band at {100 * comparison['band_coverage']:.0f} % of its frequencies")
     return "\n".join(lines)
+
+
+def _meaning_lines(model: Model) -> list[str]:
+    """Bandwidth and phase delay of every channel, then the template's parameters (values [95 % interval])."""
+    lines = []
+    for ch in model.characteristics:
+        pair = f" y{ch.channel[0] + 1}/u{ch.channel[1] + 1}" if model.n_u * model.n_y > 1 else ""
+        ints = f", {ch.integrators} integrator{'s' if ch.integrators > 1 else ''} removed" if ch.integrators else ""
+        lines.append(f"bandwidth{pair} (-3 dB{ints}): {ch.bandwidth_hz.describe()}; "
+                     f"phase delay there: {ch.phase_delay_s.describe()}")
+    ph = model.physical
+    if ph is not None:
+        fit = f"held-out fit {ph.holdout_fit_pct:.1f} %" if math.isfinite(ph.holdout_fit_pct) else "no held-out fit"
+        lines.append(f"template {ph.template}: {ph.status} ({fit}"
+                     + (f", inside the band at {ph.inside_band_pct:.0f} % of frequencies" if
+                        math.isfinite(ph.inside_band_pct) else "") + ")")
+        if ph.reason and ph.reason != "asked for":
+            lines.append(f"  {ph.reason}")
+        if ph.message:
+            lines.append(f"  {ph.message}")
+        for name, est in ph.params.items():
+            how = " (fixed)" if name in ph.fixed else ""
+            lines.append(f"  {name:<8} {est.describe()}{how}  {est.description}")
+    return lines
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -225,4 +291,7 @@ def main(argv: list[str] | None = None) -> int:
     if not model.ok:
         print(f"servoid identify: {model.status}: {model.message}", file=sys.stderr)
         return 2
+    if model.physical is not None and not model.physical.ok:
+        print(f"servoid identify: template {model.physical.template}: {model.physical.status}: "
+              f"{model.physical.message}", file=sys.stderr)
     return 0
