@@ -105,7 +105,8 @@ class Band:
         for name in ("freq_hz", "mag_db", "mag_db_lo", "mag_db_hi", "phase_deg", "phase_deg_lo", "phase_deg_hi",
                      "poles_std"):
             out[name] = np.round(getattr(self, name), 6).tolist()
-        out.update(width_db=self.width_db, width_deg=self.width_deg, replicates=self.replicates)
+        out.update(width_db=_finite_or_none(self.width_db), width_deg=_finite_or_none(self.width_deg),
+                   replicates=self.replicates)  # NaN when no frequency was judged: strict JSON has no NaN
         return out
 
     @classmethod
@@ -114,7 +115,7 @@ class Band:
                                       "phase_deg_hi")}
         poles_std = np.array(obj.get("poles_std") or [], dtype=float).reshape(-1, 2)
         return cls(float(obj["level"]), str(obj.get("method", "")), **arrays, poles_std=poles_std,
-                   width_db=float(obj.get("width_db", np.nan)), width_deg=float(obj.get("width_deg", np.nan)),
+                   width_db=_float_or_nan(obj.get("width_db")), width_deg=_float_or_nan(obj.get("width_deg")),
                    replicates=int(obj.get("replicates", 0)))
 
 

@@ -47,7 +47,7 @@ from servoid.core.errors import DataShapeError
 from servoid.core.lti import frequency_grid, pole_summary
 from servoid.core.model import Characteristics, Estimate, Model, Physical
 from servoid.core.signals import Signals
-from servoid.core.subspace import CorrConfig, identify_correlations
+from servoid.core.subspace import CorrConfig, causal_matmul, identify_correlations, observability_powers
 
 Residual = Literal["complex", "log"]
 
@@ -476,7 +476,30 @@ def fit_physical(model: Model, tmpl: str | Template, *, fixed: dict[str, float] 
     scale = float(np.linalg.norm(g_ref))
     if not scale > 0:
         raise DataShapeError("the model's frequency response is zero on the grid")
-    limits = {"delay": (0.0, 50 * model.ts), **(limits or {})}
+    def fun(vals):
+        a, b, c, d, delay = t.build(vals)
+        try:
+            g = sampled_response(a, b, c, d, max(delay, 0.0), model.ts, freqs)
+        except np.linalg.LinAlgError:
+            g = np.full_like(g_ref, np.nan)
+        return _residual_vector(g, g_ref, residual, scale, weights)
+
+    if not free:
+        return PhysicalFit(t.name, values, tuple(fixed), {k: 0.0 for k in values}, _misfit(t, values, model, freqs,
+                           g_ref, scale), n_freq=len(freqs), model=model)
+    fitted, success, message = _solve(t, values, free, fun, model.ts, limits, multistart, max_nfev, tol)
+    return PhysicalFit(t.name, fitted, tuple(fixed), {k: (0.0 if k in fixed else float("nan")) for k in fitted},
+                       _misfit(t, fitted, model, freqs, g_ref, scale) if success is not None else float("inf"),
+                       success=bool(success), message=message, n_freq=len(freqs), model=model)
+
+
+def _solve(t: Template, values: dict, free: list[Parameter], residual: Callable[[dict], np.ndarray], ts: float,
+           limits: dict | None, multistart: bool, max_nfev: int, tol: float) -> tuple[dict, bool | None, str]:
+    """Least squares of ``residual(values)`` over the free parameters (log scale for positive ones) from
+    ``values`` (and, with ``multistart``, the template's extra starts and delays of 1 and 3 samples):
+    ``(values, success — None when no start ran, message)``."""
+    values = dict(values)
+    limits = {"delay": (0.0, 50 * ts), **(limits or {})}
     for p in free:  # initial values inside the limits
         if p.name in limits:
             values[p.name] = min(max(values[p.name], limits[p.name][0]), limits[p.name][1])
@@ -490,7 +513,6 @@ def fit_physical(model: Model, tmpl: str | Template, *, fixed: dict[str, float] 
     for k, (b_lo, b_hi) in limits.items():
         if k in bounds:
             bounds[k] = (max(bounds[k][0], b_lo), min(bounds[k][1], b_hi))
-    # Optimisation variables: log(value) for positive parameters, the value itself otherwise.
     lo = np.array([(math.log(bounds[p.name][0]) if bounds[p.name][0] > 0 else -math.inf) if p.positive
                    else bounds[p.name][0] for p in free])
     hi = np.array([(math.log(bounds[p.name][1]) if np.isfinite(bounds[p.name][1]) else math.inf) if p.positive
@@ -510,24 +532,16 @@ def fit_physical(model: Model, tmpl: str | Template, *, fixed: dict[str, float] 
 
     def fun(theta):
         with np.errstate(all="ignore"):
-            vals = from_theta(theta)
-            a, b, c, d, delay = t.build(vals)
-            try:
-                g = sampled_response(a, b, c, d, max(delay, 0.0), model.ts, freqs)
-            except np.linalg.LinAlgError:
-                g = np.full_like(g_ref, np.nan)
-            r = _residual_vector(g, g_ref, residual, scale, weights)
+            r = residual(from_theta(theta))
         return r if np.isfinite(r).all() else np.full_like(r, 1e6)
 
-    if not free:
-        return PhysicalFit(t.name, values, tuple(fixed), {k: 0.0 for k in values}, _misfit(t, values, model, freqs,
-                           g_ref, scale), n_freq=len(freqs), model=model)
+    fixed = {k for k in values if k not in {p.name for p in free}}
     starts = [values]
     if multistart:
         starts += [{**values, **{k: values[k] * m for k, m in s.items() if k in values and k not in fixed}}
                    for s in t.starts if s]
         if "delay" in values and "delay" not in fixed:
-            starts += [{**start, "delay": k * model.ts} for start in list(starts) for k in (1.0, 3.0)]
+            starts += [{**start, "delay": k * ts} for start in list(starts) for k in (1.0, 3.0)]
     best, messages = None, []
     for start in starts:
         try:
@@ -540,12 +554,42 @@ def fit_physical(model: Model, tmpl: str | Template, *, fixed: dict[str, float] 
             best = sol
         messages.append(sol.message)
     if best is None:
-        return PhysicalFit(t.name, values, tuple(fixed), {k: float("nan") for k in values}, float("inf"),
-                           success=False, message="; ".join(messages), n_freq=len(freqs), model=model)
-    fitted = from_theta(best.x)
-    return PhysicalFit(t.name, fitted, tuple(fixed), {k: (0.0 if k in fixed else float("nan")) for k in fitted},
-                       _misfit(t, fitted, model, freqs, g_ref, scale), success=bool(best.success),
-                       message="" if best.success else str(best.message), n_freq=len(freqs), model=model)
+        return values, None, "; ".join(messages)
+    return from_theta(best.x), bool(best.success), "" if best.success else str(best.message)
+
+
+def correlation_residual(model: Model, r_ur: np.ndarray, r_yr: np.ndarray) -> np.ndarray:
+    """``R_yr − R̂_yr`` over a lag window, relative to ``‖R_yr‖``: the model driven by ``R_ur`` from the
+    window's first lag, its correlation state there fitted by least squares (the method's own equations,
+    docs/physical.md)."""
+    length, n_y, n_r = r_yr.shape
+    a, b, c, d = (x[None] for x in (model.a, model.b, model.c, model.d))
+    powers = observability_powers(a, c, length)
+    markov = np.concatenate([d[:, None], powers[:, :-1] @ b[:, None]], axis=1)
+    resid = (r_yr[None] - causal_matmul(markov, r_ur[None])).reshape(length * n_y, n_r)
+    flat = powers.reshape(length * n_y, model.order)
+    # Truncated SVD: a delay's registers are nearly unobservable when its fractional part is near 0 or 1,
+    # and a QR solve there makes the residual jump between neighbouring parameter values.
+    x0 = np.linalg.lstsq(flat, resid, rcond=1e-9)[0]
+    return (resid - flat @ x0).reshape(-1) / max(float(np.linalg.norm(r_yr)), 1e-300)
+
+
+def fit_correlations(t: Template, r_ur: np.ndarray, r_yr: np.ndarray, ts: float, start: dict[str, float],
+                     fixed: Sequence[str] = (), *, limits: dict | None = None, multistart: bool = False,
+                     max_nfev: int = 200, tol: float = 1e-10) -> tuple[dict[str, float], bool, float]:
+    """The template fitted directly to a window's correlations (:func:`correlation_residual` of its sampled
+    model), from ``start``: ``(values, success, relative residual)``."""
+    free = [p for p in t.parameters if p.name not in fixed]
+
+    def residual(vals):
+        try:
+            return correlation_residual(template_model(t, vals, ts), r_ur, r_yr)
+        except (np.linalg.LinAlgError, ValueError):
+            return np.full(r_yr.size, np.nan)
+    if not free:
+        return dict(start), True, float(np.linalg.norm(residual(start)))
+    values, success, _ = _solve(t, start, free, residual, ts, limits, multistart, max_nfev, tol)
+    return values, bool(success), float(np.linalg.norm(residual(values)))
 
 
 def _misfit(t: Template, values: dict, model: Model, freqs, g_ref, scale) -> float:
@@ -655,15 +699,6 @@ def _interval(center: float, reps: np.ndarray, positive: bool, level: float) -> 
     return center - q, center + q
 
 
-def _refit(model: Model, t: Template, start: dict, fixed: dict, freqs, weights, limits) -> dict | None:
-    try:
-        fit = fit_physical(model, t, fixed=fixed, initial=start, freqs_hz=freqs, residual="log", weights=weights,
-                           limits=limits, multistart=False, max_nfev=60, tol=1e-8)
-    except (DataShapeError, np.linalg.LinAlgError):
-        return None
-    return fit.values if np.isfinite(fit.residual) else None
-
-
 def resolved_limits(t: Template, ts: float, f_low_hz: float) -> dict[str, tuple[float, float]]:
     """Bounds of the time constants [s] and frequencies [Hz] a window resolves: between a twentieth of a
     sample and three times ``1/(2π f_low)`` (slower is an integrator to these data), natural frequencies
@@ -682,14 +717,17 @@ def _at_limit(value: float, bounds: tuple[float, float]) -> bool:
     return value <= lo * 1.02 or value >= hi / 1.02
 
 
-def estimate_physical(tmpl: str, model: Model, replicates: Sequence[Model], folds: Sequence[Model | None],
+def estimate_physical(tmpl: str, model: Model, window: tuple[np.ndarray, np.ndarray],
+                      replicates: Sequence[tuple[np.ndarray, np.ndarray] | None],
+                      folds: Sequence[tuple[np.ndarray, np.ndarray] | None],
                       holdout: Callable[[Sequence[Model | None]], float], *, freqs_hz, f_low_hz: float,
                       weights=None, inside: Callable[[Model], float] | None = None,
                       fixed: dict[str, float] | None = None, level: float = 0.95) -> Physical:
-    """One template on a judged window (docs/physical.md): fitted to the window's model, refitted to each
-    delete-one-group replicate (the intervals) and to each training fold's model (the held-out fit).
+    """One template on a judged window (docs/physical.md): started from a fit to the window model's frequency
+    response, fitted to the window's correlations ``window = (R_ur, R_yr)`` over the model's lag window,
+    refitted to each delete-one-group replicate's correlations (the intervals) and to each training fold's
+    (the held-out fit).
 
-    replicates : the models of the band's replicates; folds : each fold's training model (``None``: failed);
     holdout(models per fold) -> held-out fit [%] of those models on the held-out folds; ``f_low_hz`` the
     lowest frequency the window resolves (:func:`resolved_limits`: a parameter at such a limit is
     ``uncertain`` and listed in ``at_limit``); ``inside(model)`` the fraction of judged frequencies where a
@@ -700,18 +738,25 @@ def estimate_physical(tmpl: str, model: Model, replicates: Sequence[Model], fold
         return Physical(t.name, "not_identified", {}, message=f"no model to fit ({model.status}): {model.message}")
     try:
         limits = resolved_limits(t, model.ts, f_low_hz)
-        full = fit_physical(model, t, fixed=fixed, freqs_hz=freqs_hz, residual="log", weights=weights, limits=limits)
+        guess = fit_physical(model, t, fixed=fixed, freqs_hz=freqs_hz, residual="log", weights=weights, limits=limits)
     except DataShapeError as exc:
         return Physical(t.name, "failed", {}, message=str(exc))
-    fixed_values = {k: full.values[k] for k in full.fixed}
-    start = {k: full.values[k] for k in full.free}
-    fold_models = []
-    for m in folds:
-        v = None if m is None or m.order == 0 else _refit(m, t, start, fixed_values, freqs_hz, weights, limits)
-        fold_models.append(None if v is None else template_model(t, v, model.ts))
-    holdout_pct = holdout(fold_models)
-    reps = [_refit(m, t, start, fixed_values, freqs_hz, weights, limits) for m in replicates]
-    reps = [v for v in reps if v is not None]
+    ts, names = model.ts, guess.fixed
+    values, success, _ = fit_correlations(t, *window, ts, guess.values, names, limits=limits, multistart=True)
+
+    def refit(corr) -> dict | None:
+        if corr is None:
+            return None
+        v, ok, res = fit_correlations(t, *corr, ts, values, names, limits=limits, max_nfev=60, tol=1e-8)
+        return v if np.isfinite(res) else None
+    fold_values = [refit(c) for c in folds]
+    holdout_pct = holdout([None if v is None else template_model(t, v, ts) for v in fold_values])
+    reps = [v for v in (refit(c) for c in replicates) if v is not None]
+    freqs = np.asarray(freqs_hz, float)
+    g_ref = model.frequency_response(freqs)
+    full = replace(guess, values=values, success=success,
+                   residual=_misfit(t, values, model, freqs, g_ref, float(np.linalg.norm(g_ref))),
+                   message="" if success else "the correlation fit did not converge")
     params: dict[str, Estimate] = {}
     spans = []
     for p in t.parameters:

@@ -81,14 +81,19 @@ DEFAULT_TRUST = TrustConfig()
 @dataclass(frozen=True, slots=True)
 class IdentifyOptions:
     """What to identify: ``order`` (int or ``"auto"``), ``horizon`` (int, or ``None``: chosen from the
-    data with the order), ``estimate_d`` (feedthrough; default ``D = 0``)."""
+    data with the order), ``estimate_d`` (feedthrough; default ``D = 0``), ``template`` (a name of
+    :data:`servoid.core.physical.TEMPLATES`, ``"auto"``, or ``None``: no physical block) and
+    ``fixed_params`` (known parameters of the template, ``((name, value), …)``: hashable, like the rest)."""
 
     order: int | str = "auto"
     horizon: int | None = None
     estimate_d: bool = False
+    template: str | None = None
+    fixed_params: tuple[tuple[str, float], ...] = ()
 
     def __post_init__(self) -> None:
         _check_structure(self.order, self.horizon)
+        _check_physical(self.template, self.fixed_params)
 
     def lag_window(self, n_r: int, n_u: int, n_y: int, config: TrustConfig = DEFAULT_TRUST) -> tuple[int, int]:
         return lag_window(n_r, n_u, n_y, self.horizon, config)
@@ -104,6 +109,28 @@ def _check_structure(order, horizon) -> None:
     if order != "auto" and horizon is None and order >= max(HORIZONS):
         raise DataShapeError(f"order ({order}) must be smaller than the largest horizon tried ({max(HORIZONS)}); "
                              f"give --horizon")
+
+
+def _check_physical(name, fixed) -> None:
+    if name is None:
+        if fixed:
+            raise DataShapeError("fixed parameters need a template")
+        return
+    if not isinstance(name, str):
+        raise DataShapeError(f"template must be a name or 'auto', got {name!r}")
+    if not isinstance(fixed, tuple) or not all(isinstance(p, tuple) and len(p) == 2 and isinstance(p[0], str)
+                                               for p in fixed):
+        raise DataShapeError(f"fixed_params must be ((name, value), ...), got {fixed!r}")
+    names = [k for k, _ in fixed]
+    if len(set(names)) != len(names):
+        raise DataShapeError(f"fixed parameters named twice: {', '.join(sorted(names))}")
+    for t in AUTO_TEMPLATES if name == "auto" else (name,):
+        try:
+            check_template(t, dict(fixed))
+        except DataShapeError as exc:
+            if name != "auto":
+                raise
+            raise DataShapeError(f"template auto tries {', '.join(AUTO_TEMPLATES)}: {exc}") from None
 
 
 def window_length(horizon: int, n_r: int, n_u: int, n_y: int) -> int:
@@ -498,8 +525,7 @@ def _identify_window(window: WindowSums, *, order: int | str = "auto", horizon: 
     f_low = 1.0 / ((f + proj.columns) * ts)
     meaning = {"characteristics": characteristics(model, replicates, f_low_hz=f_low, level=config.level)}
     if template is not None:
-        meaning["physical"] = _physical(template, model, replicates, selection, (f, n), estimate_d, f_low, config,
-                                        fixed_params)
+        meaning["physical"] = _physical(template, model, res, point, selection, f_low, config, fixed_params)
     return replace(model, **meaning)
 
 
@@ -526,11 +552,12 @@ def _verdict(model: Model, finding: Finding | None, unc: Band | None, failed: in
     return model
 
 
-def _physical(name: str, model: Model, replicates: list[Model], selection: Selection, key: tuple[int, int],
-              estimate_d: bool, f_low_hz: float, config: TrustConfig, fixed: dict[str, float] | None) -> Physical:
-    """A template (or ``auto``) on the window's model (docs/physical.md): fitted where the band says the data
-    speak (frequencies the lag window resolves, gain within 40 dB of its peak), each frequency weighted by
-    the inverse of the band's half-width there; intervals from the replicates, held-out fit from the folds."""
+def _physical(name: str, model: Model, res: Resampling, point: Correlations | None, selection: Selection,
+              f_low_hz: float, config: TrustConfig, fixed: dict[str, float] | None) -> Physical:
+    """A template (or ``auto``) on the window (docs/physical.md): started from a fit to the model's response
+    where the band says the data speak (frequencies the lag window resolves, gain within 40 dB of its peak,
+    each weighted by the inverse of the band's half-width there), fitted to the correlations the model was
+    fitted on; intervals from the replicates' correlations, held-out fit from the folds'."""
     unc = model.uncertainty
     freqs = frequency_grid_log(model.ts, config.frequencies) if unc is None else unc.freq_hz
     g = model.frequency_response(freqs)
@@ -543,16 +570,15 @@ def _physical(name: str, model: Model, replicates: list[Model], selection: Selec
         half_mag = np.maximum((unc.mag_db_hi - unc.mag_db_lo) / 2 / 8.686, 0.01)
         half_ph = np.maximum(np.radians(unc.phase_deg_hi - unc.phase_deg_lo) / 2, 0.01)
         weights = (1.0 / half_mag[judged], 1.0 / half_ph[judged])
-    folds = None
-    try:
-        folds = fit_order(project(list(selection.trains), key[0]), key[1], estimate_d)
-    except np.linalg.LinAlgError:
-        pass
-    fold_models = [None if folds is None or not folds.valid[k] else
-                   Model(folds.a[k], folds.b[k], folds.c[k], folds.d[k], model.ts)
-                   for k in range(len(selection.trains))]
+    tau0, tau1 = int(model.info["tau0"]), int(model.info["tau1"])
+
+    def lags(corr: Correlations | None):
+        return None if corr is None else (corr.at(tau0, tau1).r_ur, corr.at(tau0, tau1).r_yr)
+    window = lags(point if point is not None else res.full)
+    replicates = [lags(res.replicate(i)) for i in range(res.size)]
+    folds = [lags(c) for c in selection.trains]
     names = AUTO_TEMPLATES if name == "auto" else (name,)
-    estimates = [estimate_physical(t, model, replicates, fold_models, lambda ms: holdout_fit_pct(selection, ms),
+    estimates = [estimate_physical(t, model, window, replicates, folds, lambda ms: holdout_fit_pct(selection, ms),
                                    freqs_hz=freqs[judged], f_low_hz=f_low_hz, weights=weights,
                                    inside=None if unc is None else (lambda m: band_coverage(unc, m)), fixed=fixed,
                                    level=config.level)
