@@ -699,16 +699,21 @@ def _interval(center: float, reps: np.ndarray, positive: bool, level: float) -> 
     return center - q, center + q
 
 
+#: Time constants longer than this many lag windows (``1/f_low``) are integrators to the data.
+SLOWEST_WINDOWS = 3.0
+
+
 def resolved_limits(t: Template, ts: float, f_low_hz: float) -> dict[str, tuple[float, float]]:
-    """Bounds of the time constants [s] and frequencies [Hz] a window resolves: between a twentieth of a
-    sample and three times ``1/(2π f_low)`` (slower is an integrator to these data), natural frequencies
-    between ``f_low/3`` and Nyquist."""
+    """Bounds of the time constants [s] and frequencies [Hz] a window resolves: time constants between a
+    twentieth of a sample and :data:`SLOWEST_WINDOWS` lag windows (``T = 1/f_low``; slower is an
+    integrator to these data), natural frequencies between ``1/(2π·3T)`` and Nyquist."""
+    slowest = SLOWEST_WINDOWS / f_low_hz
     out = {}
     for p in t.parameters:
         if p.unit == "s" and p.name != "delay":
-            out[p.name] = (ts / 20, 3.0 / (2 * math.pi * f_low_hz))
+            out[p.name] = (ts / 20, slowest)
         elif p.unit == "Hz":
-            out[p.name] = (f_low_hz / 3, 0.5 / ts)
+            out[p.name] = (1.0 / (2 * math.pi * slowest), 0.5 / ts)
     return out
 
 
@@ -742,67 +747,74 @@ def estimate_physical(tmpl: str, model: Model, window: tuple[np.ndarray, np.ndar
     except DataShapeError as exc:
         return Physical(t.name, "failed", {}, message=str(exc))
     ts, names = model.ts, guess.fixed
-    values, success, _ = fit_correlations(t, *window, ts, guess.values, names, limits=limits, multistart=True)
+    # The frequency-response fit explored the starts; the correlation fit refines its best one.
+    values, success, _ = fit_correlations(t, *window, ts, guess.values, names, limits=limits)
 
     def refit(corr) -> dict | None:
         if corr is None:
             return None
-        v, ok, res = fit_correlations(t, *corr, ts, values, names, limits=limits, max_nfev=60, tol=1e-8)
+        v, _, res = fit_correlations(t, *corr, ts, values, names, limits=limits, max_nfev=30, tol=1e-6)
         return v if np.isfinite(res) else None
-    fold_values = [refit(c) for c in folds]
-    holdout_pct = holdout([None if v is None else template_model(t, v, ts) for v in fold_values])
-    reps = [v for v in (refit(c) for c in replicates) if v is not None]
+    holdout_pct = holdout([None if v is None else template_model(t, v, ts) for v in map(refit, folds)])
     freqs = np.asarray(freqs_hz, float)
     g_ref = model.frequency_response(freqs)
-    full = replace(guess, values=values, success=success,
-                   residual=_misfit(t, values, model, freqs, g_ref, float(np.linalg.norm(g_ref))),
-                   message="" if success else "the correlation fit did not converge")
+    residual = _misfit(t, values, model, freqs, g_ref, float(np.linalg.norm(g_ref)))
+    free = [p for p in t.parameters if p.name not in names]
+    at_limit = tuple(p.name for p in free if p.name in limits and _at_limit(values[p.name], limits[p.name]))
+    inside_pct = float("nan") if inside is None else 100.0 * inside(template_model(t, values, ts))
+    model_pct = model.fit.get("holdout_fit_pct", float("nan"))
+    status, message = _fit_status(t, success, holdout_pct, model_pct, inside_pct, at_limit, limits)
+    # Intervals only for a template that fits (the replicate refits are most of the cost).
+    reps = [] if status in ("failed", "poor_fit") else [v for v in map(refit, replicates) if v is not None]
     params: dict[str, Estimate] = {}
-    spans = []
+    wide = []
     for p in t.parameters:
-        value = full.values[p.name]
-        if p.name in full.fixed:
+        value = values[p.name]
+        if p.name in names:
             params[p.name] = Estimate(value, value, value, p.unit, p.description)
             continue
         positive = p.positive and value > 0
-        lo, hi = _interval(value, np.array([r[p.name] for r in reps]), positive, level)
+        lo, hi = _interval(value, np.array([r[p.name] for r in reps]), positive, level) if reps else (math.nan,) * 2
         if p.name == "delay":
             lo = max(lo, 0.0)
-            spans.append((hi - lo) / 2 > MAX_DELAY_HALF_WIDTH_SAMPLES * model.ts or not np.isfinite(hi))
+            too_wide = (hi - lo) / 2 > MAX_DELAY_HALF_WIDTH_SAMPLES * ts or not np.isfinite(hi)
         elif positive:
-            spans.append(not hi / lo <= MAX_SPAN_FACTOR)
+            too_wide = not hi / lo <= MAX_SPAN_FACTOR
         else:
-            spans.append(not (np.isfinite(lo) and lo * hi > 0 and max(abs(lo), abs(hi)) / min(abs(lo), abs(hi))
-                              <= MAX_SPAN_FACTOR))
+            too_wide = not (np.isfinite(lo) and lo * hi > 0 and max(abs(lo), abs(hi)) / min(abs(lo), abs(hi))
+                            <= MAX_SPAN_FACTOR)
+        if too_wide:
+            wide.append(p.name)
         params[p.name] = Estimate(value, lo, hi, p.unit, p.description)
-    at_limit = tuple(k for k in limits if k in full.free and _at_limit(full.values[k], limits[k]))
-    inside_pct = float("nan") if inside is None else 100.0 * inside(template_model(t, full.values, model.ts))
-    model_pct = model.fit.get("holdout_fit_pct", float("nan"))
-    err_t, err_m = 1 - holdout_pct / 100, 1 - model_pct / 100
-    status, message = "ok", ""
-    if not full.success:
-        status, message = "failed", f"the fit did not converge: {full.message}"
-    elif not err_t <= POOR_FIT_RATIO * err_m + 0.02:
-        status = "poor_fit"
-        message = (f"{t.name} predicts held-out data to {holdout_pct:.1f} % where the model reaches {model_pct:.1f} %: "
-                   f"the actuator is not this template (try --template auto or another template)")
-    elif inside_pct < 100 * MIN_INSIDE_BAND:
-        status = "poor_fit"
-        message = (f"{t.name}'s response leaves the model's 95 % band (inside at {inside_pct:.0f} % of the judged "
-                   f"frequencies, needs {100 * MIN_INSIDE_BAND:.0f} %): the actuator is not this template")
-    elif at_limit:
-        status = "uncertain"
-        message = (f"{', '.join(at_limit)} at the edge of what the window resolves "
-                   + ", ".join(f"({limits[k][0]:.3g}..{limits[k][1]:.3g} {t.parameters[t.names.index(k)].unit})"
-                               for k in at_limit) + ": the data do not support this template")
-    elif any(spans):
-        wide = [p.name for p, s in zip([p for p in t.parameters if p.name not in full.fixed], spans) if s]
+    if status == "ok" and wide:
         status = "uncertain"
         message = f"the data do not pin down {', '.join(wide)} (95 % interval too wide): record longer or excite more"
     if status == "ok" and not model.ok:
         status, message = "not_identified", f"the model is {model.status}: parameters for inspection only"
-    return Physical(t.name, status, params, holdout_pct, full.residual, level, message,
-                    fixed=tuple(full.fixed), at_limit=at_limit, inside_band_pct=inside_pct)
+    return Physical(t.name, status, params, holdout_pct, residual, level, message,
+                    fixed=tuple(names), at_limit=at_limit, inside_band_pct=inside_pct)
+
+
+def _fit_status(t: Template, success: bool, holdout_pct: float, model_pct: float, inside_pct: float,
+                at_limit: tuple[str, ...], limits: dict) -> tuple[str, str]:
+    """``failed`` / ``poor_fit`` / ``uncertain`` (a parameter at a limit) / ``ok`` before the intervals."""
+    err_t, err_m = 1 - holdout_pct / 100, 1 - model_pct / 100
+    if not success:
+        return "failed", "the fit to the correlations did not converge"
+    if not err_t <= POOR_FIT_RATIO * err_m + 0.02:
+        return "poor_fit", (f"{t.name} predicts held-out data to {holdout_pct:.1f} % where the model reaches "
+                            f"{model_pct:.1f} %: the actuator is not this template (try --template auto or another "
+                            f"template)")
+    if inside_pct < 100 * MIN_INSIDE_BAND:
+        return "poor_fit", (f"{t.name}'s response leaves the model's 95 % band (inside at {inside_pct:.0f} % of the "
+                            f"judged frequencies, needs {100 * MIN_INSIDE_BAND:.0f} %): the actuator is not this "
+                            f"template")
+    if at_limit:
+        units = {p.name: p.unit for p in t.parameters}
+        return "uncertain", (f"{', '.join(at_limit)} at the edge of what the window resolves ("
+                             + ", ".join(f"{limits[k][0]:.3g}..{limits[k][1]:.3g} {units[k]}" for k in at_limit)
+                             + "): the data do not support this template")
+    return "ok", ""
 
 
 def _label(e: Physical) -> str:
@@ -841,10 +853,15 @@ def choose_template(estimates: Sequence[Physical]) -> Physical:
 # --- bandwidth and phase delay of any model -------------------------------------------------------
 
 
+#: A model's real pole with a time constant longer than this many lag windows counts as an integrator for
+#: the bandwidth (within the window its response is a ramp; measured: docs/physical.md).
+INTEGRATOR_WINDOWS = 1.0
+
+
 def _integrating_poles(poles: np.ndarray, ts: float, f_low_hz: float) -> np.ndarray:
-    """Real poles slower than the lowest frequency the data resolve (at most 2): integrators to the data."""
+    """Real poles slower than :data:`INTEGRATOR_WINDOWS` lag windows (at most 2): integrators to the data."""
     real = poles[(np.abs(poles.imag) < 1e-9) & (poles.real > 0)].real
-    slow = np.sort(real[1 - real < 2 * np.pi * f_low_hz * ts])[::-1]
+    slow = np.sort(real[1 - real < ts * f_low_hz / INTEGRATOR_WINDOWS])[::-1]
     return slow[:2]
 
 

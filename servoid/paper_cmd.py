@@ -8,6 +8,7 @@ stderr), and has the figures drawn (matplotlib, Agg) and the rerun recording wri
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -129,6 +130,9 @@ def table1_main(argv: list[str] | None = None) -> int:
                         help=f"horizon f of the correlation method (default {paper.TABLE1_HORIZON})")
     parser.add_argument("--plot", type=Path, default=None, metavar="PNG",
                         help="also draw the errors against time next to the paper's and the bound")
+    parser.add_argument("--through-service", action="store_true",
+                        help="run it through the service's streaming pipeline (template induction-motor: "
+                             "Rr, Lm with 95 %% intervals; ≈ 3 min per seed)")
     args = parse_command(parser, argv)
     if isinstance(args, int):
         return args
@@ -137,9 +141,16 @@ def table1_main(argv: list[str] | None = None) -> int:
         return 2
     config = paper.Table1Config(seed=args.seed, strategy=args.strategy, output_noise_std=args.sensor_noise,
                                 horizon=args.horizon)
-    bar = _progress_bar(args.seeds * len(config.times), "table1") if args.seeds > 1 else None
+    bar = _progress_bar(args.seeds * len(config.times), "table1") if args.seeds > 1 or args.through_service else None
+    tick = None if bar is None else (lambda _t: bar.update(1))
     try:
-        results = paper.table1_study(args.seeds, config, progress=None if bar is None else (lambda _t: bar.update(1)))
+        if args.through_service:
+            from servoid.table1_service import table1_through_service
+
+            results = [table1_through_service(dataclasses.replace(config, seed=config.seed + i), progress=tick)
+                       for i in range(args.seeds)]
+        else:
+            results = paper.table1_study(args.seeds, config, progress=tick)
     finally:
         if bar is not None:
             bar.close()
@@ -167,9 +178,10 @@ def table1_main(argv: list[str] | None = None) -> int:
     many = args.seeds > 1
     what = (f"seed {args.seed}" if not many else
             f"median |error| of seeds {args.seed}..{args.seed + args.seeds - 1}")
+    path = "through the service's pipeline, template induction-motor" if args.through_service else "plain"
     print(f"Table 1: speed step {config.speed_before_rpm:g} -> {config.speed_after_rpm:g} r/min at "
           f"t = {config.t_step:g} s, strategy {config.strategy}, corr horizon {config.horizon}, order {config.order}, "
-          f"sensor noise {noise:g} A; {what}")
+          f"sensor noise {noise:g} A; {what}; {path}")
     print("errors in %; CRB = Cramer-Rao bound (1 sigma) of r-based estimators for the data since the step\n")
     p90 = " Rr p90 | Lm p90 |" if many else ""
     print(f"| t [s] | samples | Rr error | paper Rr | Rr CRB | Lm error | paper Lm | Lm CRB |{p90}")
@@ -179,6 +191,13 @@ def table1_main(argv: list[str] | None = None) -> int:
                  if many else "")
         print(f"| {t:g} | {samples[i]} | {_fmt(rr[i])} | {ref['rr_error_pct'][i]:.3f} | {crb[i]['rr_std_pct']:.3f} | "
               f"{_fmt(lm[i])} | {ref['lm_error_pct'][i]:.3f} | {crb[i]['lm_std_pct']:.3f} |{extra}")
+    if not many and results[0].rr_interval:
+        print("\n95 % intervals (service path):")
+        for i, t in enumerate(contract["t"]):
+            (rr_lo, rr_hi), (lm_lo, lm_hi) = results[0].rr_interval[i], results[0].lm_interval[i]
+            print(f"  t = {t:g} s: Rr {results[0].rr[i]:.3f} [{rr_lo:.3f}, {rr_hi:.3f}] ohm (true {paper.MOTOR['Rr']:g}), "
+                  f"Lm {results[0].lm[i]:.4f} [{lm_lo:.4f}, {lm_hi:.4f}] H (true {paper.MOTOR['Lm']:g}); "
+                  f"{results[0].status[i]}")
     wall = sum(r.seconds for r in results)
     print(f"\nwall time {wall:.1f} s")
     return 0

@@ -377,6 +377,8 @@ class Table1Result:
     samples_used: tuple[int, ...]
     status: tuple[str, ...]
     seconds: float
+    rr_interval: tuple[tuple[float, float], ...] = ()
+    lm_interval: tuple[tuple[float, float], ...] = ()
 
     def contract(self) -> dict:
         """``{"t": [...], "rr_error_pct": [...], "lm_error_pct": [...]}`` (``servoid paper table1 --json``)."""
