@@ -671,8 +671,10 @@ def jackknife_physical(data: Signals | Sequence[Correlations], tmpl: str | Templ
 
 #: Templates ``auto`` chooses among (the ones that need no known parameters).
 AUTO_TEMPLATES: tuple[str, ...] = ("first-order", "integrator-lag", "second-order")
-#: ``poor_fit``: the template's held-out error exceeds the model's by more than this factor plus 2 points.
-POOR_FIT_RATIO = 1.5
+#: ``poor_fit``: the template's held-out error exceeds the model's by more than this factor plus 2 points (gross
+#: misfits only: the true template's held-out error reached 1.8× the model's on the demo's emulated flight,
+#: where an exact integrator carries its initial-state error to every lag; docs/physical.md).
+POOR_FIT_RATIO = 2.5
 #: ``poor_fit``: the template's response lies inside the model's band at fewer of the judged frequencies.
 MIN_INSIDE_BAND = 0.8
 #: ``uncertain``: a positive parameter's interval spans more than this factor (hi/lo), or a delay's half-width

@@ -10,6 +10,8 @@
     u = ["ACTUATOR_CONTROL_TARGET.controls[0]"]
     y = ["ATTITUDE.rollspeed"]
     # optional: system_id, component_id, max_gap_s, latency_s, hold = ["u"]
+    # for the service given this file as --config (checked here, not used by the drivers):
+    # template = "integrator-lag" (or "auto"), fixed = { delay = 0.0 }
 
 Selector grammar (docs/contracts.md): ``MSG.field``, ``MSG.field[i]``, ``NAMED_VALUE_FLOAT:NAME``, the table
 form ``{ sel = "SERVO_OUTPUT_RAW.servo1_raw", scale = 0.002, offset = -3.0 }`` (value·scale + offset),
@@ -28,6 +30,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from servoid.core.errors import DataShapeError
+from servoid.core.physical import TEMPLATES
+from servoid.core.trust import IdentifyOptions
 from servoid.core.wire import MIN_RATE_HZ, SampleBatch, check_name
 from servoid.edge.documents import DocumentError, loads_toml, read_text
 
@@ -186,10 +190,33 @@ def _number(table: dict, key: str, default, where: str, *, minimum: float = 0.0,
     return value
 
 
+#: Keys of an actuator table that only ``servoid serve --config`` uses (docs/contracts.md); the drivers
+#: check them, so that a mapping they accept is one the service accepts, and otherwise ignore them.
+SERVICE_KEYS = ("template", "fixed")
+
+
+def _check_service_keys(table: dict, where: str) -> None:
+    template, fixed = table.get("template"), table.get("fixed", {})
+    if "template" in table and (not isinstance(template, str) or template not in ("auto", *TEMPLATES)):
+        raise MappingError(f"{where}: unknown template {_shown(template)}; choose from auto, {', '.join(TEMPLATES)}")
+    if not isinstance(fixed, dict) or not all(
+            isinstance(k, str) and len(k) <= 64 and not isinstance(v, bool) and isinstance(v, (int, float))
+            and _finite_float(v) for k, v in fixed.items()):
+        raise MappingError(f"{where}: fixed must be a table of parameter = finite number, e.g. {{ delay = 0.0 }}, "
+                           f"got {_shown(fixed)}")
+    if template is None:  # fixed alone names parameters of the service's template, checked there
+        return
+    try:
+        IdentifyOptions(template=template, fixed_params=tuple((k, float(v)) for k, v in fixed.items()))
+    except DataShapeError as exc:
+        raise MappingError(f"{where}: {exc}") from None
+
+
 def _actuator(table, where: str) -> ActuatorMapping:
     if not isinstance(table, dict):
         raise MappingError(f"{where}: each [[actuator]] must be a table")
-    known = {"vehicle", "name", "rate_hz", *ROLES, "system_id", "component_id", "max_gap_s", "latency_s", "hold"}
+    known = {"vehicle", "name", "rate_hz", *ROLES, "system_id", "component_id", "max_gap_s", "latency_s", "hold",
+             *SERVICE_KEYS}
     unknown = set(table) - known
     if unknown:
         raise MappingError(f"{where}: unknown key(s) {', '.join(sorted(unknown))}")
@@ -212,6 +239,7 @@ def _actuator(table, where: str) -> ActuatorMapping:
     hold = table.get("hold", [])
     if not isinstance(hold, list) or not all(isinstance(h, str) for h in hold) or not set(hold) <= set(ROLES):
         raise MappingError(f"{where}: hold must be a list of roles among {ROLES}")
+    _check_service_keys(table, where)
     rate = _number(table, "rate_hz", None, where, minimum=MIN_RATE_HZ)
     if rate > 100_000:
         raise MappingError(f"{where}: rate_hz must be in [{MIN_RATE_HZ:g}, 100000], got {rate}")

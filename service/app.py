@@ -452,8 +452,11 @@ def _describe_pipeline(cfg: ServeConfig) -> str:
               else f"forgetting factor {p.forgetting:g} per sample")
     structure = ("order and horizon chosen from the data" if ident.order == "auto" and ident.horizon is None else
                  f"order {ident.order}, horizon {ident.horizon or 'chosen from the data'}")
+    physical = "" if ident.template is None else f", physical template {ident.template}" + (
+        f" ({', '.join(f'{k} = {v:g}' for k, v in ident.fixed_params)} fixed)" if ident.fixed_params else "")
     return (f"identification: {window}, update every {p.update_s:g} s of vehicle time, {structure} (searched every "
-            f"{p.structure_every} updates)" + (f", {len(p.overrides)} per-actuator override(s)" if p.overrides else ""))
+            f"{p.structure_every} updates){physical}"
+            + (f", {len(p.overrides)} per-actuator override(s)" if p.overrides else ""))
 
 
 def run_service(config: ServeConfig, stop: threading.Event, *, ready: threading.Event | None = None,

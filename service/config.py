@@ -7,6 +7,7 @@ TOML (``--config FILE.toml``)::
     listen = ["tcp/127.0.0.1:7447"]
     window_s = 20.0
     order = "auto"
+    template = "auto"            # physical template of every actuator (default: none; docs/physical.md)
     state_dir = "state"
 
     [limits]                     # optional; what a batch, a stream, the service may cost (docs/resources.md)
@@ -18,8 +19,13 @@ TOML (``--config FILE.toml``)::
     name = "roll"
     order = 2                    # per-actuator identification options
     horizon = 16                 # (default: horizon and order chosen from the data)
+    template = "integrator-lag"  # a name of servoid.core.physical.TEMPLATES or "auto" (default: [serve]'s)
+    fixed = { delay = 0.0 }      # known parameters of the template, held at these values
 
-Listed actuators appear in the recording's layout from the start.
+Listed actuators appear in the recording's layout from the start. An actuator's ``fixed`` belongs to its
+template (its own, else the service's); a template or parameter the physics does not know is a
+:class:`ConfigError` naming the actuator. A template fit costs 0.8–2.3 s per model on 2 cores
+(``auto``: three fits): choose ``update_s`` accordingly (docs/resources.md, "Time").
 """
 
 from __future__ import annotations
@@ -33,6 +39,7 @@ from typing import Any
 
 from servoid.core.errors import DataShapeError, UsageError
 from servoid.core.model import Model
+from servoid.core.physical import TEMPLATES
 from servoid.core.trust import IdentifyOptions
 from servoid.core.wire import SAMPLES_KEYS, check_name
 from servoid.edge.cli import CommandParser
@@ -102,6 +109,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--forgetting", type=float, metavar="L", help="forgetting factor per sample, instead of a window")
     p.add_argument("--order", metavar="N|auto", help="model order [auto]")
     p.add_argument("--horizon", type=int, metavar="F", help="Hankel block rows f [chosen from the data]")
+    p.add_argument("--template", metavar="NAME|auto",
+                   help="physical template fitted to every model (delay, time constants, gains with 95 %% "
+                   "intervals), or auto; servoid templates lists them [none]")
     p.add_argument("--rrd", type=Path, metavar="FILE", help="save the rerun recording to FILE.rrd")
     p.add_argument("--rerun-connect", metavar="URL", help="stream the recording to a viewer, "
                    "e.g. rerun+http://127.0.0.1:9876/proxy")
@@ -130,6 +140,35 @@ def _order(value: Any) -> int | str:
     return value
 
 
+def _short(value: Any, limit: int = 60) -> str:
+    """``repr(value)``, shortened: an error message echoes the file without growing with it."""
+    text = repr(value)
+    return text if len(text) <= limit else f"{text[:limit]}… ({len(text)} characters)"
+
+
+def _template(value: Any) -> str | None:
+    if value is None:
+        return None
+    if not isinstance(value, str) or not (value == "auto" or value in TEMPLATES):
+        raise ConfigError(f"unknown template {_short(value)}; choose from auto, {', '.join(TEMPLATES)} "
+                          "(servoid templates lists them)")
+    return value
+
+
+def _fixed(value: Any) -> tuple[tuple[str, float], ...]:
+    """``fixed = { delay = 0.0 }`` as ``((name, value), …)`` (the template checks the names)."""
+    if not isinstance(value, dict):
+        raise ConfigError(f"fixed must be a table of parameter = number, e.g. {{ delay = 0.0 }}, got {_short(value)}")
+    out = []
+    for name, number in value.items():
+        if len(name) > 64:
+            raise ConfigError(f"fixed {_short(name, 40)} is no parameter name (too long)")
+        if isinstance(number, bool) or not isinstance(number, (int, float)) or not math.isfinite(number):
+            raise ConfigError(f"fixed {name} must be a finite number, got {_short(number)}")
+        out.append((str(name), float(number)))
+    return tuple(out)
+
+
 def _read_toml(path: Path) -> dict[str, Any]:
     try:
         return loads_toml(read_text(path, "--config"), str(path))
@@ -138,6 +177,7 @@ def _read_toml(path: Path) -> dict[str, Any]:
 
 
 _FILE_KEYS = {"keys", "listen", "connect", "zenoh_config", "window_s", "update_s", "forgetting", "order", "horizon",
+              "template",
               "rrd", "rerun_connect", "state_dir", "service_id", "id", "queue_size", "display_hz", "truth",
               "queue_mib", "max_streams", "max_memory_mib", "max_stream_mib", "max_payload_mib"}
 
@@ -176,12 +216,19 @@ def _actuators(doc: dict[str, Any], path: Path, base: IdentifyOptions) -> tuple[
         except (DataShapeError, AttributeError) as exc:
             raise ConfigError(f"{where}: {exc}") from None
         names.append((vehicle, name))
-        if "order" in entry or "horizon" in entry:
+        if {"order", "horizon", "template", "fixed"} & set(entry):
+            where = f"{where} ({vehicle}/{name})"
             try:
                 horizon = entry.get("horizon", base.horizon)
+                template = _template(entry["template"]) if "template" in entry else base.template
+                fixed = _fixed(entry["fixed"]) if "fixed" in entry else (
+                    () if "template" in entry else base.fixed_params)
+                if fixed and template is None:
+                    raise ConfigError("fixed needs a template (template = \"…\" here or in [serve])")
                 cfg = replace(base, order=_order(entry.get("order", base.order)),
-                              horizon=None if horizon in (None, "auto") else int(horizon))
-            except (DataShapeError, TypeError, ValueError) as exc:
+                              horizon=None if horizon in (None, "auto") else int(horizon),
+                              template=template, fixed_params=fixed)
+            except (DataShapeError, TypeError, ValueError) as exc:  # ConfigError is a ValueError
                 raise ConfigError(f"{where}: {exc}") from None
             overrides.append((vehicle, name, cfg))
     return names, overrides
@@ -268,7 +315,8 @@ def from_args(argv: list[str] | None = None) -> ServeConfig:
     try:
         horizon = opts.get("horizon")
         ident = IdentifyOptions(order=_order(opts.get("order", "auto")),
-                                horizon=None if horizon in (None, "auto") else int(horizon))
+                                horizon=None if horizon in (None, "auto") else int(horizon),
+                                template=_template(opts.get("template")))
     except DataShapeError as exc:
         raise ConfigError(str(exc)) from None
     names, overrides = _actuators(doc, args["config"], ident) if doc else ([], [])

@@ -16,7 +16,8 @@ Rules
   horizon and order chosen by held-out prediction over the window's blocks, on the first update
   and then every ``structure_every`` updates or when the last model was not ``ok``; in between the
   structure is reused (the model's ``structure.selection`` says ``reused``). The band comes from
-  the same blocks at every update.
+  the same blocks at every update, and so do the intervals of the bandwidth, the phase delay and
+  (with a template) the physical parameters.
 * **Segments.** No correlation pair spans missing data. A new segment starts when the driver's
   ``segment_id`` changes, when batches are lost (a ``seq`` jump), when the samples' clock jumps,
   at NaN rows (missing values), and after a clock reset (which also empties the window).
@@ -88,7 +89,8 @@ class PipelineConfig:
         ``None`` with ``forgetting``.
     update_s : re-identification period [s of vehicle time] (the block length).
     forgetting : exponential forgetting factor λ per sample in (0, 1); replaces the window.
-    identification : what to identify (order and horizon fixed or chosen from the data).
+    identification : what to identify (order and horizon fixed or chosen from the data; the physical
+        template, if any, and its known parameters: every model then carries its ``physical`` block).
     overrides : ``((vehicle, actuator, IdentifyOptions), …)`` per-actuator identification options.
     structure_every : updates between two structure searches (module docstring).
     trust : how data are judged and models bounded.
@@ -248,7 +250,8 @@ def _identify(snapshot: Snapshot, options: IdentifyOptions, trust: TrustConfig, 
     window = snapshot.window
     try:
         return identify_window(window, order=options.order, horizon=options.horizon, estimate_d=options.estimate_d,
-                               config=trust, structure=structure, point=snapshot.point)
+                               config=trust, structure=structure, point=snapshot.point, template=options.template,
+                               fixed_params=dict(options.fixed_params) or None)
     except (ServoIdError, np.linalg.LinAlgError) as exc:
         return Model.failed("error", f"identification failed: {exc}", ts=window.ts, n_u=window.layout.n_u,
                             n_y=window.layout.n_y, method="corr")

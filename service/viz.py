@@ -15,8 +15,18 @@ actuator, under ``/<vehicle>/<actuator>/`` (docs/contracts.md):
 ``model/singular_values``           singular values in dB below the largest, the chosen order marked
 ``model/fit``                       held-out fit [%] of every model with matrices (``Scalars``)
 ``model/status``                    status and message of each identification (``TextLog``)
-``params/<name>``                   the dominant pole (below): ``natural_frequency_hz``, ``damping``,
-                                    ``time_constant_s``; and ``order`` (``Scalars``)
+``model/physical``                  the template fit of each model: template, status, parameters with their
+                                    95 % intervals or why not to use them (``TextLog``; with a template only)
+``params/bandwidth_hz``             −3 dB bandwidth [Hz] and phase delay at the bandwidth [ms] of each ``ok``
+``params/phase_delay_ms``           model (``Model.characteristics``; MIMO: one child per diagonal pair
+                                    ``y<i>_u<i>``), each with ``…/band`` = its 95 % interval ``[lo, hi]``
+``params/<parameter>``              each parameter of the model's physical template (``gain``, ``tau``,
+                                    ``delay``, …) with ``…/band``; seconds as ms; grey when the template's
+                                    status is not ``ok`` (the interval is then not to be trusted either)
+``params/order``                    the order of each ``ok`` model (``Scalars``)
+``params/natural_frequency_hz``,    the dominant pole (:func:`dominant_pole`), kept for the tools that read
+``params/damping``,                 it; not in the layout (an integrator's pole says little: the bandwidth
+``params/time_constant_s``          and the template's parameters replace it there)
 =================================  ===================================================================
 
 Timelines: ``vehicle_time`` (a duration) from the samples' own clock. A stream whose clock is an
@@ -37,7 +47,7 @@ from pathlib import Path
 import numpy as np
 
 from servoid.core.lti import PoleSummary, pole_spreads, pole_summary
-from servoid.core.model import Model
+from servoid.core.model import Estimate, Model
 from servoid.core.trust import frequency_grid_log
 from servoid.core.wire import SampleBatch
 from servoid.edge.recording import (RecordingError, log_bode_part, log_pole_spreads, log_singular_values,
@@ -45,8 +55,8 @@ from servoid.edge.recording import (RecordingError, log_bode_part, log_pole_spre
 
 from servoid.service.pipeline import ModelUpdate
 
-__all__ = ["APPLICATION_ID", "TIMELINE", "WALL_TIMELINE", "Recorder", "RecordingError", "blueprint", "bode_curves",
-           "display_rows", "dominant_pole", "log_model", "open_service_recording"]
+__all__ = ["APPLICATION_ID", "TIMELINE", "WALL_TIMELINE", "ParamView", "Recorder", "RecordingError", "blueprint",
+           "bode_curves", "display_rows", "dominant_pole", "log_model", "open_service_recording", "param_views"]
 
 log = logging.getLogger(__name__)
 
@@ -57,11 +67,17 @@ SIGNAL_NAMES = ("r", "u", "y")
 SIGNAL_TITLES = {"r": "r: exogenous excitation / setpoint", "u": "u: plant input (command)",
                  "y": "y: plant output (measured)"}
 SIGNAL_COLORS = {"r": (120, 120, 120), "u": (230, 90, 40), "y": (40, 120, 230)}
+#: The dominant pole's parameters (logged for compatibility, not in the layout) and the order.
 PARAMS = ("natural_frequency_hz", "damping", "time_constant_s", "order")
-PARAM_TITLES = {"natural_frequency_hz": "dominant pole: natural frequency [Hz]",
-                "damping": "dominant pole: damping ratio [-]", "time_constant_s": "dominant pole: time constant [s]",
+#: What every model with matrices means in time (``Model.characteristics``): entity name → (field, unit shown, scale).
+CHARACTERISTICS = {"bandwidth_hz": ("bandwidth_hz", "Hz", 1.0), "phase_delay_ms": ("phase_delay_s", "ms", 1e3)}
+PARAM_TITLES = {"bandwidth_hz": "bandwidth (−3 dB) [Hz]", "phase_delay_ms": "phase delay at the bandwidth [ms]",
                 "order": "model order"}
 MODEL_COLOUR, REJECTED_COLOUR, TRUTH_COLOUR = (40, 120, 230), (150, 150, 150), (230, 60, 60)
+#: Colours of the diagonal pairs of a MIMO model's characteristics (the first is the SISO colour).
+PAIR_COLOURS = (MODEL_COLOUR, (230, 140, 40), (60, 170, 90), (170, 90, 200))
+#: Alpha of an interval's two edges: the band never outshines its value.
+BAND_ALPHA = 90
 BODE_POINTS = 200
 #: Stamps beyond ten years [µs] are an epoch clock (UNIX time), not time since the vehicle booted.
 EPOCH_CLOCK_US = int(10 * 365.25 * 86400 * 1e6)
@@ -92,9 +108,33 @@ def param_path(vehicle: str, actuator: str, name: str) -> str:
 
 
 # --- layout ---------------------------------------------------------------------------------------
-def actuator_layout(vehicle: str, actuator: str) -> rrb.Container:
-    """One tab: Bode and poles on top; signals, dominant pole and fit in the middle; singular values
-    and the status log below. Every plot names its quantity and unit."""
+@dataclass(frozen=True, slots=True)
+class ParamView:
+    """One plot of a physical template's parameter: ``name`` (the entity ``params/<name>``) and its title."""
+
+    name: str
+    title: str
+
+
+def _shown_unit(unit: str) -> tuple[str, float]:
+    """The unit a parameter is plotted in, and the factor from its own: seconds as ms."""
+    return ("ms", 1e3) if unit == "s" else (unit or "-", 1.0)
+
+
+def param_views(model: Model) -> tuple[ParamView, ...]:
+    """The plots a model's physical block asks for: its free parameters (fixed ones are constants), titled
+    with name, unit and template, e.g. ``tau [ms] (integrator-lag)``."""
+    ph = model.physical
+    if ph is None:
+        return ()
+    return tuple(ParamView(name, f"{name} [{_shown_unit(est.unit)[0]}] ({ph.template})")
+                 for name, est in ph.params.items() if name not in ph.fixed and name not in RESERVED_PARAMS)
+
+
+def actuator_layout(vehicle: str, actuator: str, physical: tuple[ParamView, ...] = ()) -> rrb.Container:
+    """One tab: Bode and poles on top; signals, bandwidth and phase delay, the physical template's
+    parameters (when the models have them) and the fit in the middle; singular values, the status log
+    (and the template's) below. Every plot names its quantity and unit."""
     hidden = rrb.PlotLegend(visible=False)
 
     def series(path: str, title: str, legend=hidden) -> rrb.TimeSeriesView:
@@ -102,7 +142,15 @@ def actuator_layout(vehicle: str, actuator: str) -> rrb.Container:
 
     signals = [series(signal_path(vehicle, actuator, s), SIGNAL_TITLES[s], rrb.PlotLegend(visible=True))
                for s in SIGNAL_NAMES]
-    params = [series(param_path(vehicle, actuator, p), PARAM_TITLES[p]) for p in PARAMS]
+    meaning = [series(param_path(vehicle, actuator, p), PARAM_TITLES[p]) for p in CHARACTERISTICS]
+    template = [series(param_path(vehicle, actuator, v.name), v.title) for v in physical]
+    middle = [rrb.Vertical(*signals), rrb.Vertical(*meaning)] + ([rrb.Vertical(*template)] if template else [])
+    middle.append(rrb.Vertical(series(model_path(vehicle, actuator, "fit"), "held-out fit [%]"),
+                               series(param_path(vehicle, actuator, "order"), PARAM_TITLES["order"])))
+    logs = [rrb.TextLogView(origin=model_path(vehicle, actuator, "status"), name="status of each identification")]
+    if physical:
+        logs.append(rrb.TextLogView(origin=model_path(vehicle, actuator, "physical"),
+                                    name="physical template of each model (only ok: use)"))
     return rrb.Vertical(
         rrb.Horizontal(
             rrb.Spatial2DView(origin=model_path(vehicle, actuator, "bode/magnitude_db"),
@@ -113,32 +161,30 @@ def actuator_layout(vehicle: str, actuator: str) -> rrb.Container:
                               visual_bounds=unit_circle_bounds()),
             column_shares=[2, 2, 1.4],
         ),
-        rrb.Horizontal(
-            rrb.Vertical(*signals),
-            rrb.Vertical(*params[:3]),
-            rrb.Vertical(series(model_path(vehicle, actuator, "fit"), "held-out fit [%]"), params[3]),
-            column_shares=[3, 2, 1.3],
-        ),
+        rrb.Horizontal(*middle, column_shares=[3, 1.6] + ([1.6] if template else []) + [1.3]),
         rrb.Horizontal(
             rrb.Spatial2DView(origin=model_path(vehicle, actuator, "singular_values"),
                               name="singular values [dB below the largest], chosen order in red"),
-            rrb.TextLogView(origin=model_path(vehicle, actuator, "status"), name="status of each identification"),
-            column_shares=[1, 2],
+            *logs,
+            column_shares=[1, 2] if not physical else [1, 1.5, 1.5],
         ),
         row_shares=[3, 3, 1.6],
         name=f"{vehicle}/{actuator}",
     )
 
 
-def blueprint(streams: list[tuple[str, str]]) -> rrb.Blueprint:
-    """The default layout: one tab per actuator (auto layout while none is known); the side panels
+def blueprint(streams: list[tuple[str, str]],
+              physical: dict[tuple[str, str], tuple[ParamView, ...]] | None = None) -> rrb.Blueprint:
+    """The default layout: one tab per actuator (auto layout while none is known), with the plots of the
+    physical template its models carry (``physical``: :func:`param_views` by actuator); the side panels
     collapsed, the time panel following the latest data, so a finished recording opens on its
     latest models and a live one follows them."""
     panels = (rrb.BlueprintPanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"),
               rrb.TimePanel(timeline=TIMELINE, play_state="following", state="collapsed"))
     if not streams:
         return rrb.Blueprint(*panels, auto_views=True)
-    return rrb.Blueprint(rrb.Tabs(*(actuator_layout(v, a) for v, a in streams)), *panels)
+    physical = physical or {}
+    return rrb.Blueprint(rrb.Tabs(*(actuator_layout(v, a, physical.get((v, a), ())) for v, a in streams)), *panels)
 
 
 # --- clocks ---------------------------------------------------------------------------------------
@@ -191,6 +237,7 @@ def log_stream_styles(rec: rr.RecordingStream, vehicle: str, actuator: str, chan
                 rr.SeriesLines(names=names, colors=[SIGNAL_COLORS[name]] * k, widths=[1.0] * k), static=True)
     log_unit_circle(rec, model_path(vehicle, actuator, "poles/unit_circle"))
     rec.log(model_path(vehicle, actuator, "fit"), rr.SeriesLines(names="held-out fit [%]"), static=True)
+    rec.log(param_path(vehicle, actuator, "order"), rr.SeriesLines(names="order"), static=True)
 
 
 def log_signals(rec: rr.RecordingStream, vehicle: str, actuator: str, t_us: np.ndarray,
@@ -224,6 +271,93 @@ def dominant_pole(model: Model, window_s: float) -> PoleSummary | None:
     longest = window_s / (2 * np.pi * RESOLVED_CYCLES)
     resolved = [p for p in pole_summary(model) if p.s.real < 0 and p.time_constant_s <= longest]
     return max(resolved, key=lambda p: p.time_constant_s) if resolved else None
+
+
+#: Entity names under ``params/`` that a template parameter may not take (they hold something else).
+RESERVED_PARAMS = frozenset({*PARAMS, *CHARACTERISTICS})
+
+
+#: An interval's edges are drawn at most this factor from the value (wider is "not resolved" anyway, and
+#: one wild replicate must not flatten every other model's plot); the JSON keeps the interval as computed.
+SHOWN_SPAN = 10.0
+
+
+def shown_interval(value: float, lo: float, hi: float, *, floor: float = 0.0) -> tuple[float, float]:
+    """``[lo, hi]`` as drawn: within a factor :data:`SHOWN_SPAN` of a positive value (``lo > 0``), else
+    within ``SHOWN_SPAN · max(|value|, floor)`` of it (a delay near 0 ms: ``floor`` 1 ms)."""
+    if value > 0 and lo > 0:
+        return max(lo, value / SHOWN_SPAN), min(hi, value * SHOWN_SPAN)
+    half = SHOWN_SPAN * max(abs(value), floor)
+    return (lo, hi) if half == 0 else (max(lo, value - half), min(hi, value + half))
+
+
+def log_estimate(rec: rr.RecordingStream, path: str, value: float, lo: float, hi: float, *, name: str,
+                 colour=MODEL_COLOUR, floor: float = 0.0) -> None:
+    """One estimate at the time cursor: its value at ``path`` (a line with a marker per model, in
+    ``colour``) and its interval at ``path/band`` (two faint lines ``[lo, hi]``). The style is logged
+    with every value, never static (a static colour would shadow every later one), so that one model's
+    grey (not to be used) stays its own. A value without an interval logs no band point (the edges
+    join their neighbours); ``floor`` as in :func:`shown_interval`."""
+    if not math.isfinite(value):
+        return
+    rec.log(path, rr.Scalars(value), rr.SeriesLines(names=name, colors=[colour], widths=1.5),
+            rr.SeriesPoints(names=name, colors=[colour], marker_sizes=2.5))
+    if math.isfinite(lo) and math.isfinite(hi):
+        lo, hi = shown_interval(value, lo, hi, floor=floor)
+        faint = (*colour[:3], BAND_ALPHA)
+        rec.log(f"{path}/band", rr.Scalars([lo, hi]),
+                rr.SeriesLines(names=[f"{name} 95 % lo", f"{name} 95 % hi"], colors=[faint, faint], widths=[1.0, 1.0]))
+
+
+def log_characteristics(rec: rr.RecordingStream, v: str, a: str, model: Model) -> None:
+    """Bandwidth and phase delay of each diagonal pair, with their 95 % intervals (``params/…``)."""
+    mimo = model.n_y * model.n_u > 1
+    for ch in model.characteristics:
+        i, j = ch.channel
+        pair = f"y{i + 1}_u{j + 1}"
+        colour = PAIR_COLOURS[i % len(PAIR_COLOURS)]
+        for entity, (attr, unit, scale) in CHARACTERISTICS.items():
+            est = getattr(ch, attr)
+            path = param_path(v, a, entity) + (f"/{pair}" if mimo else "")
+            log_estimate(rec, path, est.value * scale, est.lo * scale, est.hi * scale,
+                         name=f"{pair} [{unit}]" if mimo else f"{entity.rsplit('_', 1)[0]} [{unit}]", colour=colour,
+                         floor=1.0 if unit == "ms" else 0.0)
+
+
+def physical_text(model: Model) -> str:
+    """One line on a model's physical template: ``integrator-lag ok: gain 139 [126, 152] 1/s, …``, or its
+    status and why."""
+    ph = model.physical
+
+    def shown(est: Estimate, interval: bool = True) -> str:  # a delay at its bound reads 0 ms, not 2.25e-09 ms
+        value = 0.0 if est.unit == "s" and abs(est.value) < 1e-6 else est.value
+        return Estimate(value, est.lo if interval else math.nan, est.hi if interval else math.nan, est.unit).describe()
+
+    params = ", ".join(f"{name} {shown(est, False)} (fixed)" if name in ph.fixed else f"{name} {shown(est)}"
+                       for name, est in ph.params.items())
+    fit = f"held-out fit {ph.holdout_fit_pct:.1f} %" if math.isfinite(ph.holdout_fit_pct) else ""
+    text = f"{ph.template} {ph.status}" + (f": {params}" if params else "") + (f"; {fit}" if fit else "")
+    if ph.message:
+        text += f" — {ph.message}"
+    if ph.reason and ph.reason != "asked for":
+        text += f" ({ph.reason})"
+    return text
+
+
+def log_physical(rec: rr.RecordingStream, v: str, a: str, model: Model) -> None:
+    """The physical block: a line in ``model/physical`` and each parameter at ``params/<name>`` (grey
+    unless the template's status is ``ok``)."""
+    ph = model.physical
+    if ph is None:
+        return
+    rec.log(model_path(v, a, "physical"), rr.TextLog(physical_text(model), level="INFO" if ph.ok else "WARN"))
+    colour = MODEL_COLOUR if ph.ok else REJECTED_COLOUR
+    for name, est in ph.params.items():
+        if name in RESERVED_PARAMS:
+            continue
+        unit, scale = _shown_unit(est.unit)
+        log_estimate(rec, param_path(v, a, name), est.value * scale, est.lo * scale, est.hi * scale,
+                     name=f"{name} [{unit}]", colour=colour, floor=1.0 if unit == "ms" else 0.0)
 
 
 def bode_curves(model) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple | None]:
@@ -274,8 +408,9 @@ def log_truth(rec: rr.RecordingStream, vehicle: str, actuator: str, truth: Model
 
 def log_model(rec: rr.RecordingStream, update: ModelUpdate, *, detail: bool = True,
               clock: StreamClock = StreamClock()) -> None:
-    """Status, poles, fit and dominant-pole parameters at the window end; with ``detail`` also the
-    Bode plot and the singular values (each costs ~0.6 ms to log)."""
+    """Status, poles, fit, bandwidth and phase delay, the physical template's parameters and the dominant
+    pole at the window end; with ``detail`` also the Bode plot and the singular values (each costs
+    ~0.6 ms to log)."""
     v, a, model = update.vehicle, update.actuator, update.model
     clock.set_time(rec, update.window.end)
     level = "INFO" if model.ok else "WARN"
@@ -284,6 +419,7 @@ def log_model(rec: rr.RecordingStream, update: ModelUpdate, *, detail: bool = Tr
                                                    level=level))
     if detail and len(model.singular_values):
         log_singular_values(rec, model_path(v, a, "singular_values"), model.singular_values, model.order)
+    log_physical(rec, v, a, model)
     if model.order == 0:
         rec.log(model_path(v, a, "poles"), rr.Points2D(np.zeros((0, 2))))
         rec.log(model_path(v, a, "poles/spread"), rr.Clear(recursive=False))
@@ -303,6 +439,7 @@ def log_model(rec: rr.RecordingStream, update: ModelUpdate, *, detail: bool = Tr
     if not model.ok:
         return
     rec.log(param_path(v, a, "order"), rr.Scalars(float(model.order)))
+    log_characteristics(rec, v, a, model)
     pole = dominant_pole(model, update.window.end - update.window.start)
     if pole is not None:
         for name in PARAMS[:3]:
@@ -331,8 +468,9 @@ class Recorder:
     ----------
     rec : the run's recording stream.
     display_hz : display rate of ``signals/*``.
-    blueprint_period_s : least host time between layout re-sends when new actuators appear (up to
-        :data:`LIVE_BLUEPRINT_MAX` actuators; the final layout is always sent by :meth:`close`).
+    blueprint_period_s : least host time between layout re-sends when new actuators or template
+        parameters appear (up to :data:`LIVE_BLUEPRINT_MAX` actuators; the final layout is always sent
+        by :meth:`close`).
     streams : actuators known in advance (their tabs exist from the start).
     truths : true models by ``(vehicle, actuator)`` (a simulation's, a test bench's), drawn with the
         first model of that actuator.
@@ -346,6 +484,7 @@ class Recorder:
         self._models: dict[tuple[str, str], int] = {}
         self._truths = dict(truths or {})
         self._streams: list[tuple[str, str]] = list(dict.fromkeys([*streams, *self._truths]))
+        self._physical: dict[tuple[str, str], tuple[ParamView, ...]] = {}
         self._blueprint_dirty = True
         self._blueprint_sent = 0.0
         self.send_blueprint()
@@ -387,6 +526,15 @@ class Recorder:
         # of each, so that recording costs about the same per update period whatever the fleet.
         stride = max(1, math.ceil(len(self._streams) / DETAIL_STREAMS))
         log_model(self.rec, update, detail=(count - 1) % stride == 0, clock=clock)
+        # Every template parameter seen keeps its plot (``auto`` may switch templates from one window to
+        # the next: the layout grows, it does not jump); a title follows the latest model's template.
+        shown = dict((v.name, v) for v in self._physical.get(key, ()))
+        shown.update((v.name, v) for v in param_views(update.model))
+        views = tuple(shown.values())
+        if views != self._physical.get(key, ()):
+            self._physical[key] = views
+            self._blueprint_dirty = True
+            self.maybe_send_blueprint()
 
     def maybe_send_blueprint(self, *, force: bool = False) -> None:
         if not self._blueprint_dirty:
@@ -396,7 +544,7 @@ class Recorder:
             self.send_blueprint()
 
     def send_blueprint(self) -> None:
-        self.rec.send_blueprint(blueprint(sorted(self._streams)), make_active=True, make_default=True)
+        self.rec.send_blueprint(blueprint(sorted(self._streams), self._physical), make_active=True, make_default=True)
         self._blueprint_dirty = False
         self._blueprint_sent = time.monotonic()
 

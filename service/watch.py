@@ -9,6 +9,7 @@ redraws every ``--refresh`` seconds. ``--once`` prints one table from the ``get`
 from __future__ import annotations
 
 import json
+import math
 import shutil
 import sys
 import threading
@@ -21,16 +22,18 @@ import zenoh
 
 from servoid.core.errors import DataShapeError, UsageError
 from servoid.core.lti import PoleSummary, pole_summary
-from servoid.core.model import Model
+from servoid.core.model import Estimate, Model
 from servoid.core.wire import MODEL_KEYS, STATUS_KEYS, parse_stream_key
 from servoid.edge.bus import add_bus_arguments, config_from_args
 from servoid.edge.cli import CommandParser, stop_on_signals, usage_failure
 
 PROG = "servoid watch"
-COLUMNS = ("ACTUATOR", "STATUS", "ORDER", "DOMINANT POLES", "95 % BAND", "HELD-OUT FIT %", "WINDOW [s]", "AGE [s]",
-           "LOST")
-#: Poles shown per actuator, slowest first.
+COLUMNS = ("ACTUATOR", "STATUS", "ORDER", "DYNAMICS (± 95 %)", "95 % BAND", "HELD-OUT FIT %", "WINDOW [s]",
+           "AGE [s]", "LOST")
+#: Poles shown per actuator, slowest first (models without characteristics: from an older service).
 SHOWN_POLES = 2
+#: Template parameters shown per actuator: the delay first, the gain last, the others between.
+SHOWN_PARAMS = 4
 
 
 @dataclass(frozen=True, slots=True)
@@ -73,11 +76,56 @@ def describe_pole(p: PoleSummary) -> str:
 
 
 def dominant_poles(model: Model) -> str:
-    """The slowest poles (largest ``|z|``) as natural frequency and damping, or time constant."""
+    """The slowest poles (largest ``|z|``) as natural frequency and damping, or time constant (for models
+    without characteristics, e.g. restored from an older service's state)."""
     if not model.ok or model.order == 0:
         return "-"
     poles = sorted(pole_summary(model), key=lambda p: -abs(p.z))
     return ", ".join(describe_pole(p) for p in poles[:SHOWN_POLES])
+
+
+def plus_minus(est: Estimate) -> str:
+    """``7.5±1.3 ms``: the value and half its 95 % interval, to the interval's second digit; seconds under
+    1 s in ms, ``1/s`` as ``/s``; without an interval, the value alone (3 digits)."""
+    scale, unit = (1e3, "ms") if est.unit == "s" and abs(est.value) < 1 else (1.0, est.unit)
+    unit = {"-": "", "1/s": "/s"}.get(unit, unit)
+    value, half = est.value * scale, est.plus_minus() * scale
+    if est.unit == "s" and abs(est.value) < 1e-6:  # a delay at its bound: 0, not 2.25e-09 ms
+        value = 0.0
+    if not math.isfinite(half) or half <= 0:
+        text = f"{value:.3g}"
+    elif half >= 1000:  # not resolved: no digit of it means anything
+        text = f"{value:.3g}±{half:.1g}"
+    else:
+        decimals = max(0, 1 - math.floor(math.log10(half)))  # two significant digits of the half-width
+        text = f"{value:.{decimals}f}±{half:.{decimals}f}"
+    return f"{text} {unit}" if unit else text
+
+
+def _ordered(params: dict[str, Estimate], fixed: tuple[str, ...]) -> list[tuple[str, Estimate]]:
+    free = [(k, v) for k, v in params.items() if k not in fixed and math.isfinite(v.value)]
+    return sorted(free, key=lambda kv: (kv[0] != "delay", kv[0] == "gain"))[:SHOWN_PARAMS]
+
+
+def dynamics(model: Model) -> str:
+    """What the actuator does, in the numbers that matter, with their 95 % intervals: the physical
+    template's delay, lag and gain (``delay 7.5±1.3 ms  tau 26±2 ms  gain 40±1.2 /s``), marked with
+    the template and its status when that is not ``ok``; without a template, bandwidth and phase delay
+    of each diagonal pair (``bw 5.8±1.3 Hz  phase delay 21±4 ms``); ``-`` for a model not to be used."""
+    if not model.ok or model.order == 0:
+        return "-"
+    ph = model.physical
+    shown = [] if ph is None else _ordered(ph.params, ph.fixed)
+    if shown:
+        text = "  ".join(f"{name} {plus_minus(est)}" for name, est in shown)
+        return text if ph.ok else f"({ph.template} {ph.status}) {text}"
+    if model.characteristics:
+        mimo = model.n_u * model.n_y > 1
+        text = "; ".join((f"y{c.channel[0] + 1}_u{c.channel[1] + 1} " if mimo else "")
+                         + f"bw {plus_minus(c.bandwidth_hz)}  phase delay {plus_minus(c.phase_delay_s)}"
+                         for c in model.characteristics)
+        return text if ph is None else f"({ph.template} {ph.status}) {text}"
+    return dominant_poles(model)
 
 
 def band_text(model: Model) -> str:
@@ -92,7 +140,7 @@ def row(obj: dict[str, Any], status: dict[str, Any] | None, now: float) -> tuple
     """One table row from a model object (and the stream's latest status, if any)."""
     try:
         model = Model.from_dict(obj)
-        poles, order, band = dominant_poles(model), str(model.order), band_text(model)
+        poles, order, band = dynamics(model), str(model.order), band_text(model)
     except (DataShapeError, KeyError, TypeError, ValueError):
         poles, order, band = "(unreadable model)", "-", "-"
     fit = obj.get("fit", {}).get("holdout_fit_pct")
@@ -109,7 +157,7 @@ def row(obj: dict[str, Any], status: dict[str, Any] | None, now: float) -> tuple
 
 def render(models: dict[str, dict], statuses: dict[str, dict], now: float, width: int | None = None) -> str:
     """The table (one header line, one line per actuator, sorted); when it is wider than ``width``
-    characters, two short lines per actuator instead (the second: poles and band, or why the model
+    characters, two short lines per actuator instead (the second: dynamics and band, or why the model
     is not to be used), each cut to ``width``."""
     rows = [COLUMNS] + [row(models[s], statuses.get(s), now) for s in sorted(models)]
     widths = [max(len(r[i]) for r in rows) for i in range(len(COLUMNS))]
@@ -120,7 +168,7 @@ def render(models: dict[str, dict], statuses: dict[str, dict], now: float, width
     for stream, (name, status, order, poles, band, fit, span, age, lost) in zip(sorted(models), rows[1:]):
         lines.append(f"{name}  {status}  order {order}  fit {fit} %  age {age} s  lost {lost}")
         message = models[stream].get("message") if status != "ok" else None
-        lines.append(f"  {message}" if message else f"  poles {poles} · band {band} · window {span} s")
+        lines.append(f"  {message}" if message else f"  {poles} · band {band} · window {span} s")
     return "\n".join(line if len(line) <= width else line[:width - 1] + "…" for line in lines)
 
 

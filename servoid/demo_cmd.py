@@ -3,9 +3,13 @@
 Starts, as separate processes the way a user would run them: the identification service
 (``servoid serve``, embedded zenoh hub on 127.0.0.1), a plant emulator (``servoid sim mavlink`` — a
 PX4-like quadrotor roll-rate loop — or ``servoid sim canbus`` + ``servoid sim canservo``, a DroneCAN
-servo) and its driver (``servoid drive mavlink`` / ``servoid drive can``). When the flight is over it
-asks the service for its models (zenoh ``get``), prints identified vs true poles and the
-frequency-response error per actuator, and leaves the rerun recording to open.
+servo) and its driver (``servoid drive mavlink`` / ``servoid drive can``). The service is given a
+``--config`` naming each emulated actuator's physical template (the quadrotor's roll-rate axis is an
+integrator behind a motor lag, ``integrator-lag``; the DroneCAN servo ``second-order``). When the
+flight is over and the service has identified every batch the driver sent (its stream status counts
+them against the driver's last link status), it asks the service for its models (zenoh ``get``),
+prints identified vs true poles, the frequency-response error, bandwidth and phase delay and the
+template's parameters beside the true ones per actuator, and leaves the rerun recording to open.
 
 ``--offline`` skips the processes: simulate the servo benchmark, identify it with the correlation
 method and with open-loop PO-MOESP, and show the closed-loop bias the method removes.
@@ -20,6 +24,7 @@ import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,12 +33,23 @@ import numpy as np
 
 from servoid.core.wire import MODEL_KEYS
 from servoid.core import Model, frequency_response_error, identify
+from servoid.core.errors import DataShapeError
+from servoid.core.model import Estimate
+from servoid.core.physical import fit_physical
 from servoid.core.trust import band_coverage
 from servoid.core.lti import pole_spreads
 from servoid.edge.cli import CommandParser, parse_command, usage_failure
 
 PROG = "servoid demo"
 SERVICE_START_TIMEOUT_S = 30.0
+#: The longest the service may take to identify what the driver sent after the flight [s]: every model
+#: fits its template (≈ 2 s for the roll axis's 20 s windows on 2 cores) while the emulator flies 20x
+#: faster than real time.
+CATCH_UP_TIMEOUT_S = 300.0
+#: Each emulated actuator's physical template (what the plant is: docs/contracts.md, mapping files).
+TEMPLATES = {("uav1", "roll"): "integrator-lag", ("bench", "servo3"): "second-order"}
+#: Re-identify every 5 s of vehicle time, not every 1 s: each model's template fit costs ≈ 2 s here.
+UPDATE_S = 5.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -149,6 +165,61 @@ def _wait_for_service(endpoint: str, service: subprocess.Popen, procs: _Processe
     raise RuntimeError("servoid serve did not come up")
 
 
+class _BusStatus:
+    """The drivers' link statuses and the service's stream statuses, as they go by (subscribed before the
+    flight): how many batches a driver sent, how many the service has taken."""
+
+    def __init__(self, session):
+        self.links: dict[str, dict] = {}
+        self.streams: dict[tuple[str, str], dict] = {}
+        self._lock = threading.Lock()
+        self._subscriber = session.declare_subscriber("servoid/**/status", self._take)
+
+    def _take(self, sample) -> None:
+        try:
+            obj = json.loads(sample.payload.to_bytes().decode())
+        except ValueError:
+            return
+        if not isinstance(obj, dict):
+            return
+        with self._lock:
+            if isinstance(obj.get("actuators"), dict) and "vehicle" in obj:  # servoid.link_status/1
+                self.links[str(obj["vehicle"])] = obj
+            elif "actuator" in obj and "batches" in obj:  # servoid.status/1
+                self.streams[(str(obj.get("vehicle")), str(obj["actuator"]))] = obj
+
+    def behind(self, vehicle: str) -> dict[str, tuple[int, int]]:
+        """Per actuator of ``vehicle``: (batches the service took, batches the driver sent), where it lags."""
+        with self._lock:
+            link = self.links.get(vehicle) or {}
+            out = {}
+            for actuator, counts in (link.get("actuators") or {}).items():
+                sent = int(counts.get("seq", 0))
+                status = self.streams.get((vehicle, actuator)) or {}
+                taken = int(status.get("batches", 0)) + int(status.get("queue_drops") or 0)
+                if taken < sent:
+                    out[actuator] = (taken, sent)
+            return out
+
+    def close(self) -> None:
+        self._subscriber.undeclare()
+
+
+def _wait_for_models(bus: _BusStatus, vehicles, t0: float) -> None:
+    """Until the service has taken every batch the drivers sent (or :data:`CATCH_UP_TIMEOUT_S`)."""
+    time.sleep(0.5)  # the driver's last link status, put before it exited, is on its way
+    deadline = time.monotonic() + CATCH_UP_TIMEOUT_S
+    behind = {v: bus.behind(v) for v in vehicles}
+    if any(behind.values()):
+        lag = ", ".join(f"{v}/{a} {t} of {n}" for v, acts in behind.items() for a, (t, n) in acts.items())
+        _print(t0, f"waiting for the service to identify what was sent (batches taken: {lag})")
+    while any(behind.values()) and time.monotonic() < deadline:
+        time.sleep(0.5)
+        behind = {v: bus.behind(v) for v in vehicles}
+    if any(behind.values()):
+        _print(t0, f"the service is still behind after {CATCH_UP_TIMEOUT_S:g} s; reporting its latest models")
+
+
 def _models(session) -> dict[str, tuple[Model, dict]]:
     """Latest model per model key, with its JSON object (window, vehicle, actuator)."""
     out = {}
@@ -165,6 +236,21 @@ def _models(session) -> dict[str, tuple[Model, dict]]:
 
 def _print(t0: float, text: str) -> None:
     print(f"[{time.monotonic() - t0:5.1f} s] {text}", flush=True)
+
+
+def _templates(args: DemoArgs) -> dict[tuple[str, str], str]:
+    """The templates of the actuators this run emulates."""
+    vehicles = {"mavlink": ("uav1",), "can": ("bench",), "both": ("uav1", "bench")}[args.source]
+    return {key: t for key, t in TEMPLATES.items() if key[0] in vehicles}
+
+
+def _service_config(args: DemoArgs, work: Path) -> Path:
+    """The service's ``--config``: the update period and each emulated actuator's template."""
+    path = work / "serve.toml"
+    tables = "".join(f'\n[[actuator]]\nvehicle = "{v}"\nname = "{a}"\ntemplate = "{t}"\n'
+                     for (v, a), t in _templates(args).items())
+    path.write_text(f"[serve]\nupdate_s = {UPDATE_S:g}\n{tables}")
+    return path
 
 
 def _truth_files(args: DemoArgs, work: Path) -> list[Path]:
@@ -269,7 +355,40 @@ def _report(models: dict[str, tuple[Model, dict]], truths: dict[str, Path]) -> i
             if band is not None:
                 print(f"  95 % band ±{band.width_db:.2f} dB / ±{band.width_deg:.1f}°: the true response lies inside it "
                       f"at {100 * band_coverage(band, truth):.0f} % of its frequencies")
+            print("\n".join(_meaning_lines(model, truth)))
     return status
+
+
+def _meaning_lines(model: Model, truth: Model) -> list[str]:
+    """Bandwidth and phase delay, then the template's parameters (95 % intervals) beside the true ones (the
+    template fitted to the true model)."""
+    lines = [f"  bandwidth (-3 dB{f' of s^{c.integrators} G' if c.integrators else ''}) "
+             f"{c.bandwidth_hz.describe()}, phase delay there {c.phase_delay_s.describe()}"
+             if np.isfinite(c.bandwidth_hz.value) else
+             f"  bandwidth: not found (no -3 dB point below Nyquist with {c.integrators} slow pole(s) taken as "
+             "integrators)"
+             for c in model.characteristics]
+    ph = model.physical
+    if ph is None:
+        return lines
+    fit = f"held-out fit {ph.holdout_fit_pct:.1f} %" if np.isfinite(ph.holdout_fit_pct) else "no held-out fit"
+    lines.append(f"  physical template {ph.template}: {ph.status} ({fit})"
+                 + (f" — {ph.message}" if ph.message else ""))
+    try:
+        true = fit_physical(truth, ph.template).values
+    except DataShapeError:  # the true model is not of this template's shape
+        true = {}
+    for name, est in ph.params.items():
+        known = true.get(name)
+        if known is not None and est.unit == "s" and abs(known) < 1e-6:  # the optimiser's 0 s
+            known = 0.0
+        if est.unit == "s" and abs(est.value) < 1e-6:  # a delay at its bound: 0 s, not 2e-9 ms
+            est = Estimate(0.0, est.lo, est.hi, est.unit, est.description)
+        mark = "" if known is None or not np.isfinite(est.lo) else (
+            "  (inside)" if est.lo - 1e-9 <= known <= est.hi + 1e-9 else "  (outside)")
+        shown = "" if known is None else f"   true {Estimate(known, unit=est.unit).describe()}{mark}"
+        lines.append(f"    {name:<6} {est.describe()}{shown}")
+    return lines
 
 
 def run_online(args: DemoArgs) -> int:
@@ -282,17 +401,21 @@ def run_online(args: DemoArgs) -> int:
         hub = f"tcp/127.0.0.1:{zport}"
         try:
             truth_args = [x for path in _truth_files(args, work) for x in ("--truth", str(path))]
+            config = _service_config(args, work)
             service = procs.start("serve", "serve", "--listen", hub, "--rrd", str(args.rrd.resolve()),
-                                  "--state-dir", str(work / "state"), *truth_args)
+                                  "--state-dir", str(work / "state"), "--config", str(config), *truth_args)
             session = _wait_for_service(hub, service, procs)
-            _print(t0, f"servoid serve listening on {hub}, recording to {args.rrd}")
+            bus = _BusStatus(session)
+            _print(t0, f"servoid serve listening on {hub}, recording to {args.rrd}; templates: "
+                       + ", ".join(f"{v}/{a} {t}" for (v, a), t in _templates(args).items()))
             truths = {}
             if args.source in ("mavlink", "both"):
                 truths.update(_run_mavlink(args, procs, work, hub, t0))
             if args.source in ("can", "both"):
                 truths.update(_run_can(args, procs, work, hub, t0))
-            time.sleep(1.0)
+            _wait_for_models(bus, truths, t0)
             models = _models(session)
+            bus.close()
             session.close()
             rc = procs.stop(service)
             _print(t0, f"service stopped (exit {rc}); {len(models)} model(s) served")

@@ -72,3 +72,29 @@ def test_duplicate_actuator_rejected():
     one = '[[actuator]]\nvehicle="uav1"\nname="roll"\nrate_hz=100\nr=["A.b"]\nu=["A.b"]\ny=["A.b"]\n'
     with pytest.raises(MappingError, match="mapped twice"):
         parse_mapping(one + one)
+
+
+ROLL = '[[actuator]]\nvehicle="uav1"\nname="roll"\nrate_hz=100\nr=["A.b"]\nu=["A.c"]\ny=["A.d"]\n'
+
+
+def test_the_services_template_keys_are_accepted_and_checked_here_too():
+    """One file for the driver (``--mapping``) and the service (``--config``): the driver ignores the
+    template and its fixed parameters but checks them as the service does (tests/service/
+    test_physical_service.py gives the same file to the service)."""
+    (roll,) = parse_mapping(ROLL + 'template = "integrator-lag"\nfixed = { delay = 0.0 }\n').actuators
+    assert (roll.vehicle, roll.name) == ("uav1", "roll")
+    parse_mapping(ROLL + 'template = "auto"\n')
+    parse_mapping(ROLL + 'fixed = { delay = 0 }\n')  # the service's [serve] template owns the name check
+
+
+@pytest.mark.parametrize("extra, match", [
+    ('template = "integrator"\n', "unknown template 'integrator'; choose from auto, "),
+    ('template = 3\n', "unknown template 3"),
+    ('template = "first-order"\nfixed = { zeta = 0.5 }\n', "template first-order has no parameter 'zeta'"),
+    ('template = "auto"\nfixed = { tau = 0.02 }\n', "template auto tries .*second-order has no parameter 'tau'"),
+    ('template = "first-order"\nfixed = { tau = "fast" }\n', "fixed must be a table of parameter = finite number"),
+    ('template = "first-order"\nfixed = 0.02\n', "fixed must be a table"),
+])
+def test_bad_templates_in_a_mapping_name_the_actuator(extra, match):
+    with pytest.raises(MappingError, match=f"m.toml: actuator 1 \\(uav1/roll\\): {match}"):
+        parse_mapping(ROLL + extra, "m.toml")

@@ -87,7 +87,10 @@ def test_serve_identifies_streams_across_processes_and_stops_cleanly(serve, clie
     watch = subprocess.run([sys.executable, "-m", "servoid.cli", "watch", "--zenoh-connect", svc.endpoint, "--once"],
                            capture_output=True, text=True, timeout=TIMEOUT_S)
     assert watch.returncode == 0, watch.stderr
-    assert "uav1/roll" in watch.stdout and "uav2/yaw" in watch.stdout and " Hz ζ" in watch.stdout
+    assert "uav1/roll" in watch.stdout and "uav2/yaw" in watch.stdout
+    # No template asked for: bandwidth and phase delay, with their 95 % intervals.
+    number = r"\d+(\.\d+)?±\d+(\.\d+)?"
+    assert re.search(rf"uav1/roll .* bw {number} Hz  phase delay {number} ms", watch.stdout), watch.stdout
 
     assert svc.stop(signal.SIGINT) == 0
     assert "stopped: 120 batches, 12 models, 1 decode errors, 0 queue drops" in svc.stdout

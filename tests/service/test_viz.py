@@ -18,7 +18,9 @@ from rerun.chunk import RrdReader  # noqa: E402  (after servoid.service.viz set 
 DESIGN_PATHS = ["signals/r", "signals/u", "signals/y", "model/poles", "model/poles/unit_circle",
                 "model/bode/magnitude_db", "model/bode/phase_deg", "model/bode/magnitude_db/band",
                 "model/bode/phase_deg/band", "model/singular_values", "model/fit",
-                "params/natural_frequency_hz", "params/damping", "params/time_constant_s"]
+                "params/natural_frequency_hz", "params/damping", "params/time_constant_s", "params/order",
+                "params/bandwidth_hz", "params/bandwidth_hz/band", "params/phase_delay_ms",
+                "params/phase_delay_ms/band"]
 
 
 def record(path, streams: dict[tuple[str, str], str], *, display_hz: float = 50.0, samples: int = 4000):
@@ -64,8 +66,12 @@ def test_recording_holds_the_design_entity_paths(recording):
     for part in DESIGN_PATHS:
         assert f"/uav1/roll/{part}" in paths, part
     # MIMO: the largest singular value as magnitude, and magnitude and phase of every channel pair.
-    mimo = [p.replace("bode/phase_deg", "bode/phase_deg/y2_u1") for p in DESIGN_PATHS if "magnitude_db" not in p]
+    mimo = [p.replace("bode/phase_deg", "bode/phase_deg/y2_u1") for p in DESIGN_PATHS
+            if "magnitude_db" not in p and "bandwidth_hz" not in p and "phase_delay_ms" not in p]
     mimo.append("model/bode/magnitude_db/y1_u2")
+    # Bandwidth and phase delay per diagonal pair, each with its interval.
+    mimo += [f"params/{q}/{pair}{band}" for q in ("bandwidth_hz", "phase_delay_ms") for pair in ("y1_u1", "y2_u2")
+             for band in ("", "/band")]
     for part in mimo:
         assert f"/uav2/pair/{part}" in paths, part
 
@@ -195,9 +201,12 @@ def test_the_layout_names_every_quantity_and_opens_on_the_latest_models(mixed_cl
         assert origins[f"{a}/model/singular_values"][1] == "2D" and "[dB" in origins[f"{a}/model/singular_values"][0]
         for name in ("r", "u", "y"):  # one plot per signal: u is not squashed beside a larger r
             assert origins[f"{a}/signals/{name}"][1] == "TimeSeries"
-        for p, unit in (("natural_frequency_hz", "[Hz]"), ("damping", "[-]"), ("time_constant_s", "[s]")):
-            assert unit in origins[f"{a}/params/{p}"][0]
+        assert origins[f"{a}/params/bandwidth_hz"] == ("bandwidth (−3 dB) [Hz]", "TimeSeries")
+        assert origins[f"{a}/params/phase_delay_ms"] == ("phase delay at the bandwidth [ms]", "TimeSeries")
         assert f"{a}/params/order" in origins
+        for p in ("natural_frequency_hz", "damping", "time_constant_s"):  # still recorded, no longer shown
+            assert f"{a}/params/{p}" not in origins
+        assert f"{a}/model/physical" not in origins  # no template asked for: no template views
     assert panels["/time_panel:timeline"] == "vehicle_time"
     assert panels["/time_panel:play_state"] == 3  # following: a finished file opens at its end
     assert panels["/blueprint_panel:state"] == panels["/selection_panel:state"] == 2  # collapsed
@@ -227,3 +236,83 @@ def test_the_dominant_pole_is_the_slowest_the_window_resolves():
     pole = viz.dominant_pole(model, window_s=20.0)
     assert pole.time_constant_s == pytest.approx(0.029, rel=1e-6) and pole.damping == pytest.approx(1.0)
     assert viz.dominant_pole(model, window_s=200.0).time_constant_s == pytest.approx(5.0, rel=1e-6)
+
+
+# --- a physical template: its parameters, their intervals and their status -----------------------
+@pytest.fixture(scope="module")
+def with_template(tmp_path_factory):
+    """The demo's roll-rate axis with ``integrator-lag``; a last model whose template fit is made
+    ``poor_fit`` (as the core says of a template the actuator is not) to show how that is drawn."""
+    from servoid.core.trust import IdentifyOptions
+    from servoid.sim import flight_plant
+
+    path = tmp_path_factory.mktemp("rrd") / "template.rrd"
+    spec = flight_plant("quad-roll-rate").spec
+    pipeline = Pipeline(PipelineConfig(window_s=10.0, update_s=10.0,
+                                       identification=IdentifyOptions(template="integrator-lag")))
+    rec = viz.open_service_recording(rrd=path, connect_url=None, recording_id="template")
+    recorder = viz.Recorder(rec, display_hz=20.0)
+    updates = []
+    data = simulate_closed_loop(spec, 5000, np.random.default_rng(2)).signals
+    for b in to_batches(data, "uav1", "roll", 500):
+        recorder.on_batch(b)
+        for update in pipeline.on_batch(b, now=0.0).models:
+            recorder.on_model(update)
+            updates.append(update)
+    last = updates[-1]
+    poor = dataclasses.replace(last.model.physical, status="poor_fit", message="the actuator is not this template")
+    late = dataclasses.replace(last, model=last.model.with_(physical=poor),
+                               window=dataclasses.replace(last.window, end=last.window.end + 10.0))
+    recorder.on_model(late)
+    recorder.close()
+    return path, [u.model for u in updates] + [late.model]
+
+
+def test_template_parameters_are_recorded_with_their_intervals_and_status(with_template):
+    path, models = with_template
+    assert [m.physical.status for m in models] == ["ok", "ok", "poor_fit"]
+    paths = chunks_by_path(path)
+    for name in ("gain", "tau", "delay"):
+        values = table(paths[f"/uav1/roll/params/{name}"])
+        band = table(paths[f"/uav1/roll/params/{name}/band"])
+        assert sorted(np.round(seconds(values), 6)) == [10.0, 20.0, 30.0]
+        scale = 1e3 if name != "gain" else 1.0  # seconds are drawn in ms
+        order = np.argsort(seconds(values))
+        got = [values["Scalars:scalars"].to_pylist()[i][0] for i in order]
+        est = [m.physical.params[name] for m in models]
+        np.testing.assert_allclose(got, [e.value * scale for e in est])
+        for (lo, hi), e in zip([band["Scalars:scalars"].to_pylist()[i] for i in np.argsort(seconds(band))], est):
+            assert lo <= e.value * scale <= hi and (lo, hi) == pytest.approx(viz.shown_interval(
+                e.value * scale, e.lo * scale, e.hi * scale, floor=1.0 if scale != 1 else 0.0))
+        # Each value carries its colour: the poor_fit model's is grey, the ok ones the model's.
+        colours = [values["SeriesLines:colors"].to_pylist()[i][0] for i in order]
+        assert colours[:2] == [colours[0]] * 2 and colours[0] != colours[2]
+        assert colours[2] == int.from_bytes(bytes([*viz.REJECTED_COLOUR, 255]), "big")
+    log = table(paths["/uav1/roll/model/physical"])
+    texts = [log["TextLog:text"].to_pylist()[i][0] for i in np.argsort(seconds(log))]
+    levels = [log["TextLog:level"].to_pylist()[i][0] for i in np.argsort(seconds(log))]
+    assert texts[0].startswith("integrator-lag ok: gain ") and " 1/s, tau " in texts[0] and " ms, delay " in texts[0]
+    assert texts[2].startswith("integrator-lag poor_fit: ")
+    assert texts[2].endswith("— the actuator is not this template")
+    assert levels == ["INFO", "INFO", "WARN"]
+
+
+def test_the_layout_shows_the_templates_free_parameters(with_template):
+    path, models = with_template
+    origins = {o: (v["name"], v["class"]) for o, v in blueprint_views(path).items() if o != "_panels"}
+    assert origins["/uav1/roll/params/gain"] == ("gain [1/s] (integrator-lag)", "TimeSeries")
+    assert origins["/uav1/roll/params/tau"] == ("tau [ms] (integrator-lag)", "TimeSeries")
+    assert origins["/uav1/roll/params/delay"] == ("delay [ms] (integrator-lag)", "TimeSeries")
+    assert origins["/uav1/roll/model/physical"][1] == "TextLog"
+    assert origins["/uav1/roll/params/bandwidth_hz"][0] == "bandwidth (−3 dB) [Hz]"
+    # A known (fixed) parameter is a constant: no plot of it.
+    fixed = dataclasses.replace(models[0].physical, fixed=("delay",))
+    assert [v.name for v in viz.param_views(models[0].with_(physical=fixed))] == ["gain", "tau"]
+
+
+def test_an_interval_is_drawn_within_a_decade_of_its_value():
+    """One wild replicate (a bandwidth interval of 7 decades) must not flatten every other model's plot."""
+    assert viz.shown_interval(5.0, 4.0, 6.0) == (4.0, 6.0)
+    assert viz.shown_interval(115.0, 7e-4, 1.8e7) == (11.5, 1150.0)
+    assert viz.shown_interval(20.0, -2e4, 2e4) == (-180.0, 220.0)
+    assert viz.shown_interval(0.0, 0.0, 2.5, floor=1.0) == (0.0, 2.5)  # a delay at 0 ms keeps its interval

@@ -6,7 +6,7 @@ import numpy as np
 
 from servoid.core.lti import from_continuous
 from servoid.core.model import Model
-from servoid.service.watch import dominant_poles, render
+from servoid.service.watch import dominant_poles, dynamics, render
 
 
 def servo_model(wn_hz: float = 8.0, zeta: float = 0.3) -> Model:
@@ -75,3 +75,41 @@ def test_an_80_column_terminal_gets_two_short_lines_per_actuator():
     assert lines[2].startswith("fleet-alpha-uav17/rudder  uncertain")
     assert lines[3].startswith("  the 95 % band is ±7.8 dB") and lines[3].endswith("…")  # why, cut to the width
     assert render(models, {}, now, width=400) == wide  # a wide terminal keeps the table
+
+
+# --- the numbers that matter: a template's delay, lag and gain, else bandwidth and phase delay ------
+def rate_axis(physical_status: str = "ok", fixed: tuple[str, ...] = ()) -> Model:
+    """A served rate axis as the service publishes it: characteristics, and an integrator-lag block."""
+    from servoid.core.model import Characteristics, Estimate, Physical
+
+    model = from_continuous([[0.0, 150.0], [0.0, -40.0]], [[0.0], [40.0]], [[1.0, 0.0]], [[0.0]], 0.004)
+    ch = Characteristics(Estimate(5.8, 4.6, 7.2, "Hz"), Estimate(0.021, 0.017, 0.025, "s"), 5.8, 1)
+    params = {"gain": Estimate(139.25, 126.2, 152.3, "1/s"), "tau": Estimate(0.0243, 0.0217, 0.0271, "s"),
+              "delay": Estimate(0.0075, 0.0062, 0.0088, "s") if "delay" not in fixed else Estimate(0.0, 0.0, 0.0, "s")}
+    ph = Physical("integrator-lag", physical_status, params, 45.0, fixed=fixed,
+                  message="" if physical_status == "ok" else "the actuator is not this template")
+    return model.with_(characteristics=(ch,), physical=ph)
+
+
+def test_a_template_shows_delay_lag_and_gain_with_their_intervals():
+    assert dynamics(rate_axis()) == "delay 7.5±1.3 ms  tau 24.3±2.7 ms  gain 139±13 /s"
+    assert dynamics(rate_axis(fixed=("delay",))) == "tau 24.3±2.7 ms  gain 139±13 /s"  # a known delay is not news
+    # A template the data reject is marked, never shown as if it were usable.
+    assert dynamics(rate_axis("poor_fit")) == ("(integrator-lag poor_fit) delay 7.5±1.3 ms  tau 24.3±2.7 ms  "
+                                               "gain 139±13 /s")
+
+
+def test_without_a_template_bandwidth_and_phase_delay_replace_the_integrators_pole():
+    """A rate axis integrates: its pole at z ≈ 1 said "unstable τ 2.1 s"; what it does is its bandwidth."""
+    axis = rate_axis().with_(physical=None)
+    assert dynamics(axis) == "bw 5.8±1.3 Hz  phase delay 21.0±4.0 ms"
+    from servoid.core.model import Physical
+
+    empty = axis.with_(physical=Physical("integrator-lag", "failed", {}, message="did not converge"))
+    assert dynamics(empty) == "(integrator-lag failed) bw 5.8±1.3 Hz  phase delay 21.0±4.0 ms"
+    assert dynamics(Model.failed("insufficient_data", "short", ts=0.004, n_u=1, n_y=1, method="corr")) == "-"
+    # A model of an older service (no characteristics) still shows its slowest poles.
+    assert dynamics(servo_model()) == "8 Hz ζ0.30"
+    obj = {**rate_axis().to_dict(vehicle="uav1", actuator="roll"), "identified_at": 10.0}
+    row = render({"uav1/roll": obj}, {}, 10.0).splitlines()
+    assert "DYNAMICS (± 95 %)" in row[0] and "delay 7.5±1.3 ms  tau 24.3±2.7 ms  gain 139±13 /s" in row[1]
