@@ -809,8 +809,8 @@ def _fit_status(t: Template, success: bool, holdout_pct: float, model_pct: float
                             f"template)")
     if inside_pct < 100 * MIN_INSIDE_BAND:
         return "poor_fit", (f"{t.name}'s response leaves the model's 95 % band (inside at {inside_pct:.0f} % of the "
-                            f"judged frequencies, needs {100 * MIN_INSIDE_BAND:.0f} %): the actuator is not this "
-                            f"template")
+                            f"frequencies where its gain is within 40 dB of its peak, needs "
+                            f"{100 * MIN_INSIDE_BAND:.0f} %): the actuator is not this template")
     if at_limit:
         units = {p.name: p.unit for p in t.parameters}
         return "uncertain", (f"{', '.join(at_limit)} at the edge of what the window resolves ("
@@ -838,10 +838,8 @@ def choose_template(estimates: Sequence[Physical]) -> Physical:
     pick = min(tied, key=lambda e: (len(e.params) - len(e.fixed), -e.holdout_fit_pct))
     others = ", ".join(_label(e) for e in estimates if e is not pick)
     status, message = pick.status, pick.message
-    if not usable:
+    if not usable:  # every template failed, fits poorly or sits at a limit: the pick keeps its own status
         reason = f"no template fits (held-out fit: {_label(pick)}, {others})"
-        if status == "ok":
-            status, message = "poor_fit", reason
     else:
         why = (f"the fewest parameters within {AUTO_TIE_POINTS:g} point of the best held-out fit" if len(tied) > 1
                else "the best held-out fit")
