@@ -552,12 +552,10 @@ def _verdict(model: Model, finding: Finding | None, unc: Band | None, failed: in
     return model
 
 
-def _physical(name: str, model: Model, res: Resampling, point: Correlations | None, selection: Selection,
-              f_low_hz: float, config: TrustConfig, fixed: dict[str, float] | None) -> Physical:
-    """A template (or ``auto``) on the window (docs/physical.md): started from a fit to the model's response
-    where the band says the data speak (frequencies the lag window resolves, gain within 40 dB of its peak,
-    each weighted by the inverse of the band's half-width there), fitted to the correlations the model was
-    fitted on; intervals from the replicates' correlations, held-out fit from the folds'."""
+def template_grid(model: Model, f_low_hz: float, config: TrustConfig = DEFAULT_TRUST):
+    """Frequencies and ``(magnitude, phase)`` weights of a template's start fit (docs/physical.md §2): the
+    band's frequencies the lag window resolves (``≥ f_low_hz``) where the gain is within 40 dB of its
+    peak, each weighted by the inverse of the band's half-width there."""
     unc = model.uncertainty
     freqs = frequency_grid_log(model.ts, config.frequencies) if unc is None else unc.freq_hz
     g = model.frequency_response(freqs)
@@ -565,11 +563,21 @@ def _physical(name: str, model: Model, res: Resampling, point: Correlations | No
     judged = (freqs >= f_low_hz) & (mag >= mag.max(axis=0, keepdims=True) - 40.0).all(axis=(1, 2))
     if judged.sum() < 4:
         judged = freqs >= f_low_hz
-    weights = None
-    if unc is not None:
-        half_mag = np.maximum((unc.mag_db_hi - unc.mag_db_lo) / 2 / 8.686, 0.01)
-        half_ph = np.maximum(np.radians(unc.phase_deg_hi - unc.phase_deg_lo) / 2, 0.01)
-        weights = (1.0 / half_mag[judged], 1.0 / half_ph[judged])
+    if unc is None:
+        return freqs[judged], None
+    half_mag = np.maximum((unc.mag_db_hi - unc.mag_db_lo) / 2 / 8.686, 0.01)
+    half_ph = np.maximum(np.radians(unc.phase_deg_hi - unc.phase_deg_lo) / 2, 0.01)
+    return freqs[judged], (1.0 / half_mag[judged], 1.0 / half_ph[judged])
+
+
+def _physical(name: str, model: Model, res: Resampling, point: Correlations | None, selection: Selection,
+              f_low_hz: float, config: TrustConfig, fixed: dict[str, float] | None) -> Physical:
+    """A template (or ``auto``) on the window (docs/physical.md): started from a fit to the model's response
+    where the band says the data speak (frequencies the lag window resolves, gain within 40 dB of its peak,
+    each weighted by the inverse of the band's half-width there), fitted to the correlations the model was
+    fitted on; intervals from the replicates' correlations, held-out fit from the folds'."""
+    unc = model.uncertainty
+    freqs, weights = template_grid(model, f_low_hz, config)
     tau0, tau1 = int(model.info["tau0"]), int(model.info["tau1"])
 
     def lags(corr: Correlations | None):
@@ -579,7 +587,7 @@ def _physical(name: str, model: Model, res: Resampling, point: Correlations | No
     folds = [lags(c) for c in selection.trains]
     names = AUTO_TEMPLATES if name == "auto" else (name,)
     estimates = [estimate_physical(t, model, window, replicates, folds, lambda ms: holdout_fit_pct(selection, ms),
-                                   freqs_hz=freqs[judged], f_low_hz=f_low_hz, weights=weights,
+                                   freqs_hz=freqs, f_low_hz=f_low_hz, weights=weights,
                                    inside=None if unc is None else (lambda m: band_coverage(unc, m)), fixed=fixed,
                                    level=config.level)
                  for t in names]
