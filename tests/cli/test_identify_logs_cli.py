@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
-DATA = ROOT.parent / "shared" / "data"
+DATA = ROOT / "tests" / "data" / "flight"
 ULOG, ULOG_MAPPING = DATA / "px4-sample.ulg", ROOT / "examples" / "px4-roll-ulog.toml"
 SMALL_ULOG, ULOG_V2_MAPPING = DATA / "px4-sample-small.ulg", ROOT / "examples" / "px4-roll-ulog-v2.toml"
 PLANE = DATA / "ardupilot-plane-fragment.bin"

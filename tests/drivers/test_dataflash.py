@@ -34,7 +34,7 @@ from servoid.sim.emulators.mavlink import EmulatorConfig, run_emulator
 from servoid.sim.emulators.mavlink import main as emulator_main
 
 ROOT = Path(__file__).resolve().parents[2]
-PLANE = ROOT.parent / "shared" / "data" / "ardupilot-plane-fragment.bin"
+PLANE = ROOT / "tests" / "data" / "flight" / "ardupilot-plane-fragment.bin"
 FLIGHT_S = 30
 TICKS = FLIGHT_S * 250
 
@@ -235,7 +235,7 @@ def test_truncated_logs_read_up_to_the_cut(flight, tmp_path):
 ], ids=["empty", "text", "bytes", "ulog"])
 def test_files_that_are_not_dataflash_logs_are_one_line_errors(flight, tmp_path, capsys, content, needle):
     if content == "ULOG":
-        content = (ROOT.parent / "shared" / "data" / "px4-sample-small.ulg").read_bytes()
+        content = (ROOT / "tests" / "data" / "flight" / "px4-sample-small.ulg").read_bytes()
     path = _write(tmp_path / "flight.bin", content)
     with pytest.raises(DataflashError, match="flight.bin"):
         read_dataflash_batches(path, load_mapping(flight["bin_mapping"]))

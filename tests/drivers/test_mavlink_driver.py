@@ -57,7 +57,7 @@ LIVE_DURATION_S = 30.0
 #: the bound leaves 1.8x margin on the worst seed.
 FRE_TOLERANCE = 0.1
 ROOT = Path(__file__).resolve().parents[2]
-FLIGHT = ROOT.parent / "shared" / "data" / "px4-auav-x21-flight.tlog"
+FLIGHT = ROOT / "tests" / "data" / "flight" / "px4-auav-x21-flight.tlog"
 FLIGHT_MAPPING = ROOT / "examples" / "px4-roll.toml"
 
 

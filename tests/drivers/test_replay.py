@@ -24,7 +24,7 @@ from servoid.drivers.files.tlog import read_tlog
 pytestmark = pytest.mark.bus
 
 ROOT = Path(__file__).resolve().parents[2]
-FLIGHT = ROOT.parent / "shared" / "data" / "px4-auav-x21-flight.tlog"
+FLIGHT = ROOT / "tests" / "data" / "flight" / "px4-auav-x21-flight.tlog"
 FLIGHT_MAPPING = ROOT / "examples" / "px4-roll.toml"
 
 

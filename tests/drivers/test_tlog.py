@@ -23,7 +23,7 @@ from servoid.edge.mavlink import mavlink
 from servoid.edge.tlog import tlog_record
 
 ROOT = Path(__file__).resolve().parents[2]
-FLIGHT = ROOT.parent / "shared" / "data" / "px4-auav-x21-flight.tlog"
+FLIGHT = ROOT / "tests" / "data" / "flight" / "px4-auav-x21-flight.tlog"
 FLIGHT_MAPPING = ROOT / "examples" / "px4-roll.toml"
 UNIX0_US = 1_700_000_000_000_000
 MAPPING = """

@@ -32,7 +32,7 @@ from servoid.drivers.stream import batches_to_arrays
 from servoid.edge.ulog import read_ulog
 
 ROOT = Path(__file__).resolve().parents[2]
-DATA = ROOT.parent / "shared" / "data"
+DATA = ROOT / "tests" / "data" / "flight"
 FLIGHT_ULOG = DATA / "px4-sample.ulg"
 SMALL_ULOG = DATA / "px4-sample-small.ulg"
 FLIGHT_TLOG = DATA / "px4-auav-x21-flight.tlog"

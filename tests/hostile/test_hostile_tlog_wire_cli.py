@@ -18,7 +18,7 @@ from servoid.core.wire import HEADER, DecodeError, SampleBatch
 from servoid.drivers.files.tlog import TlogError, TlogScan, load_tlog_signals, read_records
 
 ROOT = Path(__file__).resolve().parents[2]
-FLIGHT = ROOT.parent / "shared" / "data" / "px4-auav-x21-flight.tlog"
+FLIGHT = ROOT / "tests" / "data" / "flight" / "px4-auav-x21-flight.tlog"
 MAPPING = ROOT / "examples" / "px4-roll.toml"
 FUZZ = settings(derandomize=True, database=None, deadline=None, max_examples=150)
 #: A prefix of the real flight (whole records) keeps one example well under a second.
