@@ -156,10 +156,7 @@ class Estimate:
     def describe(self) -> str:
         """``7.5 [6.2, 8.8] ms``: seconds under 1 s in ms, the interval when there is one."""
         scale, unit = (1e3, "ms") if self.unit == "s" and abs(self.value) < 1 else (1.0, self.unit)
-        span = max(abs(self.lo), abs(self.hi)) if math.isfinite(self.lo) and math.isfinite(self.hi) else 0.0
-        tiny = abs(self.value) < 1e-6 * span or (self.unit == "s" and abs(self.value) < 1e-9)
-        value = 0.0 if tiny else self.value  # a delay at its bound 0, not 6e-13
-        text = f"{value * scale:.3g}"
+        text = f"{self.value * scale:.3g}"
         if math.isfinite(self.lo) and math.isfinite(self.hi):
             text += f" [{self.lo * scale:.3g}, {self.hi * scale:.3g}]"
         return text if unit in ("", "-") else f"{text} {unit}"

@@ -46,6 +46,7 @@ from servoid.core.correlation import Correlations, combine_correlations, correla
 from servoid.core.errors import DataShapeError
 from servoid.core.lti import frequency_grid, pole_summary
 from servoid.core.model import Characteristics, Estimate, Model, Physical
+from servoid.core.resample import jackknife
 from servoid.core.signals import Signals
 from servoid.core.subspace import CorrConfig, causal_matmul, identify_correlations, observability_powers
 
@@ -220,7 +221,7 @@ TEMPLATES: dict[str, Template] = {
         (Parameter("gain", "-", 1.0, positive=False, description="static gain [output unit per input unit]"),
          Parameter("tau", "s", 0.05, description="time constant (bandwidth 1/(2 pi tau) Hz)"),
          _DELAY),
-        _first_order, guess=_first_order_guess, bounds=lambda v: {"delay": (0.0, math.inf)},
+        _first_order, guess=_first_order_guess,
         starts=({"tau": 0.3}, {"tau": 3.0})),
     "second-order": Template(
         "second-order", "second-order servo gain wn^2/(s^2 + 2 zeta wn s + wn^2) e^{-s delay}",
@@ -228,15 +229,14 @@ TEMPLATES: dict[str, Template] = {
          Parameter("wn_hz", "Hz", 5.0, description="natural frequency"),
          Parameter("zeta", "-", 0.5, description="damping ratio"),
          _DELAY),
-        _second_order, guess=_second_order_guess,
-        bounds=lambda v: {"delay": (0.0, math.inf)}),
+        _second_order, guess=_second_order_guess),
     "integrator-lag": Template(
         "integrator-lag", "integrator with a first-order lag and input delay gain/(s (tau s + 1)) e^{-s delay} "
         "(rate axis: torque lag, then the airframe integrates)",
         (Parameter("gain", "1/s", 1.0, positive=False, description="integrator gain [output rate per input unit]"),
          Parameter("tau", "s", 0.05, description="time constant of the lag"),
          _DELAY),
-        _integrator_lag, guess=_integrator_lag_guess, bounds=lambda v: {"delay": (0.0, math.inf)},
+        _integrator_lag, guess=_integrator_lag_guess,
         starts=({"tau": 0.1}, {"tau": 10.0})),
     "induction-motor": Template(
         "induction-motor", "induction motor stator voltage -> stator current (She & Zhao 2018 eq. 34-36)",
@@ -263,16 +263,23 @@ def template(name: str | Template) -> Template:
         raise DataShapeError(f"unknown template {name!r}; choose from {', '.join(TEMPLATES)}") from None
 
 
-def check_template(name: str, fixed: dict[str, float] | None = None) -> Template:
-    """The template, with ``fixed`` checked against its parameters (a ``DataShapeError`` naming the problem)."""
-    t = template(name)
-    names = [p.name for p in t.parameters]
+def check_template(name: str, fixed: dict[str, float] | None = None) -> tuple[Template, ...]:
+    """The templates ``name`` stands for (``"auto"``: :data:`AUTO_TEMPLATES`), with ``fixed`` checked
+    against the parameters of each: a ``DataShapeError`` naming the problem. The one check of a template
+    name and its known parameters (CLI, service config, mapping files, :func:`identify_window`)."""
+    if not isinstance(name, str) or not (name == "auto" or name in TEMPLATES):
+        raise DataShapeError(f"unknown template {repr(name)[:60]}; choose from auto, {', '.join(TEMPLATES)} "
+                             "(servoid templates lists them)")
+    out = tuple(template(n) for n in (AUTO_TEMPLATES if name == "auto" else (name,)))
     for k, v in (fixed or {}).items():
-        if k not in names:
-            raise DataShapeError(f"template {t.name} has no parameter {k!r}; its parameters: {', '.join(names)}")
         if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
-            raise DataShapeError(f"fixed {k} must be a finite number, got {v!r}")
-    return t
+            raise DataShapeError(f"fixed {str(k)[:60]} must be a finite number, got {repr(v)[:60]}")
+        for t in out:
+            if k not in t.names:
+                tries = f"template auto tries {', '.join(AUTO_TEMPLATES)}: " if name == "auto" else ""
+                raise DataShapeError(f"{tries}template {t.name} has no parameter {repr(k)[:60]}; its parameters: "
+                                     f"{', '.join(t.names)}")
+    return out
 
 
 # --- exact sampled response ----------------------------------------------------------------------
@@ -506,11 +513,7 @@ def _solve(t: Template, values: dict, free: list[Parameter], residual: Callable[
     # Positive parameters stay within 1e±6 of their initial value (keeps the exponentials finite).
     bounds = {p.name: (abs(values[p.name]) * 1e-6, abs(values[p.name]) * 1e6) if p.positive
               else (-math.inf, math.inf) for p in free}
-    if t.bounds is not None:
-        for k, (b_lo, b_hi) in t.bounds(values).items():
-            if k in bounds:
-                bounds[k] = (max(bounds[k][0], b_lo), min(bounds[k][1], b_hi))
-    for k, (b_lo, b_hi) in limits.items():
+    for k, (b_lo, b_hi) in [*(t.bounds(values).items() if t.bounds else ()), *limits.items()]:
         if k in bounds:
             bounds[k] = (max(bounds[k][0], b_lo), min(bounds[k][1], b_hi))
     lo = np.array([(math.log(bounds[p.name][0]) if bounds[p.name][0] > 0 else -math.inf) if p.positive
@@ -555,7 +558,12 @@ def _solve(t: Template, values: dict, free: list[Parameter], residual: Callable[
         messages.append(sol.message)
     if best is None:
         return values, None, "; ".join(messages)
-    return from_theta(best.x), bool(best.success), "" if best.success else str(best.message)
+    # The solver starts strictly inside the bounds and stops a hair short of an active one: a delay at 0
+    # comes back as 1e-9 s. Put an estimate that close to a bound on it.
+    with np.errstate(invalid="ignore"):
+        x = np.where(np.isfinite(lo) & (np.abs(best.x - lo) <= 1e-6 * np.maximum(1.0, np.abs(lo))), lo, best.x)
+        x = np.where(np.isfinite(hi) & (np.abs(x - hi) <= 1e-6 * np.maximum(1.0, np.abs(hi))), hi, x)
+    return from_theta(x), bool(best.success), "" if best.success else str(best.message)
 
 
 def correlation_residual(model: Model, r_ur: np.ndarray, r_yr: np.ndarray) -> np.ndarray:
@@ -693,9 +701,8 @@ def _interval(center: float, reps: np.ndarray, positive: bool, level: float) -> 
     k = len(reps)
     if k < 3 or not np.isfinite(center) or (positive and center <= 0):
         return float("nan"), float("nan")
-    x = np.log(reps) if positive else reps
-    se = math.sqrt((k - 1) / k * float(np.sum((x - x.mean()) ** 2)))
-    q = float(scipy.stats.t.ppf(0.5 + level / 2, k - 1)) * se
+    _, se = jackknife(np.log(reps) if positive else reps)
+    q = float(scipy.stats.t.ppf(0.5 + level / 2, k - 1)) * float(se)
     if positive:
         return center * math.exp(-q), center * math.exp(q)
     return center - q, center + q

@@ -116,21 +116,13 @@ def _check_physical(name, fixed) -> None:
         if fixed:
             raise DataShapeError("fixed parameters need a template")
         return
-    if not isinstance(name, str):
-        raise DataShapeError(f"template must be a name or 'auto', got {name!r}")
     if not isinstance(fixed, tuple) or not all(isinstance(p, tuple) and len(p) == 2 and isinstance(p[0], str)
                                                for p in fixed):
         raise DataShapeError(f"fixed_params must be ((name, value), ...), got {fixed!r}")
     names = [k for k, _ in fixed]
     if len(set(names)) != len(names):
         raise DataShapeError(f"fixed parameters named twice: {', '.join(sorted(names))}")
-    for t in AUTO_TEMPLATES if name == "auto" else (name,):
-        try:
-            check_template(t, dict(fixed))
-        except DataShapeError as exc:
-            if name != "auto":
-                raise
-            raise DataShapeError(f"template auto tries {', '.join(AUTO_TEMPLATES)}: {exc}") from None
+    check_template(name, dict(fixed))
 
 
 def window_length(horizon: int, n_r: int, n_u: int, n_y: int) -> int:
@@ -375,6 +367,12 @@ def replicate_fits(res: Resampling, horizon: int, order: int, estimate_d: bool) 
         return None
 
 
+def _judged(freqs: np.ndarray, mag_db: np.ndarray, f_low_hz: float) -> np.ndarray:
+    """Where a band is judged, per entry ``(F, n_y, n_u)``: the gain within 40 dB of its peak, at frequencies
+    the lag window spans a period of (``≥ f_low_hz``)."""
+    return (mag_db >= np.nanmax(mag_db, axis=0, keepdims=True) - 40.0) & (freqs >= f_low_hz)[:, None, None]
+
+
 def band(res: Resampling, fit: Fit, horizon: int, estimate_d: bool, ts: float,
          config: TrustConfig = DEFAULT_TRUST, alternatives=(), fits: Fit | None = None) -> tuple[Band | None, int]:
     """The simultaneous band of ``fit`` (a stack of one) from delete-one-group refits (step 5; ``fits``, or
@@ -410,9 +408,7 @@ def band(res: Resampling, fit: Fit, horizon: int, estimate_d: bool, ts: float,
         lo_p, hi_p = np.fmin(lo_p, dp), np.fmax(hi_p, dp)
     lo_p, hi_p = np.maximum(lo_p, -180.0), np.minimum(hi_p, 180.0)
     half_m, half_p = (hi_m - lo_m) / 2, (hi_p - lo_p) / 2
-    # Judged: where the gain is within 40 dB of its peak, at frequencies the lag window spans a period of.
-    seen = freqs >= 1.0 / ((horizon + proj_columns(res, horizon)) * ts)
-    judged = (mag0 >= np.nanmax(mag0, axis=0, keepdims=True) - 40.0) & seen[:, None, None]
+    judged = _judged(freqs, mag0, 1.0 / ((horizon + proj_columns(res, horizon)) * ts))
     poles = []
     for i in keep:
         pi = _poles(fits.a[i])
@@ -449,7 +445,7 @@ def identify_window(window: WindowSums, *, order: int | str = "auto", horizon: i
     phase delay); ``template`` (a name of :data:`servoid.core.physical.TEMPLATES` or ``"auto"``) adds its
     ``physical`` block, ``fixed_params`` holding known parameters (docs/physical.md).
     """
-    if template is not None and template != "auto":
+    if template is not None:
         check_template(template, fixed_params)
     model = _identify_window(window, order=order, horizon=horizon, estimate_d=estimate_d, config=config,
                              structure=structure, point=point, template=template, fixed_params=fixed_params)
@@ -558,9 +554,8 @@ def template_grid(model: Model, f_low_hz: float, config: TrustConfig = DEFAULT_T
     peak, each weighted by the inverse of the band's half-width there."""
     unc = model.uncertainty
     freqs = frequency_grid_log(model.ts, config.frequencies) if unc is None else unc.freq_hz
-    g = model.frequency_response(freqs)
-    mag = 20 * np.log10(np.maximum(np.abs(g), 1e-300))
-    judged = (freqs >= f_low_hz) & (mag >= mag.max(axis=0, keepdims=True) - 40.0).all(axis=(1, 2))
+    mag = 20 * np.log10(np.maximum(np.abs(model.frequency_response(freqs)), 1e-300))
+    judged = _judged(freqs, mag, f_low_hz).all(axis=(1, 2))
     if judged.sum() < 4:
         judged = freqs >= f_low_hz
     if unc is None:

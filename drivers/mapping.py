@@ -30,8 +30,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from servoid.core.errors import DataShapeError
-from servoid.core.physical import TEMPLATES
-from servoid.core.trust import IdentifyOptions
+from servoid.core.physical import check_template
 from servoid.core.wire import MIN_RATE_HZ, SampleBatch, check_name
 from servoid.edge.documents import DocumentError, loads_toml, read_text
 
@@ -197,17 +196,15 @@ SERVICE_KEYS = ("template", "fixed")
 
 def _check_service_keys(table: dict, where: str) -> None:
     template, fixed = table.get("template"), table.get("fixed", {})
-    if "template" in table and (not isinstance(template, str) or template not in ("auto", *TEMPLATES)):
-        raise MappingError(f"{where}: unknown template {_shown(template)}; choose from auto, {', '.join(TEMPLATES)}")
     if not isinstance(fixed, dict) or not all(
             isinstance(k, str) and len(k) <= 64 and not isinstance(v, bool) and isinstance(v, (int, float))
             and _finite_float(v) for k, v in fixed.items()):
         raise MappingError(f"{where}: fixed must be a table of parameter = finite number, e.g. {{ delay = 0.0 }}, "
                            f"got {_shown(fixed)}")
-    if template is None:  # fixed alone names parameters of the service's template, checked there
+    if "template" not in table:  # fixed alone names parameters of the service's template, checked there
         return
     try:
-        IdentifyOptions(template=template, fixed_params=tuple((k, float(v)) for k, v in fixed.items()))
+        check_template(template, fixed)
     except DataShapeError as exc:
         raise MappingError(f"{where}: {exc}") from None
 

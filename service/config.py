@@ -39,7 +39,7 @@ from typing import Any
 
 from servoid.core.errors import DataShapeError, UsageError
 from servoid.core.model import Model
-from servoid.core.physical import TEMPLATES
+from servoid.core.physical import check_template
 from servoid.core.trust import IdentifyOptions
 from servoid.core.wire import SAMPLES_KEYS, check_name
 from servoid.edge.cli import CommandParser
@@ -149,9 +149,10 @@ def _short(value: Any, limit: int = 60) -> str:
 def _template(value: Any) -> str | None:
     if value is None:
         return None
-    if not isinstance(value, str) or not (value == "auto" or value in TEMPLATES):
-        raise ConfigError(f"unknown template {_short(value)}; choose from auto, {', '.join(TEMPLATES)} "
-                          "(servoid templates lists them)")
+    try:
+        check_template(value)
+    except DataShapeError as exc:
+        raise ConfigError(str(exc)) from None
     return value
 
 

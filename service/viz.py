@@ -329,9 +329,9 @@ def physical_text(model: Model) -> str:
     status and why."""
     ph = model.physical
 
-    def shown(est: Estimate, interval: bool = True) -> str:  # a delay at its bound reads 0 ms, not 2.25e-09 ms
-        value = 0.0 if est.unit == "s" and abs(est.value) < 1e-6 else est.value
-        return Estimate(value, est.lo if interval else math.nan, est.hi if interval else math.nan, est.unit).describe()
+    def shown(est: Estimate, interval: bool = True) -> str:
+        return Estimate(est.value, est.lo if interval else math.nan, est.hi if interval else math.nan,
+                        est.unit).describe()
 
     params = ", ".join(f"{name} {shown(est, False)} (fixed)" if name in ph.fixed else f"{name} {shown(est)}"
                        for name, est in ph.params.items())

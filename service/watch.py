@@ -90,8 +90,6 @@ def plus_minus(est: Estimate) -> str:
     scale, unit = (1e3, "ms") if est.unit == "s" and abs(est.value) < 1 else (1.0, est.unit)
     unit = {"-": "", "1/s": "/s"}.get(unit, unit)
     value, half = est.value * scale, est.plus_minus() * scale
-    if est.unit == "s" and abs(est.value) < 1e-6:  # a delay at its bound: 0, not 2.25e-09 ms
-        value = 0.0
     if not math.isfinite(half) or half <= 0:
         text = f"{value:.3g}"
     elif half >= 1000:  # not resolved: no digit of it means anything

@@ -380,10 +380,6 @@ def _meaning_lines(model: Model, truth: Model) -> list[str]:
         true = {}
     for name, est in ph.params.items():
         known = true.get(name)
-        if known is not None and est.unit == "s" and abs(known) < 1e-6:  # the optimiser's 0 s
-            known = 0.0
-        if est.unit == "s" and abs(est.value) < 1e-6:  # a delay at its bound: 0 s, not 2e-9 ms
-            est = Estimate(0.0, est.lo, est.hi, est.unit, est.description)
         mark = "" if known is None or not np.isfinite(est.lo) else (
             "  (inside)" if est.lo - 1e-9 <= known <= est.hi + 1e-9 else "  (outside)")
         shown = "" if known is None else f"   true {Estimate(known, unit=est.unit).describe()}{mark}"

@@ -19,7 +19,7 @@ from servoid.core.identify import correlation_fit
 from servoid.core.lti import pole_distance, pole_spreads
 from servoid.core.errors import UsageError
 from servoid.core.model import Model, model_json
-from servoid.core.physical import TEMPLATES, check_template
+from servoid.core.physical import check_template
 from servoid.core.trust import band_coverage
 
 from servoid.edge.cli import CommandParser, parse_command, usage_failure
@@ -64,9 +64,10 @@ def _window(text: str) -> tuple[float, float]:
 
 
 def _template(text: str) -> str:
-    if text != "auto" and text not in TEMPLATES:
-        raise argparse.ArgumentTypeError(f"unknown template {text!r}; choose from auto, {', '.join(TEMPLATES)} "
-                                         "(servoid templates lists them)")
+    try:
+        check_template(text)
+    except DataShapeError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
     return text
 
 
@@ -145,11 +146,11 @@ class IdentifyArgs:
         if isinstance(a, int):
             return a
         try:
-            if a.fix and a.template in (None, "auto"):
+            if a.fix and a.template is None:
                 raise UsageError("--fix needs --template NAME (the parameters are the template's)")
             if a.template is not None and a.method != "corr":
                 raise UsageError("--template needs --method corr")
-            if a.template not in (None, "auto"):
+            if a.template is not None:
                 check_template(a.template, dict(a.fix))
         except (UsageError, DataShapeError) as exc:
             return usage_failure(PROG, exc)
