@@ -60,6 +60,8 @@ class TrustConfig:
         better than predicting zero; held-out blocks carry their own noise, so even the true model
         scores well below 100 % on short records);
     check_feedback : run the exogeneity test (off only when ``r`` is known to be exogenous).
+    track_fraction : a tracked estimate (:func:`track`) must stay within this fraction of the judged
+        band's half-width of the judged response, at every judged frequency.
     """
 
     horizons: tuple[int, ...] = HORIZONS
@@ -73,6 +75,7 @@ class TrustConfig:
     min_holdout_fit_pct: float = 0.0
     check_feedback: bool = True
     frequencies: int = 60
+    track_fraction: float = 0.5
 
 
 DEFAULT_TRUST = TrustConfig()
@@ -523,6 +526,44 @@ def _identify_window(window: WindowSums, *, order: int | str = "auto", horizon: 
     if template is not None:
         meaning["physical"] = _physical(template, model, res, point, selection, f_low, config, fixed_params)
     return replace(model, **meaning)
+
+
+def track(window: WindowSums, judged: Model, *, estimate_d: bool = False, point: Correlations | None = None,
+          config: TrustConfig = DEFAULT_TRUST) -> Model | None:
+    """A cheap update between two judgements (docs/trust.md, "Tracking"): the point fit at ``judged``'s
+    structure on ``window`` (step 4 alone), kept when its frequency response stays within
+    ``config.track_fraction`` of ``judged``'s simultaneous band around the judged response, at every
+    judged frequency; ``None`` when it does not, or ``judged`` is not an ``ok``
+    model with a band (the caller then judges the window afresh).
+
+    The kept model carries ``judged``'s band, held-out fit, characteristics and physical block (what the
+    replicates said then): inside the band, the new estimate is one the judged data could not tell
+    from the judged one. A change that matters (a plant that moved, a sensor that died) moves the
+    estimate out of the band and so is judged at once.
+    """
+    unc, structure = judged.uncertainty, judged.structure
+    if not judged.ok or unc is None or structure is None:
+        return None
+    f, n = structure.horizon, structure.order
+    corr = window.correlations() if point is None else point
+    proj = project(corr, f)
+    if no_dynamics(proj):
+        return None
+    fit = fit_order(proj, n, estimate_d)
+    if fit is None or not fit.valid[0]:
+        return None
+    mag, ph = _mag_phase(_response(fit, window.ts, unc.freq_hz)[0])
+    judged_at = _judged(unc.freq_hz, unc.mag_db, 1.0 / ((f + proj.columns) * window.ts))
+    k = config.track_fraction
+    dmag, dph = mag - unc.mag_db, _wrap(ph - unc.phase_deg)
+    inside = ((dmag >= k * (unc.mag_db_lo - unc.mag_db)) & (dmag <= k * (unc.mag_db_hi - unc.mag_db))
+              & (dph >= k * (unc.phase_deg_lo - unc.phase_deg)) & (dph <= k * (unc.phase_deg_hi - unc.phase_deg)))
+    if not inside[judged_at].all():
+        return None
+    return replace(judged, a=fit.a[0], b=fit.b[0], c=fit.c[0], d=fit.d[0], singular_values=proj.singular_values[0],
+                   order_selection="tracked", structure=replace(structure, selection="tracked"),
+                   fit={**judged.fit, "correlation_fit_pct": float(fit.fit_pct[0])},
+                   info={**judged.info, "samples": corr.samples, "segments": corr.segments})
 
 
 def _verdict(model: Model, finding: Finding | None, unc: Band | None, failed: int, replicates: int,

@@ -74,6 +74,27 @@ def check_name(name: str, what: str) -> str:
     return name
 
 
+#: Characters a name may end with, in the order shards take them (:func:`shard_keys`).
+NAME_CHARACTERS = "0123456789abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ_-"
+
+
+def shard_of(vehicle: str, shards: int) -> int:
+    """The shard (of ``shards``) that serves ``vehicle``: by the last character of its name, so that
+    ``uav1 … uav40`` spread evenly and a vehicle's actuators stay together."""
+    return NAME_CHARACTERS.index(vehicle[-1]) % shards
+
+
+def shard_keys(shard: int, shards: int) -> tuple[str, ...]:
+    """The sample key expressions of shard ``shard`` of ``shards`` (docs/contracts.md, "Shards"):
+    ``servoid/$*<c>/*/samples`` for every last character ``c`` of a vehicle name it serves. Shards
+    share the key space through zenoh alone: each subscribes to its own expressions."""
+    if not (isinstance(shards, int) and 1 <= shards <= len(NAME_CHARACTERS) and 0 <= shard < shards):
+        raise DataShapeError(f"shard must be k/n with 0 <= k < n <= {len(NAME_CHARACTERS)}, got {shard}/{shards}")
+    if shards == 1:
+        return (SAMPLES_KEYS,)
+    return tuple(f"servoid/$*{c}/*/samples" for i, c in enumerate(NAME_CHARACTERS) if i % shards == shard)
+
+
 def samples_key(vehicle: str, actuator: str) -> str:
     return f"servoid/{check_name(vehicle, 'vehicle')}/{check_name(actuator, 'actuator')}/samples"
 

@@ -33,14 +33,15 @@ import zenoh
 
 from servoid.core.errors import DataShapeError, UsageError
 from servoid.core.model import model_json
-from servoid.core.wire import (MODEL_KEYS, DecodeError, SampleBatch, StreamStatus, liveliness_key, model_key,
-                               parse_stream_key, samples_key, status_key)
+from servoid.core.wire import (MODEL_KEYS, SAMPLES_KEYS, DecodeError, SampleBatch, StreamStatus, liveliness_key,
+                               model_key, parse_stream_key, samples_key, status_key)
 from servoid.edge.bus import endpoints, make_config
 from servoid.edge.cli import silence_broken_stdout, stop_on_signals, usage_failure
 
 from servoid.service.config import ServeConfig, from_args
 from servoid.service.pipeline import ModelUpdate, Pipeline
 from servoid.service.state import ModelStore, StateError
+from servoid.service.workers import run_workers
 
 log = logging.getLogger(__name__)
 
@@ -175,6 +176,9 @@ class Service:
     def __init__(self, config: ServeConfig, *, out: TextIO = sys.stdout, err: TextIO = sys.stderr):
         self.config = config
         self.out, self.err = out, err
+        # A shard subscribes to its own expressions; a --keys narrower than everything then filters them.
+        self._keys = None if config.shard is None or config.keys in ("servoid/**", SAMPLES_KEYS) else zenoh.KeyExpr(
+            config.keys)
         self.pipeline = Pipeline(config.pipeline)
         self._queue = _BatchQueue(config.queue_size, config.queue_bytes)
         self.rejections = _BoundedCounter()  # by (kind, vehicle/actuator): oversized payloads, limits
@@ -212,12 +216,13 @@ class Service:
 
     def _start(self) -> None:
         cfg = self.config
-        zconf = make_config(mode="peer", listen=cfg.listen, connect=cfg.connect, config_file=cfg.zenoh_config)
+        zconf = make_config(mode=cfg.zenoh_mode, listen=cfg.listen, connect=cfg.connect, config_file=cfg.zenoh_config)
         self._open_state()
         self._open_recording()  # before the subscriber: the first batches are recorded too
         self.session = s = zenoh.open(zconf)
         self._declared = [
-            s.declare_subscriber(cfg.keys, self._on_sample, allowed_origin=zenoh.Locality.REMOTE),
+            *(s.declare_subscriber(keys, self._on_sample, allowed_origin=zenoh.Locality.REMOTE)
+              for keys in cfg.subscriptions),
             s.declare_queryable(MODEL_KEYS, self._on_query, complete=False),
             s.liveliness().declare_token(liveliness_key("service", cfg.service_id)),
         ]
@@ -225,7 +230,8 @@ class Service:
         listening, connecting = endpoints(zconf, "listen"), endpoints(zconf, "connect")
         self._say(f"zenoh {mode} listening on {', '.join(listening) or 'nothing'}"
                   + (f", connecting to {', '.join(connecting)}" if connecting else "") + " (multicast scouting off)")
-        self._say(f"samples from {cfg.keys} (…/samples); models on servoid/<vehicle>/<actuator>/model "
+        shard = "" if cfg.shard is None else f", shard {cfg.shard[0]}/{cfg.shard[1]} (vehicles by their last character)"
+        self._say(f"samples from {cfg.keys}{shard} (…/samples); models on servoid/<vehicle>/<actuator>/model "
                   f"(put + get), health on …/status; liveliness {liveliness_key('service', cfg.service_id)}")
         self._say(_describe_pipeline(cfg))
 
@@ -274,14 +280,15 @@ class Service:
         self._say(f"recording: rerun to {' and '.join(where)}")
 
     def __exit__(self, *exc) -> None:
-        for decl in self._declared[:1]:  # the subscriber first: no new batches while shutting down
+        subscribers = len(self.config.subscriptions)
+        for decl in self._declared[:subscribers]:  # the subscribers first: no new batches while shutting down
             decl.undeclare()
         if self.recorder is not None:
             try:
                 self.recorder.close()
             except Exception as error:  # a viewer gone away must not turn a clean stop into a crash
                 self._complain(f"error: flushing the recording failed: {error}")
-        for decl in self._declared[1:]:
+        for decl in self._declared[subscribers:]:
             decl.undeclare()
         for pub in self._publishers.values():
             pub.undeclare()
@@ -300,7 +307,7 @@ class Service:
     # --- zenoh callbacks (short: enqueue or read a table) ----------------------------------------
     def _on_sample(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
-        if not key.endswith("/samples"):
+        if not key.endswith("/samples") or (self._keys is not None and not self._keys.intersects(sample.key_expr)):
             return
         size = len(sample.payload)
         if size > self.config.max_payload_bytes:  # refused before it is copied or queued
@@ -455,7 +462,8 @@ def _describe_pipeline(cfg: ServeConfig) -> str:
     physical = "" if ident.template is None else f", physical template {ident.template}" + (
         f" ({', '.join(f'{k} = {v:g}' for k, v in ident.fixed_params)} fixed)" if ident.fixed_params else "")
     return (f"identification: {window}, update every {p.update_s:g} s of vehicle time, {structure} (searched every "
-            f"{p.structure_every} updates){physical}"
+            f"{p.structure_every} updates), ok models judged every {p.judge_every} updates and tracked in between"
+            f"{physical}"
             + (f", {len(p.overrides)} per-actuator override(s)" if p.overrides else ""))
 
 
@@ -492,6 +500,8 @@ def main(argv: list[str] | None = None) -> int:
         return usage_failure(PROG, exc)
     stop = threading.Event()
     with stop_on_signals(stop):
+        if config.workers:
+            return run_workers(list(sys.argv[1:] if argv is None else argv), config, stop)
         return run_service(config, stop)
 
 

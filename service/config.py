@@ -41,13 +41,13 @@ from servoid.core.errors import DataShapeError, UsageError
 from servoid.core.model import Model
 from servoid.core.physical import check_template
 from servoid.core.trust import IdentifyOptions
-from servoid.core.wire import SAMPLES_KEYS, check_name
+from servoid.core.wire import SAMPLES_KEYS, check_name, shard_keys
 from servoid.edge.cli import CommandParser
 from servoid.edge.bus import DEFAULT_ENDPOINT
 from servoid.edge.documents import DocumentError, loads_json, loads_toml, read_text
 from servoid.edge.net import loopback_url, loopback_zenoh_endpoint
 
-from servoid.service.pipeline import Limits, PipelineConfig
+from servoid.service.pipeline import JUDGE_EVERY, STRUCTURE_EVERY, Limits, PipelineConfig
 
 DEFAULT_KEYS = "servoid/**"
 
@@ -74,6 +74,10 @@ class ServeConfig:
     actuators : ``(vehicle, actuator)`` pairs known in advance (recording layout).
     truths : true models of simulated or bench actuators, keyed by ``(vehicle, actuator)``: drawn in
         the recording beside what is identified (nothing else uses them).
+    shard : ``(k, n)``: serve only the vehicles of shard ``k`` of ``n`` (:func:`servoid.core.wire.shard_keys`).
+    zenoh_mode : ``peer`` (the embedded hub) or ``client`` (a worker behind a hub or router).
+    workers : ``n > 0``: run ``n`` shards as child processes behind a hub in this process
+        (:mod:`servoid.service.workers`).
     """
 
     keys: str = DEFAULT_KEYS
@@ -92,6 +96,14 @@ class ServeConfig:
     display_hz: float = 100.0
     actuators: tuple[tuple[str, str], ...] = ()
     truths: tuple[tuple[tuple[str, str], Model], ...] = ()
+    shard: tuple[int, int] | None = None
+    zenoh_mode: str = "peer"
+    workers: int = 0
+
+    @property
+    def subscriptions(self) -> tuple[str, ...]:
+        """The key expressions subscribed to: ``keys``, or this shard's (then ``keys`` filters them)."""
+        return (self.keys,) if self.shard is None else shard_keys(*self.shard)
 
 
 def parser() -> argparse.ArgumentParser:
@@ -127,7 +139,27 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--display-hz", type=float, metavar="HZ", help="display rate of recorded signals [100]")
     p.add_argument("--truth", action="append", type=Path, metavar="FILE.json",
                    help="true model (servoid.model/1 with vehicle and actuator) to draw in the recording; repeatable")
+    p.add_argument("--judge-every", type=int, metavar="N",
+                   help="judge an ok stream's window every N updates, track its model in between [10]")
+    p.add_argument("--structure-every", type=int, metavar="N", help="search horizon and order every N updates [60]")
+    p.add_argument("--workers", type=int, metavar="N", help="run N shards as processes behind a hub listening "
+                   "here (one per core); each has its own state (DIR/shard-K) and recording (FILE-shard-K.rrd)")
+    p.add_argument("--shard", metavar="K/N", help="serve only shard K of N of the vehicles (by the last character "
+                   "of their name): run one per machine or core behind a router")
+    p.add_argument("--zenoh-mode", choices=("peer", "client"),
+                   help="session mode: peer (the embedded hub, default) or client (behind a hub or router)")
     return p
+
+
+def _shard(value: Any) -> tuple[int, int] | None:
+    if value is None:
+        return None
+    try:
+        k, n = (int(x) for x in str(value).split("/"))
+        shard_keys(k, n)
+    except (ValueError, DataShapeError):
+        raise ConfigError(f"--shard must be K/N with 0 <= K < N <= 64, got {_short(value)}") from None
+    return k, n
 
 
 def _order(value: Any) -> int | str:
@@ -180,7 +212,8 @@ def _read_toml(path: Path) -> dict[str, Any]:
 _FILE_KEYS = {"keys", "listen", "connect", "zenoh_config", "window_s", "update_s", "forgetting", "order", "horizon",
               "template",
               "rrd", "rerun_connect", "state_dir", "service_id", "id", "queue_size", "display_hz", "truth",
-              "queue_mib", "max_streams", "max_memory_mib", "max_stream_mib", "max_payload_mib"}
+              "queue_mib", "max_streams", "max_memory_mib", "max_stream_mib", "max_payload_mib",
+              "judge_every", "structure_every", "workers", "shard", "zenoh_mode"}
 
 
 def _file_options(doc: dict[str, Any], path: Path) -> dict[str, Any]:
@@ -310,9 +343,19 @@ def from_args(argv: list[str] | None = None) -> ServeConfig:
         file_opts = _file_options(doc, args["config"])
     else:
         file_opts = {}
+    if args.get("shard") is not None:
+        file_opts.pop("workers", None)  # a shard started by --workers (or by hand) runs no workers of its own
     opts = {**file_opts, **{k: v for k, v in args.items() if v is not None and k != "config"}}
-    for name in ("window_s", "update_s", "display_hz", "horizon", "queue_size", "max_streams"):
+    for name in ("window_s", "update_s", "display_hz", "horizon", "queue_size", "max_streams", "judge_every",
+                 "structure_every", "workers"):
         _positive(name, opts.get(name))
+    for name in ("judge_every", "structure_every", "workers"):
+        if opts.get(name) is not None and (isinstance(opts[name], bool) or not isinstance(opts[name], int)):
+            raise ConfigError(f"--{name.replace('_', '-')} must be a positive integer, got {_short(opts[name])}")
+    if opts.get("workers") is not None and opts.get("shard") is not None:
+        raise ConfigError("--workers and --shard exclude each other: --workers starts its own shards")
+    if opts.get("zenoh_mode", "peer") not in ("peer", "client"):
+        raise ConfigError(f"zenoh_mode must be peer or client, got {_short(opts['zenoh_mode'])}")
     try:
         horizon = opts.get("horizon")
         ident = IdentifyOptions(order=_order(opts.get("order", "auto")),
@@ -329,6 +372,8 @@ def from_args(argv: list[str] | None = None) -> ServeConfig:
                                   update_s=float(opts.get("update_s", 1.0)), forgetting=forgetting,
                                   identification=ident, overrides=tuple(overrides),
                                   max_streams=int(opts.get("max_streams", 4096)),
+                                  judge_every=int(opts.get("judge_every", JUDGE_EVERY)),
+                                  structure_every=int(opts.get("structure_every", STRUCTURE_EVERY)),
                                   limits=_limits(doc, args["config"], opts))
     except DataShapeError as exc:
         raise ConfigError(str(exc)) from None
@@ -352,5 +397,6 @@ def from_args(argv: list[str] | None = None) -> ServeConfig:
         queue_size=int(opts.get("queue_size", 4096)), display_hz=float(opts.get("display_hz", 100.0)),
         queue_bytes=_mib(opts.get("queue_mib", 256), "queue_mib"),
         max_payload_bytes=_mib(opts.get("max_payload_mib", 16), "max_payload_mib"),
-        actuators=tuple(names), truths=_truths(opts.get("truth")),
+        actuators=tuple(names), truths=_truths(opts.get("truth")), shard=_shard(opts.get("shard")),
+        zenoh_mode=str(opts.get("zenoh_mode", "peer")), workers=int(opts.get("workers") or 0),
     )

@@ -13,11 +13,17 @@ Rules
   :mod:`servoid.core.windows`) or exponential forgetting ``λ`` per sample. The sums are kept per
   sub-block (at least 20 per window) for the block resampling of the judgement and the band.
 * **Identification** (:func:`servoid.core.trust.identify_window`): the data are judged, and the
-  horizon and order chosen by held-out prediction over the window's blocks, on the first update
-  and then every ``structure_every`` updates or when the last model was not ``ok``; in between the
-  structure is reused (the model's ``structure.selection`` says ``reused``). The band comes from
-  the same blocks at every update, and so do the intervals of the bandwidth, the phase delay and
-  (with a template) the physical parameters.
+  horizon and order chosen by held-out prediction over the window's blocks, on the first update,
+  then every ``structure_every`` updates and whenever a judgement changes the status; in between
+  the structure is reused (``structure.selection`` says ``reused``). The band comes from the same
+  blocks, and so do the intervals of the bandwidth, the phase delay and (with a template) the
+  physical parameters.
+* **Tracking** (:func:`servoid.core.trust.track`): between two judgements of an ``ok`` model
+  (every ``judge_every`` updates), an update is the point fit at the judged structure alone, kept
+  while its response stays inside the judged band (``structure.selection`` ``tracked``, the band and
+  intervals those of the judgement at block ``info.judged_at_block``); an estimate that leaves the
+  band is judged at once (``rejudged_on_change``). A stream whose last model is not ``ok`` is judged
+  at every update. Costs and the measurements behind the defaults: docs/resources.md, "Time".
 * **Segments.** No correlation pair spans missing data. A new segment starts when the driver's
   ``segment_id`` changes, when batches are lost (a ``seq`` jump), when the samples' clock jumps,
   at NaN rows (missing values), and after a clock reset (which also empties the window).
@@ -27,17 +33,22 @@ Rules
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from typing import Any, Literal
 
 import numpy as np
 
 from servoid.core.errors import DataShapeError, ServoIdError
 from servoid.core.model import Model, Structure
-from servoid.core.trust import DEFAULT_TRUST, IdentifyOptions, TrustConfig, identify_window
+from servoid.core.trust import DEFAULT_TRUST, IdentifyOptions, TrustConfig, identify_window, track
 from servoid.core.wire import SampleBatch, StreamStatus
 
 from servoid.core.windows import ForgettingWindow, LagWindow, SlidingWindow, Snapshot, sub_blocks
+
+#: Updates between two structure searches, and between two judgements of an ``ok`` stream (tracked in
+#: between); docs/resources.md, "Time", has the measurements behind them.
+STRUCTURE_EVERY = 60
+JUDGE_EVERY = 10
 
 #: Samples whose spacing differs from ``1/rate_hz`` by more than this fraction of it are a gap.
 GAP_TOLERANCE = 0.5
@@ -93,6 +104,8 @@ class PipelineConfig:
         template, if any, and its known parameters: every model then carries its ``physical`` block).
     overrides : ``((vehicle, actuator, IdentifyOptions), …)`` per-actuator identification options.
     structure_every : updates between two structure searches (module docstring).
+    judge_every : updates between two judgements of an ``ok`` stream, tracked in between (1: judge
+        every update).
     trust : how data are judged and models bounded.
     max_streams : streams kept at most; batches of further streams are rejected.
     limits : what a batch, a stream and all streams may cost (:class:`Limits`).
@@ -103,7 +116,8 @@ class PipelineConfig:
     forgetting: float | None = None
     identification: IdentifyOptions = field(default_factory=IdentifyOptions)
     overrides: tuple[tuple[str, str, IdentifyOptions], ...] = ()
-    structure_every: int = 10
+    structure_every: int = STRUCTURE_EVERY
+    judge_every: int = JUDGE_EVERY
     trust: TrustConfig = DEFAULT_TRUST
     max_streams: int = 4096
     limits: Limits = field(default_factory=Limits)
@@ -119,8 +133,10 @@ class PipelineConfig:
             raise DataShapeError(f"forgetting must be in (0, 1), got {self.forgetting!r}")
         if self.max_streams < 1:
             raise DataShapeError(f"max_streams must be >= 1, got {self.max_streams}")
-        if not isinstance(self.structure_every, int) or self.structure_every < 1:
-            raise DataShapeError(f"structure_every must be a positive integer, got {self.structure_every!r}")
+        for name in ("structure_every", "judge_every"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise DataShapeError(f"{name} must be a positive integer, got {value!r}")
 
     @property
     def mode(self) -> Literal["sliding", "forgetting"]:
@@ -204,6 +220,10 @@ class StreamCounters:
     missing_samples: int = 0
     segments: int = 0
     models: int = 0
+    judged: int = 0
+    tracked: int = 0
+    rejudged_on_change: int = 0
+    structure_searches: int = 0
     coalesced_blocks: int = 0
     rejected_too_many_rows: int = 0
     rejected_fragmented: int = 0
@@ -275,6 +295,8 @@ class _Stream:
                        else ForgettingWindow(self.lw, config.forgetting, config.update_s))
         self.structure: Structure | None = None  # the last searched structure, reused in between
         self.since_search = 0
+        self.judged: tuple[int, Model] | None = None  # the last judged model, if ok, and its block: tracked
+        self.since_judged = 0
         self.counters = StreamCounters()
         self.last_seq: int | None = None
         self.last_segment_id: int | None = None
@@ -449,19 +471,36 @@ class _Stream:
         return [update]
 
     def _identify(self, snap: Snapshot, block: int) -> Model:
-        """Search the structure now and then (module docstring), reuse it in between."""
-        searching = (self.structure is None or self.since_search + 1 >= self.config.structure_every
-                     or self.last_update is None or not self.last_update.model.ok)
+        """Track an ``ok`` model between judgements; judge, searching the structure now and then (module
+        docstring)."""
+        c, cfg = self.counters, self.config
+        if self.judged is not None and self.since_judged + 1 < cfg.judge_every:
+            judged_block, judged = self.judged
+            model = track(snap.window, judged, estimate_d=self.options.estimate_d, point=snap.point,
+                          config=cfg.trust)
+            if model is not None:
+                self.since_judged += 1
+                self.since_search += 1
+                c.tracked += 1
+                return replace(model, info={**model.info, "judged_at_block": judged_block})
+            c.rejudged_on_change += 1
+        last_status = None if self.last_update is None else self.last_update.model.status
+        searching = self.structure is None or self.since_search + 1 >= cfg.structure_every
+        model = _identify(snap, self.options, cfg.trust, None if searching else self.structure)
+        c.judged += 1
         if searching:
-            model = _identify(snap, self.options, self.config.trust, None)
+            c.structure_searches += 1
             self.since_search = 0
             if model.structure is not None and model.structure.selection == "holdout":
                 self.structure = Structure(model.structure.horizon, model.structure.order, "holdout",
                                            model.structure.candidates,
                                            f"{model.structure.reason} (searched at block {block})")
-            return model
-        self.since_search += 1
-        return _identify(snap, self.options, self.config.trust, self.structure)
+        else:
+            self.since_search += 1
+            if last_status is not None and model.status != last_status:
+                self.since_search = cfg.structure_every  # a changed status: search at the next update
+        self.judged, self.since_judged = ((block, model) if model.ok else None), 0
+        return model
 
     # --- reporting -----------------------------------------------------------------------------
     def status(self) -> StreamStatus:

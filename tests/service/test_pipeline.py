@@ -32,6 +32,10 @@ def fast_servo() -> PlantSpec:
     return PlantSpec("fast-servo", "15 Hz, zeta 0.6", truth, Controller.pi(0.8, 0.05))
 
 
+#: Every update judged and its structure searched, as ``servoid identify`` does on one window.
+JUDGED_EVERY_UPDATE = {"structure_every": 1, "judge_every": 1}
+
+
 def run(pipeline: Pipeline, batches: list[SampleBatch]):
     updates = []
     for k, b in enumerate(batches):
@@ -81,7 +85,7 @@ def test_sliding_windows_equal_batch_identify_on_the_same_samples(rng):
     data = servo_data(12_000, seed=1)
     sizes = rng.integers(1, 300, size=400)
     batches = to_batches(data, "uav1", "roll", sizes)
-    config = PipelineConfig(window_s=20.0, update_s=4.0, structure_every=1)
+    config = PipelineConfig(window_s=20.0, update_s=4.0, **JUDGED_EVERY_UPDATE)
     updates, status = run(Pipeline(config), batches)
     t_us = 5000 * np.arange(data.n_samples)
     assert [u.block for u in updates] == list(range(15))
@@ -106,7 +110,7 @@ def test_mimo_window_equals_batch():
     spec = plant("mimo2x2")
     data = servo_data(8000, seed=3, spec=spec)
     options = IdentifyOptions(order=4)
-    config = PipelineConfig(window_s=20.0, update_s=10.0, identification=options)
+    config = PipelineConfig(window_s=20.0, update_s=10.0, identification=options, **JUDGED_EVERY_UPDATE)
     updates, _ = run(Pipeline(config), to_batches(data, "uav1", "pair", 333))
     t_us = 5000 * np.arange(data.n_samples)
     last = updates[-1]
@@ -157,7 +161,7 @@ def test_lost_batch_starts_a_new_segment_and_is_counted():
 def test_forgetting_equals_weighted_batch_correlations():
     data = servo_data(9000, seed=7)
     lam = 0.9995
-    config = PipelineConfig(window_s=None, forgetting=lam, update_s=5.0)
+    config = PipelineConfig(window_s=None, forgetting=lam, update_s=5.0, **JUDGED_EVERY_UPDATE)
     batches = to_batches(data, "uav1", "roll", 123)
     batches = [b if b.seq < 40 else SampleBatch.of(b.vehicle, b.actuator, 1, b.seq, b.rate_hz, b.t_us, b.r, b.u, b.y)
                for b in batches]  # the driver's segment id changes at batch 40
@@ -267,3 +271,44 @@ def test_streams_are_independent_and_limited():
 def test_config_rejects_bad_options(kwargs, match):
     with pytest.raises(DataShapeError, match=match):
         PipelineConfig(**kwargs)
+
+
+def test_ok_models_are_tracked_between_judgements_and_a_plant_change_is_judged_at_once():
+    slow, fast = plant("servo"), fast_servo()  # 8 Hz, then 15 Hz from t = 160 s
+    first, second = servo_data(32_000, seed=4, spec=slow), servo_data(32_000, seed=5, spec=fast)
+    both = Signals(r=np.vstack([first.r, second.r]), u=np.vstack([first.u, second.u]),
+                   y=np.vstack([first.y, second.y]), ts=first.ts)
+    options = IdentifyOptions(order=2)
+    batches = to_batches(both, "uav1", "roll", 500)
+    tracking = Pipeline(PipelineConfig(window_s=80.0, update_s=4.0, identification=options, judge_every=10))
+    judging = Pipeline(PipelineConfig(window_s=80.0, update_s=4.0, identification=options, judge_every=1))
+    tracked_updates, status = run(tracking, batches)
+    judged_updates, _ = run(judging, batches)
+    c = status.counters
+    assert c["tracked"] >= 40 and c["judged"] + c["tracked"] == c["models"] == 80
+    assert c["rejudged_on_change"] >= 5
+    judged_by_block = {u.block: u.model for u in tracked_updates if u.model.structure
+                       and u.model.structure.selection != "tracked"}
+    for t, j in zip(tracked_updates, judged_updates):
+        assert t.model.status == j.model.status
+        if t.model.order:  # what is published matches what judging every window would have said
+            assert frequency_response_error(t.model, j.model) < 0.05
+        if t.model.structure is not None and t.model.structure.selection == "tracked":
+            judged = judged_by_block[t.model.info["judged_at_block"]]
+            assert t.model.uncertainty is judged.uncertainty and t.model.characteristics == judged.characteristics
+            assert t.model.info["judged_at_block"] >= t.block - 9
+            if 164 < t.window.end <= 244:  # the window holds both plants: its judgement is at most 3 updates old
+                assert t.block - t.model.info["judged_at_block"] <= 3, (t.window.end, t.model.info)
+
+
+def test_a_sensor_that_dies_is_not_carried_as_ok():
+    data = servo_data(24_000, seed=4)
+    y = data.y.copy()
+    y[12_000:] = np.random.default_rng(3).standard_normal(y[12_000:].shape) * data.y.std()  # dead from t = 60 s
+    dead = Signals(r=data.r, u=data.u, y=y, ts=data.ts)
+    updates, status = run(Pipeline(PipelineConfig(window_s=20.0, update_s=1.0, judge_every=10)),
+                          to_batches(dead, "uav1", "roll", 100))
+    assert status.counters["tracked"] > 0
+    last_ok = max(u.window.end for u in updates if u.model.ok)
+    assert last_ok <= 70  # within one judgement period of the death; a window of 80 % good data is still ok
+    assert all(u.model.status == "output_not_excited" for u in updates if u.window.start >= 60)
