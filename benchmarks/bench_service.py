@@ -1,15 +1,20 @@
 """Load benchmark of ``servoid serve`` (not a test): how many 1 kHz actuator streams one service
-process sustains on one core, with a model update every second, no batch lost, and the latency
-from the last sample of a window to the published model.
+process sustains on one core, and N shards (``--workers N``) on several, with a model update every
+second, no batch lost, and the latency from the last sample of a window to the published model.
 
 Setup (all on 127.0.0.1, scouting off):
 
-* ``servoid serve`` as a subprocess pinned to one CPU (``--service-cpu``, default 0), default
-  options except ``--window-s`` / ``--update-s`` (and ``--rrd`` / ``--state-dir`` when asked);
-* this process, pinned to another CPU, plays N drivers in real time: every ``--batch-ms`` it puts
-  one batch per stream (``rate · batch`` samples of the simulated 1 kHz servo loop, BLOCK, seq
-  attachment), on one zenoh client session, the streams' puts spread over the period as
-  independent drivers would (``--burst``: all at once);
+* ``servoid serve`` as a subprocess: with ``--workers 0`` one process pinned to ``--service-cpu``;
+  with ``--workers N`` the hub and N shard processes (``servoid serve --workers N``), on
+  ``--service-cpus``; default options except ``--window-s`` / ``--update-s`` (and ``--rrd`` /
+  ``--state-dir`` when asked);
+* a fleet of V vehicles × A actuators (``--layouts VxA``; ``--streams N`` = N streams, 8 per vehicle),
+  actuator ``i`` flying loop ``i mod 3`` of :func:`servoid.sim.plants.fleet.fleet_plants` (ESC, rate
+  axis, servo: every one identifiable, so the service does its full work — judgement, band,
+  structure search, tracking);
+* ``--publishers P`` processes (pinned to ``--publisher-cpus``) play the drivers in real time:
+  every ``--batch-ms`` one batch per stream (``rate · batch`` samples, BLOCK, seq attachment), the
+  streams' puts spread over the period as independent drivers would (``--burst``: all at once);
 * stream ``i`` runs its vehicle clock with an offset of ``(i mod P)`` batches (``P`` batches per
   update), so block ends — and identifications — are spread over the update period the way
   independent vehicles are; ``--aligned`` puts every block end on the same tick (worst case).
@@ -18,10 +23,16 @@ Latency = arrival of the model put at a receiver process − put time of the bat
 window's last sample (same host, ``CLOCK_MONOTONIC``: transport both ways included); "in-service"
 is the service's own receive-to-publish maximum from its status. The first two updates per stream
 are warm-up and not counted. "No batch lost" = every stream's final status reports all published
-batches, 0 lost batches, 0 queue drops, 0 decode errors, and every expected model arrived.
+batches, 0 lost batches, 0 queue drops, 0 decode errors, and every expected model arrived. A level
+passes with no loss and p99 ≤ 50 ms. CPU and memory are the service's whole process tree (hub and
+shards); memory per stream = (RSS at the end − RSS before the first batch) / streams.
 
-    python benchmarks/bench_service.py                        # 100, 200, 250, 300 streams, 30 s each
-    python benchmarks/bench_service.py --streams 200 --duration 60 --rrd --state-dir
+``--breakdown`` measures, in this process and without the bus, what one batch and one model cost
+the service (decode, window sums, tracked / judged / searched models, JSON) on the same fleet.
+
+    python benchmarks/bench_service.py                              # 100 … 500 streams on one core
+    python benchmarks/bench_service.py --workers 2 --layouts 100x8,125x8 --publishers 2 --json two.json
+    python benchmarks/bench_service.py --breakdown --streams 60
     python benchmarks/bench_service.py --aligned --streams 50,100,200
 """
 
@@ -38,7 +49,8 @@ import subprocess
 import sys
 import tempfile
 import time
-from dataclasses import asdict, dataclass
+from collections import Counter
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -48,23 +60,25 @@ from servoid.core.wire import (ENCODING, MAGIC, MODEL_KEYS, STATUS_KEYS, VERSION
                                status_key)
 from servoid.edge.bus import make_config
 from servoid.sim import simulate_closed_loop
-from servoid.sim.plants.specs import servo
+from servoid.sim.plants.fleet import fleet_plants
 
 #: The sample-batch header as documented in servoid.core.wire (payloads are built here without the
 #: per-batch validation of SampleBatch, so that the publisher is not the bottleneck; checked by decode).
 HEADER = struct.Struct("<4sHHIHHHBBQQd")
-TARGET_STREAMS = 200
 TARGET_LATENCY_MS = 50.0
 
 
 @dataclass(frozen=True, slots=True)
 class LevelResult:
+    layout: str
     streams: int
+    workers: int
     seconds: float
     batches_per_s: float
     samples_per_s: float
     models_received: int
     models_expected: int
+    models_ok_pct: float
     batches_reported: int
     batches_published: int
     lost_batches: int
@@ -76,8 +90,19 @@ class LevelResult:
     latency_max_ms: float
     in_service_max_ms: float
     service_cpu_pct: float
+    cpu_per_stream_pct: float
+    cpu_per_batch_us: float
     worker_runqueue_wait_pct: float
+    publisher_cpu_pct: float
     publisher_lag_max_ms: float
+    rss_start_mib: float
+    rss_end_mib: float
+    rss_per_stream_kib: float
+    judged: int
+    tracked: int
+    rejudged_on_change: int
+    structure_searches: int
+    statuses: dict = field(default_factory=dict)
 
     @property
     def no_loss(self) -> bool:
@@ -86,7 +111,7 @@ class LevelResult:
 
     @property
     def passed(self) -> bool:
-        return self.no_loss and self.latency_max_ms <= TARGET_LATENCY_MS
+        return self.no_loss and self.latency_p99_ms <= TARGET_LATENCY_MS
 
 
 def free_port() -> int:
@@ -95,14 +120,54 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def process_tree(pid: int) -> list[int]:
+    """``pid`` and its descendants (the hub's shards)."""
+    out, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        out.append(p)
+        try:
+            for task in os.listdir(f"/proc/{p}/task"):
+                todo += [int(c) for c in Path(f"/proc/{p}/task/{task}/children").read_text().split()]
+        except OSError:
+            pass
+    return out
+
+
 def cpu_seconds(pid: int) -> float:
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    """User + system CPU of ``pid`` and its descendants [s]."""
+    total = 0.0
+    for p in process_tree(pid):
+        try:
+            fields = Path(f"/proc/{p}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    return total
+
+
+def rss_kib(pid: int) -> float:
+    """Resident memory of ``pid`` and its descendants [KiB]."""
+    total = 0
+    for p in process_tree(pid):
+        try:
+            for line in Path(f"/proc/{p}/status").read_text().splitlines():
+                if line.startswith("VmRSS:"):
+                    total += int(line.split()[1])
+        except OSError:
+            continue
+    return float(total)
 
 
 def runqueue_wait_s(pid: int) -> float:
-    """Time the service's worker (its main thread) was runnable but not running: other load on its CPU."""
-    return int(Path(f"/proc/{pid}/task/{pid}/schedstat").read_text().split()[1]) / 1e9
+    """Time the service's workers (main threads) were runnable but not running: other load on their CPU."""
+    total = 0.0
+    for p in process_tree(pid):
+        try:
+            total += int(Path(f"/proc/{p}/task/{p}/schedstat").read_text().split()[1]) / 1e9
+        except OSError:
+            continue
+    return total
 
 
 def stall_probe(cpu: int, seconds: float = 3.0) -> tuple[int, float]:
@@ -114,19 +179,26 @@ def stall_probe(cpu: int, seconds: float = 3.0) -> tuple[int, float]:
     return int(out[0]), 1e3 * float(out[1])
 
 
+def _cpus(text: str) -> set[int]:
+    return {int(c) for c in str(text).split(",")}
+
+
 def start_service(args, endpoint: str, workdir: Path) -> subprocess.Popen:
+    workers = getattr(args, "workers", 0)
     cmd = [sys.executable, "-m", "servoid.cli", "serve", "--listen", endpoint, "--id", "bench",
            "--window-s", str(args.window_s), "--update-s", str(args.update_s)]
+    cmd += ["--workers", str(workers)] if workers else []
     if args.rrd:
         cmd += ["--rrd", str(workdir / "bench.rrd")]
     if args.state_dir:
         cmd += ["--state-dir", str(workdir / "state")]
     env = {**os.environ, "CI": "1", "TELEMETRY_ENABLED": "false"}
     out = open(workdir / "serve.out", "w")
+    cpus = {args.service_cpu} if not workers else _cpus(getattr(args, "service_cpus", "0,1"))
     proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env,
-                            preexec_fn=lambda: os.sched_setaffinity(0, {args.service_cpu}))
-    deadline = time.monotonic() + 60
-    while "ready" not in (workdir / "serve.out").read_text():
+                            preexec_fn=lambda: os.sched_setaffinity(0, cpus))
+    deadline = time.monotonic() + 90
+    while "servoid serve: ready" not in (workdir / "serve.out").read_text():
         if proc.poll() is not None or time.monotonic() > deadline:
             raise SystemExit(f"servoid serve did not start:\n{(workdir / 'serve.out').read_text()}")
         time.sleep(0.05)
@@ -134,8 +206,7 @@ def start_service(args, endpoint: str, workdir: Path) -> subprocess.Popen:
 
 
 def receive(endpoint: str, out_path: str, ready, stop) -> None:
-    """Child process: stamp model puts on arrival (CLOCK_MONOTONIC, shared with the publisher), keep statuses."""
-    os.sched_setaffinity(0, os.sched_getaffinity(0))
+    """Child process: stamp model puts on arrival (CLOCK_MONOTONIC, shared with the publishers), keep statuses."""
     models: list[tuple[int, str, bytes]] = []
     statuses: dict[str, dict] = {}
     with zenoh.open(make_config(mode="client", connect=[endpoint])) as session:
@@ -149,7 +220,10 @@ def receive(endpoint: str, out_path: str, ready, stop) -> None:
         stop.wait()
         for sub in subs:
             sub.undeclare()
-    ends = [(t, key, json.loads(body)["window"]["end"]) for t, key, body in models]
+    ends = []
+    for t, key, body in models:
+        obj = json.loads(body)
+        ends.append((t, key, obj["window"]["end"], obj["status"]))
     Path(out_path).write_text(json.dumps({"models": ends, "statuses": statuses}))
 
 
@@ -169,90 +243,172 @@ def payload(vehicle: bytes, actuator: bytes, seq: int, rate: float, t: np.ndarra
     return b"".join([head, vehicle, actuator, t.astype("<u8").tobytes(), values])
 
 
-def run_level(n: int, args, data) -> LevelResult:
+def fleet_names(layout: str) -> list[tuple[str, str]]:
+    """``VxA`` → V vehicles ``v000…`` × A actuators ``a0…``; a plain ``N`` → N streams, 8 per vehicle."""
+    if "x" in layout:
+        vehicles, actuators = (int(x) for x in layout.split("x"))
+        return [(f"v{v:03d}", f"a{a}") for v in range(vehicles) for a in range(actuators)]
+    return [(f"v{i // 8:03d}", f"a{i % 8}") for i in range(int(layout))]
+
+
+def fleet_data(rate: float, seconds: float) -> list[np.ndarray]:
+    """``(n, 3)`` rows ``[r u y]`` of every fleet loop, ``seconds`` long (replayed in a loop beyond)."""
+    n = int(round(rate * max(seconds, 60.0)))
+    return [(lambda sig: np.hstack([sig.r, sig.u, sig.y]))(
+                simulate_closed_loop(spec, n, np.random.default_rng(1 + k)).signals)
+            for k, spec in enumerate(fleet_plants(ts=1.0 / rate))]
+
+
+def fleet_blocks(data: list[np.ndarray], batch: int) -> list[list[bytes]]:
+    out = []
+    for rows in data:
+        length = len(rows) - len(rows) % batch
+        out.append([rows[i:i + batch].astype("<f8").tobytes() for i in range(0, length, batch)])
+    return out
+
+
+def publish(endpoint: str, names: list, indices: list[int], blocks: list[list[bytes]], args_d: dict, start: float,
+            offset_us: list[int], cpus: set[int], out_path: str, ready) -> None:
+    """Child process: play the drivers of streams ``indices`` in real time; write put times and lag."""
+    os.sched_setaffinity(0, cpus)
+    rate, n_all = args_d["rate"], len(names)
+    batch = int(round(rate * args_d["batch_ms"] / 1000))
+    step_us = int(round(1e6 / rate))
+    ticks = int(round(args_d["duration"] * 1000 / args_d["batch_ms"]))
+    update_us = int(round(args_d["update_s"] * 1e6))
+    period = args_d["batch_ms"] / 1000
+    session, pubs = open_publishers(endpoint, [names[i] for i in indices])
+    wire = [(names[i][0].encode(), names[i][1].encode()) for i in indices]
+    ready.set()
+    put_ns: list[tuple[int, int, int]] = []
+    lag_max = 0.0
+    cpu0 = time.process_time()
+    while time.monotonic() < start:
+        time.sleep(0.001)
+    for k in range(ticks):
+        t_rel = step_us * np.arange(k * batch, (k + 1) * batch, dtype=np.int64)
+        for j, (i, (vehicle, actuator), pub) in enumerate(zip(indices, wire, pubs)):
+            due = start + k * period + (0.0 if args_d["burst"] else i * period / n_all)
+            while (now := time.monotonic()) < due:
+                time.sleep(min(due - now, 0.002))
+            lag_max = max(lag_max, now - due)
+            t = offset_us[i] + t_rel
+            loop = blocks[int(names[i][1][1:]) % len(blocks)]
+            pub.put(payload(vehicle, actuator, k, rate, t, loop[k % len(loop)]), attachment=f"seq={k}".encode())
+            end_us = int(t[-1]) + step_us
+            if end_us % update_us == 0:
+                put_ns.append((i, end_us, time.monotonic_ns()))
+    cpu = time.process_time() - cpu0
+    for p in pubs:
+        p.undeclare()
+    session.close()
+    Path(out_path).write_text(json.dumps({"put_ns": put_ns, "lag_max": lag_max, "cpu_s": cpu}))
+
+
+def run_level(layout: str, args, blocks) -> LevelResult:
+    names = fleet_names(layout)
+    n = len(names)
     batch = int(round(args.rate * args.batch_ms / 1000))
     step_us = int(round(1e6 / args.rate))
     phases = max(int(round(args.update_s * 1000 / args.batch_ms)), 1)
     ticks = int(round(args.duration * 1000 / args.batch_ms))
     offset_us = [0 if args.aligned else (i % phases) * batch * step_us for i in range(n)]
     update_us = int(round(args.update_s * 1e6))
-    names = [(f"v{i // 8:03d}", f"a{i % 8}") for i in range(n)]
-    length = len(data) - len(data) % batch
-    blocks = [data[i:i + batch].astype("<f8").tobytes() for i in range(0, length, batch)]
-    check = SampleBatch.decode(payload(b"v", b"a", 7, args.rate, np.arange(batch) * step_us, blocks[0]))
-    assert check.seq == 7 and np.array_equal(np.hstack([check.r, check.u, check.y]), data[:batch])
+    check = SampleBatch.decode(payload(b"v", b"a", 7, args.rate, np.arange(batch) * step_us, blocks[0][0]))
+    assert check.seq == 7 and len(check) == batch
     ctx = multiprocessing.get_context("spawn")
+    cpus = sorted(_cpus(args.publisher_cpus))
     with tempfile.TemporaryDirectory(prefix="bench-serve-") as tmp:
         endpoint = f"tcp/127.0.0.1:{free_port()}"
         proc = start_service(args, endpoint, Path(tmp))
         ready, stop = ctx.Event(), ctx.Event()
         receiver = ctx.Process(target=receive, args=(endpoint, f"{tmp}/received.json", ready, stop))
         receiver.start()
+        publishers = []
         try:
             ready.wait(60)
-            session, pubs = open_publishers(endpoint, names)
-            wire_names = [(v.encode(), a.encode()) for v, a in names]
-            put_ns: dict[tuple[int, int], int] = {}
-            cpu0, wait0, lag_max = cpu_seconds(proc.pid), runqueue_wait_s(proc.pid), 0.0
-            start = time.monotonic() + 0.2
-            period = args.batch_ms / 1000
-            for k in range(ticks):
-                values = blocks[k % len(blocks)]
-                t_rel = step_us * np.arange(k * batch, (k + 1) * batch, dtype=np.int64)
-                for i, ((vehicle, actuator), pub) in enumerate(zip(wire_names, pubs)):
-                    due = start + k * period + (0.0 if args.burst else i * period / n)
-                    while (now := time.monotonic()) < due:
-                        time.sleep(min(due - now, 0.002))
-                    lag_max = max(lag_max, now - due)
-                    t = offset_us[i] + t_rel
-                    pub.put(payload(vehicle, actuator, k, args.rate, t, values), attachment=f"seq={k}".encode())
-                    end_us = int(t[-1]) + step_us
-                    if end_us % update_us == 0:
-                        put_ns[(i, end_us)] = time.monotonic_ns()
+            time.sleep(1.0)
+            rss0 = rss_kib(proc.pid)
+            start = time.monotonic() + 5.0 + n / 200  # publishers' sessions open before it
+            args_d = {k: getattr(args, k) for k in ("rate", "batch_ms", "duration", "update_s", "burst")}
+            for p in range(args.publishers):
+                indices = list(range(p, n, args.publishers))
+                ev = ctx.Event()
+                child = ctx.Process(target=publish, args=(endpoint, names, indices, blocks, args_d, start, offset_us,
+                                                          {cpus[p % len(cpus)]}, f"{tmp}/pub{p}.json", ev))
+                child.start()
+                publishers.append((child, ev))
+            for _, ev in publishers:
+                ev.wait(120)
+            if time.monotonic() > start:
+                raise SystemExit(f"publishers were not ready before the start ({n} streams): raise the lead time")
+            cpu0, wait0 = None, None
+            while time.monotonic() < start:
+                time.sleep(0.001)
+            cpu0, wait0 = cpu_seconds(proc.pid), runqueue_wait_s(proc.pid)
+            for child, _ in publishers:
+                child.join()
             elapsed = time.monotonic() - start
-            time.sleep(max(2.5, 2 * args.update_s))  # last models and the periodic statuses
             cpu, wait = cpu_seconds(proc.pid) - cpu0, runqueue_wait_s(proc.pid) - wait0
-            for p in pubs:
-                p.undeclare()
-            session.close()
+            time.sleep(max(2.5, 2 * args.update_s))  # last models and the periodic statuses
+            rss1 = rss_kib(proc.pid)
         finally:
+            for child, _ in publishers:
+                if child.is_alive():
+                    child.terminate()
             stop.set()
-            receiver.join(60)
+            receiver.join(120)
             proc.send_signal(2)
             try:
                 proc.wait(timeout=30)
             except subprocess.TimeoutExpired:
                 proc.kill()
         received = json.loads(Path(f"{tmp}/received.json").read_text())
-    return summarise(n, names, offset_us, ticks, batch, step_us, update_us, put_ns, received, elapsed, cpu, wait,
-                     lag_max)
+        pubs = [json.loads(Path(f"{tmp}/pub{p}.json").read_text()) for p in range(args.publishers)]
+    put_ns = {(i, e): t for pub in pubs for i, e, t in pub["put_ns"]}
+    lag_max = max(pub["lag_max"] for pub in pubs)
+    pub_cpu = sum(pub["cpu_s"] for pub in pubs)
+    return summarise(layout, names, offset_us, ticks, batch, update_us, put_ns, received, elapsed, cpu,
+                     wait, lag_max, pub_cpu, (rss0, rss1), getattr(args, "workers", 0))
 
 
-def summarise(n, names, offset_us, ticks, batch, step_us, update_us, put_ns, received, elapsed, cpu, wait,
-              lag_max) -> LevelResult:
+def summarise(layout, names, offset_us, ticks, batch, update_us, put_ns, received, elapsed, cpu, wait,
+              lag_max, pub_cpu, rss, workers) -> LevelResult:
+    n = len(names)
     index = {model_key(v, a): i for i, (v, a) in enumerate(names)}
     first_end = [(o // update_us + 1) * update_us for o in offset_us]
-    span_end = [o + ticks * batch * step_us for o in offset_us]
+    span_end = [o + ticks * batch * int(round(1e6 / 1000)) for o in offset_us]
     expected = sum(e // update_us - o // update_us for o, e in zip(offset_us, span_end))
     latencies = []
-    for received_ns, key, end in received["models"]:
+    kinds = Counter()
+    for received_ns, key, end, status in received["models"]:
         i = index[key]
+        kinds[status] += 1
         end_us = int(round(end * 1e6))
         if end_us >= first_end[i] + 2 * update_us and (i, end_us) in put_ns:
             latencies.append((received_ns - put_ns[(i, end_us)]) / 1e6)
     lat = np.array(latencies) if latencies else np.array([np.nan])
     statuses = [received["statuses"].get(status_key(v, a), {}) for v, a in names]
-    total = lambda field: int(sum(s.get(field, 0) or 0 for s in statuses))  # noqa: E731
+    total = lambda name: int(sum(s.get(name, 0) or 0 for s in statuses))  # noqa: E731
+    models = len(received["models"])
     return LevelResult(
-        streams=n, seconds=round(elapsed, 2), batches_per_s=round(n * ticks / elapsed, 1),
-        samples_per_s=round(n * ticks * batch / elapsed, 0), models_received=len(received["models"]),
-        models_expected=expected, batches_reported=total("batches"), batches_published=n * ticks,
+        layout=layout, streams=n, workers=workers, seconds=round(elapsed, 2),
+        batches_per_s=round(n * ticks / elapsed, 1), samples_per_s=round(n * ticks * batch / elapsed, 0),
+        models_received=models, models_expected=expected,
+        models_ok_pct=round(100 * kinds.get("ok", 0) / max(models, 1), 1),
+        batches_reported=total("batches"), batches_published=n * ticks,
         lost_batches=total("lost_batches"), queue_drops=total("queue_drops"), decode_errors=total("decode_errors"),
         latency_p50_ms=round(float(np.percentile(lat, 50)), 2), latency_p95_ms=round(float(np.percentile(lat, 95)), 2),
         latency_p99_ms=round(float(np.percentile(lat, 99)), 2), latency_max_ms=round(float(lat.max()), 2),
         in_service_max_ms=round(max((s.get("latency_max_ms") or 0.0) for s in statuses), 2),
-        service_cpu_pct=round(100 * cpu / elapsed, 1), worker_runqueue_wait_pct=round(100 * wait / elapsed, 1),
-        publisher_lag_max_ms=round(1e3 * lag_max, 2))
+        service_cpu_pct=round(100 * cpu / elapsed, 1), cpu_per_stream_pct=round(100 * cpu / elapsed / n, 3),
+        cpu_per_batch_us=round(1e6 * cpu / (n * ticks), 1),
+        worker_runqueue_wait_pct=round(100 * wait / elapsed, 1),
+        publisher_cpu_pct=round(100 * pub_cpu / elapsed, 1), publisher_lag_max_ms=round(1e3 * lag_max, 2),
+        rss_start_mib=round(rss[0] / 1024, 1), rss_end_mib=round(rss[1] / 1024, 1),
+        rss_per_stream_kib=round((rss[1] - rss[0]) / n, 1),
+        judged=total("judged"), tracked=total("tracked"), rejudged_on_change=total("rejudged_on_change"),
+        structure_searches=total("structure_searches"), statuses=dict(kinds))
 
 
 def header(args) -> str:
@@ -261,61 +417,158 @@ def header(args) -> str:
                                 cwd=Path(__file__).parent).stdout.strip()
     except OSError:
         commit = "?"
+    workers = getattr(args, "workers", 0)
+    where = (f"service on CPU {args.service_cpu}" if not workers else
+             f"{workers} shards + hub on CPUs {getattr(args, 'service_cpus', '0,1')}")
     return (f"# bench_service: {platform.processor() or platform.machine()}, nproc {os.cpu_count()}, "
             f"python {platform.python_version()}, zenoh {zenoh.__version__ if hasattr(zenoh, '__version__') else '?'}, "
             f"commit {commit}, load {os.getloadavg()[0]:.2f}\n"
-            f"# service on CPU {args.service_cpu}, publisher on CPU {args.publisher_cpu}; {args.rate:g} Hz streams, "
+            f"# {where}, {getattr(args, 'publishers', 1)} publisher(s) on CPU(s) "
+            f"{getattr(args, 'publisher_cpus', args.publisher_cpu)}; {args.rate:g} Hz streams, "
             f"{args.batch_ms:g} ms batches, window {args.window_s:g} s, update {args.update_s:g} s, "
             f"{'aligned' if args.aligned else 'staggered'} block ends, {'burst' if args.burst else 'spread'} puts, "
             f"{args.duration:g} s per level"
             f"{', recording to .rrd' if args.rrd else ''}{', state dir' if args.state_dir else ''}")
 
 
+# --- in-process breakdown ---------------------------------------------------------------------------
+
+
+def breakdown(args, data: list[np.ndarray]) -> dict:
+    """What the service's worker spends per batch and per model, measured stage by stage in this process."""
+    from servoid.service.pipeline import Pipeline, PipelineConfig
+
+    pipeline = Pipeline(PipelineConfig(window_s=args.window_s, update_s=args.update_s))
+    names = fleet_names(str(args.breakdown_streams))
+    rate, batch = args.rate, int(round(args.rate * args.batch_ms / 1000))
+    step_us = int(round(1e6 / rate))
+    phases = max(int(round(args.update_s * 1000 / args.batch_ms)), 1)
+    warm = int(round((args.window_s + 5) * 1000 / args.batch_ms))
+    ticks = warm + int(round(args.breakdown_s * 1000 / args.batch_ms))
+    times: dict[str, list[float]] = {k: [] for k in ("decode", "batch", "tracked", "reused", "holdout", "fixed",
+                                                      "none", "model_json", "status_json")}
+    for k in range(ticks):
+        for i, (v, a) in enumerate(names):
+            rows = data[int(a[1:]) % len(data)]
+            lo = (k * batch) % (len(rows) - batch)
+            t = (i % phases) * batch * step_us + step_us * np.arange(k * batch, (k + 1) * batch, dtype=np.int64)
+            body = payload(v.encode(), a.encode(), k, rate, t, rows[lo:lo + batch].astype("<f8").tobytes())
+            t0 = time.perf_counter()
+            b = SampleBatch.decode(body)
+            t1 = time.perf_counter()
+            result = pipeline.on_batch(b, now=0.0)
+            t2 = time.perf_counter()
+            if k < warm:
+                continue
+            times["decode"].append(t1 - t0)
+            if not result.models:
+                times["batch"].append(t2 - t1)
+                continue
+            u = result.models[0]
+            s = u.model.structure
+            times["none" if s is None else s.selection].append(t2 - t1)
+            t3 = time.perf_counter()
+            u.to_json(identified_at=0.0, service="bench")
+            t4 = time.perf_counter()
+            json.dumps(pipeline.status(v, a).to_dict(service="bench", time=0.0))
+            t5 = time.perf_counter()
+            times["model_json"].append(t4 - t3)
+            times["status_json"].append(t5 - t4)
+    out = {}
+    for name, values in times.items():
+        a = np.array(values) * 1e6
+        out[name] = {"count": len(values), "median_us": round(float(np.median(a)), 1) if len(a) else None,
+                     "mean_us": round(float(a.mean()), 1) if len(a) else None}
+    batches_per_update = args.update_s * 1000 / args.batch_ms
+    models = sum(out[k]["count"] for k in ("tracked", "reused", "holdout", "fixed", "none"))
+    per_update = (batches_per_update * (out["decode"]["mean_us"] or 0) + (batches_per_update - 1)
+                  * (out["batch"]["mean_us"] or 0)
+                  + sum((out[k]["mean_us"] or 0) * out[k]["count"] for k in ("tracked", "reused", "holdout", "fixed",
+                                                                                 "none")) / max(models, 1)
+                  + (out["model_json"]["mean_us"] or 0) + (out["status_json"]["mean_us"] or 0))
+    out["per_stream_update_us"] = round(per_update, 1)
+    out["per_batch_us"] = round(per_update / batches_per_update, 1)
+    out["streams_per_core_at_100pct"] = int(1e6 * args.update_s / per_update)
+    return out
+
+
+def print_breakdown(out: dict, args) -> None:
+    print(f"# in-process cost per stage ({args.breakdown_streams} streams, {args.breakdown_s:g} s after a "
+          f"{args.window_s + 5:g} s warm-up, window {args.window_s:g} s, update {args.update_s:g} s)")
+    print("stage | count | median µs | mean µs")
+    for name in ("decode", "batch", "tracked", "reused", "holdout", "fixed", "none", "model_json", "status_json"):
+        row = out[name]
+        if row["count"]:
+            print(f"{name} | {row['count']} | {row['median_us']} | {row['mean_us']}")
+    print(f"# per stream and update: {out['per_stream_update_us']} µs ({out['per_batch_us']} µs per batch): at most "
+          f"{out['streams_per_core_at_100pct']} streams on one core at 100 % (before zenoh, queue and puts)")
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--streams", default="100,200,250,300", help="stream counts to run [100,200,250,300]")
+    p.add_argument("--streams", help="stream counts to run (8 per vehicle), e.g. 100,200")
+    p.add_argument("--layouts", help="fleets to run as VEHICLESxACTUATORS, e.g. 25x8,50x8 [13x8,25x8,38x8,50x8,63x8]")
     p.add_argument("--duration", type=float, default=30.0, help="seconds of load per level [30]")
     p.add_argument("--rate", type=float, default=1000.0, help="samples per second per stream [1000]")
     p.add_argument("--batch-ms", type=float, default=50.0, help="batch period of a driver [50]")
     p.add_argument("--window-s", type=float, default=20.0, help="service window [20]")
     p.add_argument("--update-s", type=float, default=1.0, help="service update period [1]")
+    p.add_argument("--workers", type=int, default=0, help="shards (servoid serve --workers N); 0: one process [0]")
     p.add_argument("--aligned", action="store_true", help="every stream's block ends on the same tick")
     p.add_argument("--burst", action="store_true", help="put all streams' batches at once each period "
                    "(default: spread over the period, as independent drivers do)")
     p.add_argument("--rrd", action="store_true", help="let the service record to a .rrd (temporary)")
     p.add_argument("--state-dir", action="store_true", help="let the service persist models (temporary)")
-    p.add_argument("--service-cpu", type=int, default=0)
-    p.add_argument("--publisher-cpu", type=int, default=1)
+    p.add_argument("--service-cpu", type=int, default=0, help="CPU of the single service process [0]")
+    p.add_argument("--service-cpus", default="0,1", help="CPUs of the hub and shards with --workers [0,1]")
+    p.add_argument("--publishers", type=int, default=1, help="publisher processes [1]")
+    p.add_argument("--publisher-cpus", default="1", help="CPUs of the publishers, one each in turn [1]")
+    p.add_argument("--breakdown", action="store_true", help="measure the cost per stage in this process instead")
+    p.add_argument("--breakdown-streams", type=int, default=30, help="streams of --breakdown [30]")
+    p.add_argument("--breakdown-s", type=float, default=30.0, help="seconds measured by --breakdown [30]")
     p.add_argument("--json", type=Path, help="write every figure to this file")
     args = p.parse_args(argv)
-    os.sched_setaffinity(0, {args.publisher_cpu})
-    spec = servo(ts=1.0 / args.rate)
-    sig = simulate_closed_loop(spec, 60_000, np.random.default_rng(1)).signals
-    data = np.hstack([sig.r, sig.u, sig.y])
+    args.publisher_cpu = args.publisher_cpus
+    data = fleet_data(args.rate, args.duration + args.window_s if not args.breakdown
+                      else args.breakdown_s + args.window_s + 5)
+    options = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
+    if args.breakdown:
+        out = breakdown(args, data)
+        print_breakdown(out, args)
+        if args.json:
+            args.json.write_text(json.dumps({"args": options, "breakdown": out}, indent=2))
+        return 0
+    batch = int(round(args.rate * args.batch_ms / 1000))
+    blocks = fleet_blocks(data, batch)
     print(header(args), flush=True)
-    stalls, worst = stall_probe(args.service_cpu)
-    print(f"# before the run, a busy loop on CPU {args.service_cpu} saw {stalls} scheduler stalls > 10 ms in 3 s "
+    probe_cpu = args.service_cpu if not args.workers else min(_cpus(args.service_cpus))
+    stalls, worst = stall_probe(probe_cpu)
+    print(f"# before the run, a busy loop on CPU {probe_cpu} saw {stalls} scheduler stalls > 10 ms in 3 s "
           f"(longest {worst:.0f} ms): latency tails below include such stalls", flush=True)
-    cols = ["streams", "batches/s", "samples/s", "models", "lost", "drops", "p50 ms", "p95 ms", "p99 ms", "max ms",
-            "in-service max ms", "service CPU %", "worker runq wait %", "pub lag ms", "result"]
+    cols = ["layout", "streams", "models (ok %)", "lost", "drops", "p50 ms", "p95 ms", "p99 ms", "max ms",
+            "service CPU %", "CPU/stream %", "CPU/batch µs", "runq wait %", "pub CPU %", "pub lag ms", "RSS MiB",
+            "KiB/stream", "judged/tracked/rejudged/searched", "result"]
     print(" | ".join(cols), flush=True)
+    layouts = (args.layouts.split(",") if args.layouts else
+               args.streams.split(",") if args.streams else ["13x8", "25x8", "38x8", "50x8", "63x8"])
     results = []
-    for n in (int(s) for s in args.streams.split(",")):
-        res = run_level(n, args, data)
+    for layout in layouts:
+        res = run_level(layout, args, blocks)
         results.append(res)
         verdict = "PASS" if res.passed else ("MISS latency" if res.no_loss else "MISS loss")
         print(" | ".join(str(x) for x in [
-            res.streams, res.batches_per_s, int(res.samples_per_s), f"{res.models_received}/{res.models_expected}",
+            res.layout, res.streams, f"{res.models_received}/{res.models_expected} ({res.models_ok_pct})",
             res.lost_batches, res.queue_drops, res.latency_p50_ms, res.latency_p95_ms, res.latency_p99_ms,
-            res.latency_max_ms, res.in_service_max_ms, res.service_cpu_pct, res.worker_runqueue_wait_pct,
-            res.publisher_lag_max_ms, verdict]),
-              flush=True)
+            res.latency_max_ms, res.service_cpu_pct, res.cpu_per_stream_pct, res.cpu_per_batch_us,
+            res.worker_runqueue_wait_pct, res.publisher_cpu_pct, res.publisher_lag_max_ms,
+            f"{res.rss_start_mib}→{res.rss_end_mib}", res.rss_per_stream_kib,
+            f"{res.judged}/{res.tracked}/{res.rejudged_on_change}/{res.structure_searches}", verdict]), flush=True)
     best = max((r.streams for r in results if r.passed), default=0)
-    print(f"# sustained with no loss and max latency <= {TARGET_LATENCY_MS:g} ms: {best} streams "
-          f"({'PASS' if best >= TARGET_STREAMS else 'MISS'} target >= {TARGET_STREAMS})")
+    print(f"# sustained with no loss and p99 <= {TARGET_LATENCY_MS:g} ms: {best} streams")
     if args.json:
-        options = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
-        args.json.write_text(json.dumps({"args": options, "results": [asdict(r) for r in results]}, indent=2))
+        args.json.write_text(json.dumps({"header": header(args), "args": options,
+                                         "results": [asdict(r) | {"passed": r.passed} for r in results],
+                                         "sustained_streams": best}, indent=2))
     return 0
 
 

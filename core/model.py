@@ -56,6 +56,7 @@ class Structure:
     selection: str
     candidates: tuple[Candidate, ...] = ()
     reason: str = ""
+    _json: str | None = field(default=None, init=False, repr=False, compare=False)  # Model.to_json's cache
 
     def to_dict(self) -> dict[str, Any]:
         return {"horizon": self.horizon, "order": self.order, "selection": self.selection,
@@ -94,6 +95,7 @@ class Band:
     width_db: float
     width_deg: float
     replicates: int
+    _json: str | None = field(default=None, init=False, repr=False, compare=False)  # Model.to_json's cache
 
     def __post_init__(self) -> None:
         for name in ("freq_hz", "mag_db", "mag_db_lo", "mag_db_hi", "phase_deg", "phase_deg_lo", "phase_deg_hi",
@@ -191,6 +193,7 @@ class Physical:
     fixed: tuple[str, ...] = ()
     at_limit: tuple[str, ...] = ()
     inside_band_pct: float = float("nan")
+    _json: str | None = field(default=None, init=False, repr=False, compare=False)  # Model.to_json's cache
 
     def __post_init__(self) -> None:
         if self.status not in PHYSICAL_STATUSES:
@@ -375,6 +378,14 @@ class Model:
     # --- JSON -------------------------------------------------------------------------------
     def to_dict(self, **context) -> dict[str, Any]:
         """The ``servoid.model/1`` object; ``context`` adds ``vehicle``, ``actuator``, ``window``."""
+        out = self._small_dict(context)
+        for name, build in self._large_parts():
+            out[name] = build()
+        if self.info:
+            out["info"] = out.pop("info")  # after the large parts, as before them
+        return out
+
+    def _small_dict(self, context: dict[str, Any]) -> dict[str, Any]:
         poles = self.poles()
         out: dict[str, Any] = {
             "schema": SCHEMA, "method": self.method, "status": self.status, "order": self.order,
@@ -386,20 +397,33 @@ class Model:
         if self.message or self.status != "ok":
             out["message"] = self.message
         out["order_selection"] = self.order_selection
-        if self.structure is not None:
-            out["structure"] = self.structure.to_dict()
-        if self.uncertainty is not None:
-            out["uncertainty"] = self.uncertainty.to_dict()
-        if self.physical is not None:
-            out["physical"] = self.physical.to_dict()
-        if self.characteristics:
-            out["characteristics"] = [c.to_dict() for c in self.characteristics]
         if self.info:
             out["info"] = self.info
         return out
 
+    def _large_parts(self) -> list[tuple[str, Any]]:
+        """``(JSON key, builder)`` of the large immutable parts present (:meth:`to_json` caches their text)."""
+        parts = []
+        if self.structure is not None:
+            parts.append(("structure", self.structure.to_dict))
+        if self.uncertainty is not None:
+            parts.append(("uncertainty", self.uncertainty.to_dict))
+        if self.physical is not None:
+            parts.append(("physical", self.physical.to_dict))
+        if self.characteristics:
+            parts.append(("characteristics", lambda: [c.to_dict() for c in self.characteristics]))
+        return parts
+
     def to_json(self, **context) -> str:
-        return model_json(self.to_dict(**context))
+        """:func:`model_json` of :meth:`to_dict`, the large immutable parts (structure, band, physical)
+        serialised once per object: a tracked model carries its judgement's, so a service publishing
+        every second serialises them once per judgement (the same JSON object; only the key order
+        differs)."""
+        text = model_json(self._small_dict(context))
+        parts = [f"{json.dumps(name)}: " + (_cached_json(getattr(self, name)) if name != "characteristics" else
+                                            json.dumps(build(), allow_nan=False))
+                 for name, build in self._large_parts()]
+        return f"{text[:-1]}, {', '.join(parts)}}}" if parts else text
 
     @classmethod
     def from_dict(cls, obj: dict[str, Any]) -> "Model":
@@ -434,6 +458,15 @@ class Model:
         except json.JSONDecodeError as exc:
             raise DataShapeError(f"model JSON does not parse: {exc}") from None
         return cls.from_dict(obj)
+
+
+def _cached_json(part: "Structure | Band | Physical") -> str:
+    """The JSON text of an immutable part, made once and kept on it."""
+    text = part._json
+    if text is None:
+        text = json.dumps(part.to_dict(), allow_nan=False)
+        object.__setattr__(part, "_json", text)
+    return text
 
 
 def model_json(obj: dict[str, Any]) -> str:

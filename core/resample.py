@@ -13,6 +13,8 @@ quantile of ``max_k |e_k| / sd_k`` over draws ``e`` from a multivariate t with t
 
 from __future__ import annotations
 
+import functools
+
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -88,6 +90,18 @@ def jackknife(replicates: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return dev, np.sqrt((k - 1) / k * np.sum(dev * dev, axis=0))
 
 
+@functools.lru_cache(maxsize=64)
+def _draw_weights(k: int, seed: int) -> np.ndarray:
+    """``(SIMULATION_DRAWS, k)`` Student-scaled normal weights of :func:`simultaneous_multiplier`: the same
+    for every call with ``k`` replicates (seeded), so drawn once."""
+    rng = np.random.default_rng(seed)
+    weights = rng.standard_normal((SIMULATION_DRAWS, k)) * np.sqrt((k - 1) / k)
+    scale = np.sqrt((k - 1) / rng.chisquare(k - 1, size=(SIMULATION_DRAWS, 1)))
+    out = weights * scale
+    out.setflags(write=False)
+    return out
+
+
 def simultaneous_multiplier(deviations: np.ndarray, level: float, *, seed: int = 20181) -> float:
     """Multiplier ``c`` such that ``|θ − θ̂| <= c·sd`` holds for all components at once with probability
     ``level`` (module docstring). ``deviations (K, M)`` are jackknife deviations."""
@@ -96,8 +110,5 @@ def simultaneous_multiplier(deviations: np.ndarray, level: float, *, seed: int =
     keep = sd > 0
     if k < 3 or not keep.any():
         return float("inf")
-    rng = np.random.default_rng(seed)
-    weights = rng.standard_normal((SIMULATION_DRAWS, k)) * np.sqrt((k - 1) / k)
-    scale = np.sqrt((k - 1) / rng.chisquare(k - 1, size=(SIMULATION_DRAWS, 1)))
-    draws = (weights @ deviations[:, keep]) * scale
-    return float(np.quantile(np.max(np.abs(draws) / sd[keep], axis=1), level))
+    draws = _draw_weights(k, seed) @ (deviations[:, keep] / sd[keep])
+    return float(np.quantile(np.max(np.abs(draws), axis=1), level))

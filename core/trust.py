@@ -529,7 +529,7 @@ def _identify_window(window: WindowSums, *, order: int | str = "auto", horizon: 
 
 
 def track(window: WindowSums, judged: Model, *, estimate_d: bool = False, point: Correlations | None = None,
-          config: TrustConfig = DEFAULT_TRUST) -> Model | None:
+          config: TrustConfig = DEFAULT_TRUST, structure: Structure | None = None) -> Model | None:
     """A cheap update between two judgements (docs/trust.md, "Tracking"): the point fit at ``judged``'s
     structure on ``window`` (step 4 alone), kept when its frequency response stays within
     ``config.track_fraction`` of ``judged``'s simultaneous band around the judged response, at every
@@ -537,13 +537,15 @@ def track(window: WindowSums, judged: Model, *, estimate_d: bool = False, point:
     model with a band (the caller then judges the window afresh).
 
     The kept model carries ``judged``'s band, held-out fit, characteristics and physical block (what the
-    replicates said then): inside the band, the new estimate is one the judged data could not tell
-    from the judged one. A change that matters (a plant that moved, a sensor that died) moves the
+    replicates said then) and reports ``structure`` (default: ``judged``'s, selection ``tracked``; a
+    caller tracking many updates passes one, whose JSON is then made once): inside the band, the new
+    estimate is one the judged data could not tell from the judged one. A change that matters (a plant that moved, a sensor that died) moves the
     estimate out of the band and so is judged at once.
     """
-    unc, structure = judged.uncertainty, judged.structure
-    if not judged.ok or unc is None or structure is None:
+    unc = judged.uncertainty
+    if not judged.ok or unc is None or judged.structure is None:
         return None
+    structure = structure or replace(judged.structure, selection="tracked")
     f, n = structure.horizon, structure.order
     corr = window.correlations() if point is None else point
     proj = project(corr, f)
@@ -561,7 +563,7 @@ def track(window: WindowSums, judged: Model, *, estimate_d: bool = False, point:
     if not inside[judged_at].all():
         return None
     return replace(judged, a=fit.a[0], b=fit.b[0], c=fit.c[0], d=fit.d[0], singular_values=proj.singular_values[0],
-                   order_selection="tracked", structure=replace(structure, selection="tracked"),
+                   order_selection="tracked", structure=structure,
                    fit={**judged.fit, "correlation_fit_pct": float(fit.fit_pct[0])},
                    info={**judged.info, "samples": corr.samples, "segments": corr.segments})
 

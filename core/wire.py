@@ -123,6 +123,16 @@ def parse_stream_key(key: str) -> tuple[str, str, str]:
     return check_name(parts[1], "vehicle"), check_name(parts[2], "actuator"), parts[3]
 
 
+def _frozen(data, dtype) -> np.ndarray:
+    """``data`` as a read-only array of ``dtype``: a read-only array (a decoded payload) is used as is,
+    anything else is copied (a caller's array may change after the batch is built)."""
+    if isinstance(data, np.ndarray) and data.dtype == dtype and not data.flags.writeable:
+        return data
+    out = np.array(data, dtype=dtype)
+    out.setflags(write=False)
+    return out
+
+
 @dataclass(frozen=True, slots=True, eq=False)
 class SampleBatch:
     """Uniformly sampled values of one actuator stream, in the one row layout of servoid.
@@ -160,8 +170,7 @@ class SampleBatch:
     def __post_init__(self) -> None:
         check_name(self.vehicle, "vehicle")
         check_name(self.actuator, "actuator")
-        t = np.array(self.t_us, dtype=np.uint64).reshape(-1)
-        values = np.array(self.values, dtype=np.float64)
+        t, values = _frozen(self.t_us, np.uint64).reshape(-1), _frozen(self.values, np.float64)
         n_r, n_u = int(self.n_r), int(self.n_u)
         n_y = (values.shape[1] if values.ndim == 2 else 0) - n_r - n_u
         if values.ndim != 2 or len(values) != len(t) or not all(1 <= c <= MAX_CHANNELS for c in (n_r, n_u, n_y)):
@@ -171,8 +180,6 @@ class SampleBatch:
             raise DataShapeError(f"rate_hz must be in [{MIN_RATE_HZ:g}, {MAX_RATE_HZ:g}], got {self.rate_hz}")
         if not (0 <= int(self.segment_id) < 2**64 and 0 <= int(self.seq) < 2**64):
             raise DataShapeError("segment_id and seq must fit in uint64")
-        t.setflags(write=False)
-        values.setflags(write=False)
         for name, value in (("t_us", t), ("values", values), ("n_r", n_r), ("n_u", n_u),
                             ("rate_hz", float(self.rate_hz)), ("segment_id", int(self.segment_id)),
                             ("seq", int(self.seq))):

@@ -402,7 +402,7 @@ class Service:
 
     def _publish_model(self, update: ModelUpdate) -> str:
         key = model_key(update.vehicle, update.actuator)
-        body = model_json(update.to_dict(identified_at=time.time(), service=self.config.service_id))
+        body = update.to_json(identified_at=time.time(), service=self.config.service_id)
         self.latest.set(key, body)
         if update.model.ok:
             self.latest_ok.set(key, body)

@@ -108,7 +108,8 @@ class ServeConfig:
 
 def parser() -> argparse.ArgumentParser:
     p = CommandParser(prog="servoid serve", description="Identification service on zenoh: sample batches in, "
-                "models out (put + queryable), status, rerun recording.")
+                      "models out (put + queryable), status, rerun recording.",
+                      allow_abbrev=False)  # --workers rewrites the options of its shards by their full names
     p.add_argument("--config", type=Path, metavar="FILE.toml", help="TOML options ([serve], [[actuator]])")
     p.add_argument("--keys", metavar="KEYEXPR", help=f"sample streams to serve [{DEFAULT_KEYS}]")
     p.add_argument("--listen", "--zenoh-listen", dest="listen", action="append", metavar="EP",
@@ -325,7 +326,11 @@ def _limits(doc: dict[str, Any], path: Path | None, opts: dict[str, Any]) -> Lim
 
 
 def _positive(name: str, value: float | None) -> None:
-    if value is not None and not (math.isfinite(value) and value > 0):
+    if value is None:
+        return
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ConfigError(f"--{name.replace('_', '-')} must be a positive number, got {_short(value)}")
+    if not (math.isfinite(value) and value > 0):
         raise ConfigError(f"--{name.replace('_', '-')} must be positive, got {value}")
 
 
@@ -345,13 +350,15 @@ def from_args(argv: list[str] | None = None) -> ServeConfig:
         file_opts = {}
     if args.get("shard") is not None:
         file_opts.pop("workers", None)  # a shard started by --workers (or by hand) runs no workers of its own
+    if args.get("workers") is not None:
+        file_opts.pop("shard", None)  # the command line wins over the file
     opts = {**file_opts, **{k: v for k, v in args.items() if v is not None and k != "config"}}
-    for name in ("window_s", "update_s", "display_hz", "horizon", "queue_size", "max_streams", "judge_every",
-                 "structure_every", "workers"):
-        _positive(name, opts.get(name))
     for name in ("judge_every", "structure_every", "workers"):
-        if opts.get(name) is not None and (isinstance(opts[name], bool) or not isinstance(opts[name], int)):
-            raise ConfigError(f"--{name.replace('_', '-')} must be a positive integer, got {_short(opts[name])}")
+        value = opts.get(name)
+        if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
+            raise ConfigError(f"--{name.replace('_', '-')} must be a positive integer, got {_short(value)}")
+    for name in ("window_s", "update_s", "display_hz", "horizon", "queue_size", "max_streams"):
+        _positive(name, opts.get(name))
     if opts.get("workers") is not None and opts.get("shard") is not None:
         raise ConfigError("--workers and --shard exclude each other: --workers starts its own shards")
     if opts.get("zenoh_mode", "peer") not in ("peer", "client"):

@@ -202,6 +202,10 @@ class ModelUpdate:
         return self.model.to_dict(vehicle=self.vehicle, actuator=self.actuator, window=self.window.to_dict(),
                                   **extra)
 
+    def to_json(self, **extra) -> str:
+        """:meth:`to_dict` as JSON text (:meth:`servoid.core.model.Model.to_json`)."""
+        return self.model.to_json(vehicle=self.vehicle, actuator=self.actuator, window=self.window.to_dict(), **extra)
+
 
 @dataclass(slots=True)
 class StreamCounters:
@@ -241,10 +245,6 @@ class Runs:
     block: np.ndarray
     valid: np.ndarray
     after_gap: np.ndarray
-
-    @classmethod
-    def one(cls, n: int, block: int) -> "Runs":
-        return cls(np.array([0]), np.array([n]), np.array([block]), np.array([True]), np.array([False]))
 
     def segment_starts(self) -> int:
         """Valid runs that start a segment: after a gap or a missing run (a block edge alone does not)."""
@@ -295,7 +295,7 @@ class _Stream:
                        else ForgettingWindow(self.lw, config.forgetting, config.update_s))
         self.structure: Structure | None = None  # the last searched structure, reused in between
         self.since_search = 0
-        self.judged: tuple[int, Model] | None = None  # the last judged model, if ok, and its block: tracked
+        self.judged: tuple[int, Model, Structure] | None = None  # the last ok judgement: block, model, tracked
         self.since_judged = 0
         self.counters = StreamCounters()
         self.last_seq: int | None = None
@@ -333,13 +333,22 @@ class _Stream:
         self.last_seq, self.last_segment_id = batch.seq, batch.segment_id
         if len(t) == 0:
             return [], ""
-        runs = self._runs(batch.values, t, steps)
-        broken = self._over_limits(runs, t)
-        if broken:
-            return [], self._reject(batch, broken)
-        c.samples += len(t)
-        self._batch_models, self._deferred = 0, None
-        models = self._take_runs(batch.values, t, runs, now)
+        first_block = int(t[0]) // self.update_us
+        if self._clean(batch.values, t, steps, first_block):  # the common case, without the general cutting
+            if self.window.pieces_held + 1 > limits.stream_pieces * self.window.pieces_in_window + 1:
+                return [], self._reject(batch, "too_many_pieces")
+            c.samples += len(t)
+            self._batch_models, self._deferred = 0, None
+            models = self._enter_block(first_block, now)
+            self._push(batch.values, t, first_block)
+        else:
+            runs = self._runs(batch.values, t, steps)
+            broken = self._over_limits(runs, t)
+            if broken:
+                return [], self._reject(batch, broken)
+            c.samples += len(t)
+            self._batch_models, self._deferred = 0, None
+            models = self._take_runs(batch.values, t, runs, now)
         self.last_t = int(t[-1])
         # The block is complete when the next sample would fall in the next one (1 µs: grid rounding).
         if not self.closed and self.last_t + self.ts_us >= (self.block + 1) * self.update_us - 1.0:
@@ -386,13 +395,17 @@ class _Stream:
                 self.pending_break = True
         return True
 
+    def _clean(self, rows: np.ndarray, t: np.ndarray, steps: np.ndarray, first_block: int) -> bool:
+        """One block, no clock gap, no missing value: the batch is one run (what a healthy driver sends)."""
+        tolerance = GAP_TOLERANCE * self.ts_us
+        return (int(t[-1]) // self.update_us == first_block
+                and (len(steps) == 0 or (steps.max() - self.ts_us <= tolerance and self.ts_us - steps.min() <= tolerance))
+                and bool(np.isfinite(rows).all()))
+
     def _runs(self, rows: np.ndarray, t: np.ndarray, steps: np.ndarray) -> Runs:
         """The batch cut into runs of one block, one validity and no clock gap."""
         n, update_us = len(t), self.update_us
-        first_block = int(t[0]) // update_us
         gap = np.abs(steps - self.ts_us) > GAP_TOLERANCE * self.ts_us
-        if int(t[-1]) // update_us == first_block and not gap.any() and np.isfinite(rows).all():
-            return Runs.one(n, first_block)  # the common case: one clean run inside one block
         valid = np.isfinite(rows).all(axis=1)
         block = t // update_us
         cut = np.ones(n, dtype=bool)
@@ -475,9 +488,9 @@ class _Stream:
         docstring)."""
         c, cfg = self.counters, self.config
         if self.judged is not None and self.since_judged + 1 < cfg.judge_every:
-            judged_block, judged = self.judged
+            judged_block, judged, tracked_structure = self.judged
             model = track(snap.window, judged, estimate_d=self.options.estimate_d, point=snap.point,
-                          config=cfg.trust)
+                          config=cfg.trust, structure=tracked_structure)
             if model is not None:
                 self.since_judged += 1
                 self.since_search += 1
@@ -499,7 +512,10 @@ class _Stream:
             self.since_search += 1
             if last_status is not None and model.status != last_status:
                 self.since_search = cfg.structure_every  # a changed status: search at the next update
-        self.judged, self.since_judged = ((block, model) if model.ok else None), 0
+        self.since_judged = 0
+        self.judged = None
+        if model.ok and model.structure is not None:
+            self.judged = (block, model, replace(model.structure, selection="tracked"))
         return model
 
     # --- reporting -----------------------------------------------------------------------------

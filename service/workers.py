@@ -17,6 +17,7 @@ A child that exits on its own is reported and started again (at most once per
 
 from __future__ import annotations
 
+import ctypes
 import os
 import signal
 import subprocess
@@ -61,6 +62,19 @@ def child_argv(argv: list[str], config: ServeConfig, shard: int, hub: str) -> li
         rrd = Path(config.rrd)
         out += ["--rrd", str(rrd.with_name(f"{rrd.stem}-shard-{shard}{rrd.suffix or '.rrd'}"))]
     return [sys.executable, "-m", "servoid.cli", "serve", *out]
+
+
+def _die_with_parent() -> None:
+    """In a shard, before exec: SIGTERM when the hub process dies, however it dies (Linux ``prctl``), so
+    that no shard outlives its hub; elsewhere the shard stops when its stdout pipe breaks."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+    except (OSError, AttributeError):
+        pass
+
+
+_PR_SET_PDEATHSIG = 1
 
 
 @dataclass
@@ -108,7 +122,8 @@ class Workers:
     def _spawn(self, child: _Child) -> None:
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
         child.process = subprocess.Popen(child.argv, stdout=subprocess.PIPE, stderr=None, text=True, env=env,
-                                         start_new_session=True)  # the terminal's ^C reaches this process only
+                                         start_new_session=True,  # the terminal's ^C reaches this process only
+                                         preexec_fn=_die_with_parent)
         child.started, child.ready = time.monotonic(), False
         threading.Thread(target=self._forward, args=(child, child.process), daemon=True).start()
 
