@@ -32,7 +32,6 @@ from typing import TextIO
 import zenoh
 
 from servoid.core.errors import DataShapeError, UsageError
-from servoid.core.model import model_json
 from servoid.core.wire import (MODEL_KEYS, SAMPLES_KEYS, DecodeError, SampleBatch, StreamStatus, liveliness_key,
                                model_key, parse_stream_key, samples_key, status_key)
 from servoid.edge.bus import endpoints, make_config

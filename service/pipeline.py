@@ -397,9 +397,9 @@ class _Stream:
 
     def _clean(self, rows: np.ndarray, t: np.ndarray, steps: np.ndarray, first_block: int) -> bool:
         """One block, no clock gap, no missing value: the batch is one run (what a healthy driver sends)."""
-        tolerance = GAP_TOLERANCE * self.ts_us
+        tolerance, ts = GAP_TOLERANCE * self.ts_us, self.ts_us
         return (int(t[-1]) // self.update_us == first_block
-                and (len(steps) == 0 or (steps.max() - self.ts_us <= tolerance and self.ts_us - steps.min() <= tolerance))
+                and (len(steps) == 0 or (steps.max() - ts <= tolerance and ts - steps.min() <= tolerance))
                 and bool(np.isfinite(rows).all()))
 
     def _runs(self, rows: np.ndarray, t: np.ndarray, steps: np.ndarray) -> Runs:
