@@ -114,9 +114,10 @@ def excitation_rank(corr: Correlations, directions: int) -> int:
     :data:`MIN_EXCITATION_EIGENVALUE` of the largest do not count (the per-lag estimate leaks ~1e-5)."""
     n_r = corr.channels[0]
     size = -(-directions // n_r)
-    lo = corr.tau0
-    blocks = [[corr.r_rr[a - b - lo] if a >= b else corr.r_rr[b - a - lo].T for b in range(size)] for a in range(size)]
-    ev = np.linalg.eigvalsh(np.block(blocks))
+    lag = np.arange(size)[:, None] - np.arange(size)[None, :]  # block (a, b): R_rr(a − b), R_rr(b − a)ᵀ above
+    lagged = corr.r_rr[np.abs(lag) - corr.tau0]
+    blocks = np.where((lag >= 0)[..., None, None], lagged, np.swapaxes(lagged, -1, -2))
+    ev = np.linalg.eigvalsh(blocks.transpose(0, 2, 1, 3).reshape(size * n_r, size * n_r))
     return int(np.sum(ev > MIN_EXCITATION_EIGENVALUE * ev[-1])) if ev[-1] > 0 else 0
 
 
@@ -137,37 +138,46 @@ def _at(seq: np.ndarray, lo: int, lags: np.ndarray, symmetric: bool) -> np.ndarr
     return seq[idx]
 
 
-def _whitened_ccf(corr: Correlations) -> np.ndarray:
+def _whitened_ccf(corrs: list[Correlations]) -> np.ndarray:
     """``ρ_ij(−k)``, ``k = 1..M``: prewhitened correlation of ``r_j(t)`` with ``y_i(t−k)`` after the causal
-    part explained by ``r_j``'s own autocorrelation is removed; shape ``(n_y, n_r, M)``."""
+    part explained by ``r_j``'s own autocorrelation is removed, for a stack of correlation sets on one lag
+    window: shape ``(S, n_y, n_r, M)``."""
     p, m, taps = FEEDBACK_AR_ORDER, FEEDBACK_LAGS, FEEDBACK_CAUSAL_TAPS
-    lo = corr.tau0
-    n_r, _, n_y = corr.channels
-    out = np.zeros((n_y, n_r, m))
+    lo = corrs[0].tau0
+    n_r, _, n_y = corrs[0].channels
+    count = len(corrs)
+    r_rr, r_yr, r_yy = (np.stack([getattr(c, name) for c in corrs]) for name in ("r_rr", "r_yr", "r_yy"))
+    out = np.zeros((count, n_y, n_r, m))
     shifts = np.arange(p + 1)
     for j in range(n_r):
-        rr = corr.r_rr[:, j, j]
-        col = _at(rr, lo, np.arange(p + 1), True).copy()
-        col[0] *= 1 + FEEDBACK_REGULARISATION
-        if col[0] <= 0:
-            continue
-        a = np.concatenate([[1.0], -scipy.linalg.solve_toeplitz(col[:p], col[1:p + 1])])
-        aa = np.outer(a, a)
+        rr = r_rr[:, :, j, j]
+        col = _at(rr.T, lo, np.arange(p + 1), True).T.copy()  # (S, p + 1)
+        col[:, 0] *= 1 + FEEDBACK_REGULARISATION
+        live = col[:, 0] > 0
+        col[~live, 0] = 1.0  # members without excitation: any filter; their ρ stays 0 below
+        k = np.abs(np.arange(p)[:, None] - np.arange(p)[None, :])
+        ar = np.linalg.solve(col[:, k], col[:, 1:p + 1, None])[..., 0]
+        a = np.concatenate([np.ones((count, 1)), -ar], axis=1)
+        aa = a[:, :, None] * a[:, None, :]  # (S, p + 1, p + 1)
 
         def filtered(seq, lags, symmetric):
             idx = lags[:, None, None] - shifts[None, :, None] + shifts[None, None, :]
-            return np.einsum("kil,il->k", _at(seq, lo, idx.reshape(-1), symmetric).reshape(idx.shape), aa)
+            vals = _at(seq.T, lo, idx.reshape(-1), symmetric).T.reshape((count,) + idx.shape)
+            return np.einsum("skil,sil->sk", vals, aa)
 
-        g_rw = filtered(rr, np.arange(taps + m + 1), True)
-        toeplitz = scipy.linalg.toeplitz(g_rw[:taps + 1]) + 1e-9 * g_rw[0] * np.eye(taps + 1)
-        past_rw = g_rw[np.arange(1, m + 1)[:, None] + np.arange(taps + 1)[None, :]]  # γ(k + j)
+        g_rw = filtered(rr, np.arange(taps + m + 1), True)  # (S, taps + m + 1)
+        t_idx = np.abs(np.arange(taps + 1)[:, None] - np.arange(taps + 1)[None, :])
+        toeplitz = g_rw[:, t_idx] + 1e-9 * g_rw[:, :1, None] * np.eye(taps + 1)
+        past_rw = g_rw[:, np.arange(1, m + 1)[:, None] + np.arange(taps + 1)[None, :]]  # γ(k + j)
         for i in range(n_y):
-            c = filtered(corr.r_yr[:, i, j], np.arange(-m, taps + 1), False)
-            h = np.linalg.solve(toeplitz, c[m:])
-            resid = c[:m][::-1] - past_rw @ h  # lags −1 … −M
-            g_yw = filtered(corr.r_yy[:, i, i], np.array([0]), True)[0]
-            scale = math.sqrt(g_rw[0] * g_yw) if g_rw[0] > 0 and g_yw > 0 else 0.0
-            out[i, j] = resid / scale if scale > 0 else 0.0
+            c = filtered(r_yr[:, :, i, j], np.arange(-m, taps + 1), False)
+            with np.errstate(all="ignore"):
+                h = np.linalg.solve(toeplitz, c[:, m:, None])[..., 0]
+            resid = c[:, :m][:, ::-1] - np.einsum("skt,st->sk", past_rw, h)  # lags −1 … −M
+            g_yw = filtered(r_yy[:, :, i, i], np.array([0]), True)[:, 0]
+            scale = np.sqrt(np.where((g_rw[:, 0] > 0) & (g_yw > 0), g_rw[:, 0] * g_yw, 0.0))
+            ok = live & (scale > 0)
+            out[ok, i, j] = resid[ok] / scale[ok, None]
     return out
 
 
@@ -181,11 +191,12 @@ def feedback(res: Resampling) -> tuple[dict[str, float], Finding | None]:
     judged against its block-jackknife spread with a simultaneous 99.9 % bound, and must also be
     large enough to matter (|ρ| >= 0.03).
     """
-    rho = _whitened_ccf(res.full)
     reps = [res.replicate(i) for i in range(res.size)]
     if any(r is None for r in reps):
         return {}, None
-    dev, sd = jackknife(np.array([_whitened_ccf(r).reshape(-1) for r in reps]))
+    every = _whitened_ccf([res.full, *reps])
+    rho = every[0]
+    dev, sd = jackknife(every[1:].reshape(len(reps), -1))
     flat = rho.reshape(-1)
     with np.errstate(divide="ignore", invalid="ignore"):
         z = np.where(sd > 0, np.abs(flat) / sd, 0.0)

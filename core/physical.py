@@ -48,6 +48,7 @@ from servoid.core.lti import frequency_grid, pole_summary
 from servoid.core.model import Characteristics, Estimate, Model, Physical
 from servoid.core.resample import jackknife
 from servoid.core.signals import Signals
+from servoid.core.statespace import frequency_responses
 from servoid.core.subspace import CorrConfig, causal_matmul, identify_correlations, observability_powers
 
 Residual = Literal["complex", "log"]
@@ -901,17 +902,24 @@ def characteristics(model: Model, replicates: Sequence[Model], *, f_low_hz: floa
     nyquist = 0.5 / model.ts
     freqs = np.logspace(math.log10(nyquist) - 4, math.log10(nyquist * 0.999), 400)
     k = len(_integrating_poles(model.poles(), model.ts, f_low_hz))
+    every = [model, *replicates]
+    same = all(m.a.shape == model.a.shape and m.b.shape == model.b.shape for m in every)
+    responses = (frequency_responses(*(np.stack([getattr(m, x) for m in every]) for x in "abcd"), model.ts, freqs)
+                 if same else [m.frequency_response(freqs) for m in every])
+    integrators = []
+    for m in every:
+        poles = m.poles()
+        ints = _integrating_poles(poles, m.ts, f_low_hz)
+        if len(ints) != k:  # same number of integrators as the model (the slowest k poles)
+            real = np.sort(poles[np.abs(poles.imag) < 1e-9].real)[::-1]
+            ints = real[:k] if len(real) >= k else ints
+        integrators.append(ints)
     out = []
     for ch in range(min(model.n_y, model.n_u)):
-        def one(m: Model) -> tuple[float, float]:
-            ints = _integrating_poles(m.poles(), m.ts, f_low_hz)
-            if len(ints) != k:  # same number of integrators as the model (the slowest k poles)
-                real = np.sort(m.poles()[np.abs(m.poles().imag) < 1e-9].real)[::-1]
-                ints = real[:k] if len(real) >= k else ints
-            with np.errstate(all="ignore"):
-                return _bandwidth_delay(m.frequency_response(freqs)[:, ch, ch], freqs, ints, m.ts)
-        bw, delay = one(model)
-        reps = np.array([one(m) for m in replicates]).reshape(-1, 2)
+        with np.errstate(all="ignore"):
+            both = [_bandwidth_delay(g[:, ch, ch], freqs, ints, model.ts) for g, ints in zip(responses, integrators)]
+        bw, delay = both[0]
+        reps = np.array(both[1:]).reshape(-1, 2)
         bw_lo, bw_hi = _interval(bw, reps[:, 0], True, level)
         d_lo, d_hi = _interval(delay, reps[:, 1], False, level)
         out.append(Characteristics(Estimate(bw, bw_lo, bw_hi, "Hz", "-3 dB bandwidth" + (

@@ -20,7 +20,7 @@ segment's first sample (the segment *shift*) for precision.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -78,6 +78,7 @@ class WindowSums:
     tau1: int
     layout: Layout
     ts: float
+    _prefix: tuple | None = field(default=None, init=False, repr=False)  # see _inner_sums
 
     @property
     def lo(self) -> int:
@@ -109,36 +110,48 @@ class WindowSums:
     def correlations(self, *, include=None, exclude=None) -> Correlations | None:
         """Exact correlations of the pieces whose block is in ``include`` (default: all) and not in
         ``exclude``; the left-out blocks act as gaps. ``None`` when nothing is left."""
-        chosen = [(include is None or p.block in include) and (exclude is None or p.block not in exclude)
-                  for p in self.pieces]
         n_lags = self.hi - self.lo + 1
         totals = Totals(n_lags, self.layout, -self.lo)
-        run: list[Piece] = []
-        for p, keep in zip(self.pieces, chosen):
-            if run and (not keep or p.segment != run[-1].segment):
-                self._add_run(totals, run)
-                run = []
-            if keep:
-                run.append(p)
-        if run:
-            self._add_run(totals, run)
+        start = None  # first piece of the run being gathered
+        for i, p in enumerate(self.pieces):
+            keep = (include is None or p.block in include) and (exclude is None or p.block not in exclude)
+            if start is not None and (not keep or p.segment != self.pieces[start].segment):
+                self._add_run(totals, start, i)
+                start = None
+            if keep and start is None:
+                start = i
+        if start is not None:
+            self._add_run(totals, start, len(self.pieces))
         if totals.samples == 0:
             return None
         lags = check_lags(self.tau0, self.tau1)
         return totals.result(lags, slice(self.tau0 - self.lo, self.tau1 - self.lo + 1), self.ts)
 
-    def _add_run(self, totals: Totals, run: list[Piece]) -> None:
-        totals.add_run(self._run_sums(run), run[0].shift[self.layout.s_rows], sum(p.samples for p in run))
+    def _add_run(self, totals: Totals, a: int, b: int) -> None:
+        run = self.pieces[a:b]
+        totals.add_run(self._run_sums(a, b), run[0].shift[self.layout.s_rows], sum(p.samples for p in run))
 
-    def _run_sums(self, run: list[Piece]) -> RawSums:
-        """Raw sums of the pairs with both samples inside one run of adjacent pieces of one segment."""
-        total = run[0].internal
-        for p in run[1:]:
-            total = total + p.internal + p.cross
-        first = run[0]
-        if len(first.pre) == 0 or len(first.head) >= self.reach or len(run) == 1:
+    def _inner_sums(self) -> tuple[np.ndarray, np.ndarray]:
+        """Prefix sums over the pieces of ``internal + cross`` (``pairs``, ``sq``; index ``k``: pieces
+        before ``k``), made once per window: any run's sums are then one difference, so that the 30-odd
+        subsets a judgement needs (replicates, folds) cost what one does."""
+        if self._prefix is None:
+            pairs = np.cumsum([p.internal.pairs + p.cross.pairs for p in self.pieces], axis=0)
+            sq = np.cumsum([p.internal.sq + p.cross.sq for p in self.pieces], axis=0)
+            object.__setattr__(self, "_prefix", (np.concatenate([np.zeros_like(pairs[:1]), pairs]),
+                                                 np.concatenate([np.zeros_like(sq[:1]), sq])))
+        return self._prefix
+
+    def _run_sums(self, a: int, b: int) -> RawSums:
+        """Raw sums of the pairs with both samples inside the run of adjacent pieces ``a … b−1`` of one segment."""
+        first = self.pieces[a]
+        if b - a == 1:
+            return first.internal
+        pairs, sq = self._inner_sums()
+        total = RawSums(first.internal.pairs + pairs[b] - pairs[a + 1], first.internal.sq + sq[b] - sq[a + 1])
+        if len(first.pre) == 0 or len(first.head) >= self.reach:
             return total  # no pair of a later piece reaches back past the run's start
-        head = np.vstack([p.head for p in run])[:self.reach]
+        head = np.vstack([p.head for p in self.pieces[a:b]])[:self.reach]
         # A short first piece: pairs from before the run reach past it into later pieces.
         return total + first.cross - crossing(first.pre, head, self.lo, self.hi, self.layout)
 

@@ -252,8 +252,10 @@ def _window_of(corr: Correlations, t0: int, t1: int) -> tuple[np.ndarray, np.nda
 
 
 def project(corrs: Correlations | list[Correlations], horizon: int, columns: int | None = None,
-            tau0: int | None = None) -> Projection:
-    """Steps 2–4 up to the SVD at one horizon, for one :class:`Correlations` or a list (a stack)."""
+            tau0: int | None = None, *, hu_singular_values: bool = True) -> Projection:
+    """Steps 2–4 up to the SVD at one horizon, for one :class:`Correlations` or a list (a stack);
+    ``hu_singular_values=False`` skips the SVD of ``H^u`` (its conditioning is a diagnostic of the final
+    model only; replicates and folds do not need it)."""
     corrs = [corrs] if isinstance(corrs, Correlations) else list(corrs)
     n_r, n_u, n_y = corrs[0].channels
     f = horizon
@@ -273,7 +275,7 @@ def project(corrs: Correlations | list[Correlations], horizon: int, columns: int
     lower = np.swapaxes(np.linalg.qr(np.swapaxes(np.concatenate([h_u, h_y], axis=1), 1, 2), mode="r"), 1, 2)
     l22 = lower[:, rows_u:rows_u + f * n_y, rows_u:rows_u + f * n_y]
     u_svd, sv, _ = np.linalg.svd(l22)
-    hu_sv = np.linalg.svd(h_u, compute_uv=False)
+    hu_sv = np.linalg.svd(h_u, compute_uv=False) if hu_singular_values else np.zeros((s_count, 0))
     return Projection(f, j, t0, u_svd, sv, hu_sv, np.linalg.norm(h_y, axis=(1, 2)), r_ur, r_yr)
 
 
@@ -303,8 +305,9 @@ class Fit:
 
 def _lstsq_stack(phi: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Column-equilibrated least squares per stack member: ``(θ (S, p), full rank (S,))``."""
-    col = np.linalg.norm(phi, axis=1)
-    col[col == 0] = 1.0
+    with np.errstate(over="ignore", invalid="ignore"):  # degenerate data (y = u) overflow; refused below
+        col = np.linalg.norm(phi, axis=1)
+    col[(col == 0) | ~np.isfinite(col)] = 1.0
     q, r = np.linalg.qr(phi / col[:, None, :])
     diag = np.abs(np.diagonal(r, axis1=1, axis2=2))
     full = diag.min(axis=1) > 1e-12 * np.maximum(diag.max(axis=1), 1e-300)

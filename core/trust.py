@@ -268,7 +268,7 @@ def cross_validate(res: Resampling, candidates: dict[int, list[int]], estimate_d
     errors = {}
     for f, orders in candidates.items():
         try:
-            proj = project(trains, f)
+            proj = project(trains, f, hu_singular_values=False)
         except np.linalg.LinAlgError:
             proj = None
         for n in orders:
@@ -365,7 +365,7 @@ def replicate_fits(res: Resampling, horizon: int, order: int, estimate_d: bool) 
     reps = [res.replicate(i) for i in range(res.size)]
     reps = [r for r in reps if r is not None]
     try:
-        return fit_order(project(reps, horizon), order, estimate_d) if reps else None
+        return fit_order(project(reps, horizon, hu_singular_values=False), order, estimate_d) if reps else None
     except np.linalg.LinAlgError:
         return None
 
@@ -548,7 +548,7 @@ def track(window: WindowSums, judged: Model, *, estimate_d: bool = False, point:
     structure = structure or replace(judged.structure, selection="tracked")
     f, n = structure.horizon, structure.order
     corr = window.correlations() if point is None else point
-    proj = project(corr, f)
+    proj = project(corr, f, hu_singular_values=False)
     if no_dynamics(proj):
         return None
     fit = fit_order(proj, n, estimate_d)

@@ -8,7 +8,13 @@ each other and ``servoid identify`` does not pay for zenoh or rerun.
 from __future__ import annotations
 
 import importlib
+import os
 import sys
+
+#: Subcommands whose linear algebra is many small matrices on one core each (the service and its shards):
+#: one BLAS thread, set before numpy loads; a BLAS thread pool costs more than it saves there and takes
+#: the other shard's core (docs/resources.md, "Time").
+SINGLE_THREADED = {("serve",)}
 
 #: ``subcommand words → (module, function, one-line help)``
 COMMANDS: dict[tuple[str, ...], tuple[str, str, str]] = {
@@ -43,6 +49,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     for words, (module, func, _) in sorted(COMMANDS.items(), key=lambda kv: -len(kv[0])):
         if tuple(args[:len(words)]) == words:
+            if words in SINGLE_THREADED:
+                os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
             try:
                 entry = getattr(importlib.import_module(module), func)
             except ModuleNotFoundError as exc:
