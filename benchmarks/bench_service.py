@@ -20,12 +20,14 @@ Setup (all on 127.0.0.1, scouting off):
   independent vehicles are; ``--aligned`` puts every block end on the same tick (worst case).
 
 Latency = arrival of the model put at a receiver process − put time of the batch that holds the
-window's last sample (same host, ``CLOCK_MONOTONIC``: transport both ways included); "in-service"
-is the service's own receive-to-publish maximum from its status. The first two updates per stream
-are warm-up and not counted. "No batch lost" = every stream's final status reports all published
-batches, 0 lost batches, 0 queue drops, 0 decode errors, and every expected model arrived. A level
-passes with no loss and p99 ≤ 50 ms. CPU and memory are the service's whole process tree (hub and
-shards); memory per stream = (RSS at the end − RSS before the first batch) / streams.
+window's last sample (same host, ``CLOCK_MONOTONIC``: transport both ways included); "in-service" is
+the service's own receive-to-publish maximum from its status. Latency counts the windows ending
+after ``--warmup-s`` of each stream's data (default: the window + 10 s, when every stream has its
+first structure search behind it); loss is counted over the whole run. "No batch lost" = every
+stream's final status reports all published batches, 0 lost batches, 0 queue drops, 0 decode errors,
+and every expected model arrived. A level passes with no loss and p99 ≤ 50 ms. CPU and memory are
+the service's whole process tree (hub and shards); memory per stream = (RSS at the end − RSS before
+the first batch) / streams.
 
 ``--breakdown`` measures, in this process and without the bus, what one batch and one model cost
 the service (decode, window sums, tracked / judged / searched models, JSON) on the same fleet.
@@ -369,15 +371,15 @@ def run_level(layout: str, args, blocks) -> LevelResult:
     lag_max = max(pub["lag_max"] for pub in pubs)
     pub_cpu = sum(pub["cpu_s"] for pub in pubs)
     return summarise(layout, names, offset_us, ticks, batch, update_us, put_ns, received, elapsed, cpu,
-                     wait, lag_max, pub_cpu, (rss0, rss1), getattr(args, "workers", 0))
+                     wait, lag_max, pub_cpu, (rss0, rss1), getattr(args, "workers", 0),
+                     int(1e6 * (args.warmup_s if args.warmup_s is not None else args.window_s + 10)), step_us)
 
 
 def summarise(layout, names, offset_us, ticks, batch, update_us, put_ns, received, elapsed, cpu, wait,
-              lag_max, pub_cpu, rss, workers) -> LevelResult:
+              lag_max, pub_cpu, rss, workers, warmup_us, step_us) -> LevelResult:
     n = len(names)
     index = {model_key(v, a): i for i, (v, a) in enumerate(names)}
-    first_end = [(o // update_us + 1) * update_us for o in offset_us]
-    span_end = [o + ticks * batch * int(round(1e6 / 1000)) for o in offset_us]
+    span_end = [o + ticks * batch * step_us for o in offset_us]
     expected = sum(e // update_us - o // update_us for o, e in zip(offset_us, span_end))
     latencies = []
     kinds = Counter()
@@ -385,7 +387,7 @@ def summarise(layout, names, offset_us, ticks, batch, update_us, put_ns, receive
         i = index[key]
         kinds[status] += 1
         end_us = int(round(end * 1e6))
-        if end_us >= first_end[i] + 2 * update_us and (i, end_us) in put_ns:
+        if end_us >= offset_us[i] + warmup_us and (i, end_us) in put_ns:
             latencies.append((received_ns - put_ns[(i, end_us)]) / 1e6)
     lat = np.array(latencies) if latencies else np.array([np.nan])
     statuses = [received["statuses"].get(status_key(v, a), {}) for v, a in names]
@@ -456,7 +458,7 @@ def breakdown(args, data: list[np.ndarray]) -> dict:
             t0 = time.perf_counter()
             b = SampleBatch.decode(body)
             t1 = time.perf_counter()
-            result = pipeline.on_batch(b, now=0.0)
+            result = pipeline.on_batch(b, now=k * args.batch_ms / 1000)  # host time runs with the data
             t2 = time.perf_counter()
             if k < warm:
                 continue
@@ -508,7 +510,8 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--streams", help="stream counts to run (8 per vehicle), e.g. 100,200")
     p.add_argument("--layouts", help="fleets to run as VEHICLESxACTUATORS, e.g. 25x8,50x8 [13x8,25x8,38x8,50x8,63x8]")
-    p.add_argument("--duration", type=float, default=30.0, help="seconds of load per level [30]")
+    p.add_argument("--duration", type=float, default=60.0, help="seconds of load per level [60]")
+    p.add_argument("--warmup-s", type=float, help="latency counts windows ending after this [window + 10 s]")
     p.add_argument("--rate", type=float, default=1000.0, help="samples per second per stream [1000]")
     p.add_argument("--batch-ms", type=float, default=50.0, help="batch period of a driver [50]")
     p.add_argument("--window-s", type=float, default=20.0, help="service window [20]")

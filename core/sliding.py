@@ -79,6 +79,7 @@ class WindowSums:
     layout: Layout
     ts: float
     _prefix: tuple | None = field(default=None, init=False, repr=False)  # see _inner_sums
+    _whole: list = field(default_factory=list, init=False, repr=False)  # the whole window's correlations, once
 
     @property
     def lo(self) -> int:
@@ -110,6 +111,9 @@ class WindowSums:
     def correlations(self, *, include=None, exclude=None) -> Correlations | None:
         """Exact correlations of the pieces whose block is in ``include`` (default: all) and not in
         ``exclude``; the left-out blocks act as gaps. ``None`` when nothing is left."""
+        whole = include is None and exclude is None
+        if whole and self._whole:
+            return self._whole[0]
         n_lags = self.hi - self.lo + 1
         totals = Totals(n_lags, self.layout, -self.lo)
         start = None  # first piece of the run being gathered
@@ -122,10 +126,13 @@ class WindowSums:
                 start = i
         if start is not None:
             self._add_run(totals, start, len(self.pieces))
-        if totals.samples == 0:
-            return None
-        lags = check_lags(self.tau0, self.tau1)
-        return totals.result(lags, slice(self.tau0 - self.lo, self.tau1 - self.lo + 1), self.ts)
+        out = None
+        if totals.samples:
+            lags = check_lags(self.tau0, self.tau1)
+            out = totals.result(lags, slice(self.tau0 - self.lo, self.tau1 - self.lo + 1), self.ts)
+        if whole:
+            self._whole.append(out)  # Correlations are read-only: one object serves every caller
+        return out
 
     def _add_run(self, totals: Totals, a: int, b: int) -> None:
         run = self.pieces[a:b]

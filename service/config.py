@@ -47,7 +47,7 @@ from servoid.edge.bus import DEFAULT_ENDPOINT
 from servoid.edge.documents import DocumentError, loads_json, loads_toml, read_text
 from servoid.edge.net import loopback_url, loopback_zenoh_endpoint
 
-from servoid.service.pipeline import JUDGE_EVERY, STRUCTURE_EVERY, Limits, PipelineConfig
+from servoid.service.pipeline import JUDGE_EVERY, SEARCHES_PER_S, STRUCTURE_EVERY, Limits, PipelineConfig
 
 DEFAULT_KEYS = "servoid/**"
 
@@ -141,8 +141,11 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--truth", action="append", type=Path, metavar="FILE.json",
                    help="true model (servoid.model/1 with vehicle and actuator) to draw in the recording; repeatable")
     p.add_argument("--judge-every", type=int, metavar="N",
-                   help="judge an ok stream's window every N updates, track its model in between [10]")
-    p.add_argument("--structure-every", type=int, metavar="N", help="search horizon and order every N updates [60]")
+                   help="judge a stream every N updates (at most once per window), track or carry its model in between [20]")
+    p.add_argument("--structure-every", type=int, metavar="N", help="search horizon and order every N updates "
+                   "(and after a status change) [20]")
+    p.add_argument("--searches-per-s", type=float, metavar="R",
+                   help="structure searches per second for all streams together [5]")
     p.add_argument("--workers", type=int, metavar="N", help="run N shards as processes behind a hub listening "
                    "here (one per core); each has its own state (DIR/shard-K) and recording (FILE-shard-K.rrd)")
     p.add_argument("--shard", metavar="K/N", help="serve only shard K of N of the vehicles (by the last character "
@@ -214,7 +217,7 @@ _FILE_KEYS = {"keys", "listen", "connect", "zenoh_config", "window_s", "update_s
               "template",
               "rrd", "rerun_connect", "state_dir", "service_id", "id", "queue_size", "display_hz", "truth",
               "queue_mib", "max_streams", "max_memory_mib", "max_stream_mib", "max_payload_mib",
-              "judge_every", "structure_every", "workers", "shard", "zenoh_mode"}
+              "judge_every", "structure_every", "searches_per_s", "workers", "shard", "zenoh_mode"}
 
 
 def _file_options(doc: dict[str, Any], path: Path) -> dict[str, Any]:
@@ -357,7 +360,7 @@ def from_args(argv: list[str] | None = None) -> ServeConfig:
         value = opts.get(name)
         if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
             raise ConfigError(f"--{name.replace('_', '-')} must be a positive integer, got {_short(value)}")
-    for name in ("window_s", "update_s", "display_hz", "horizon", "queue_size", "max_streams"):
+    for name in ("window_s", "update_s", "display_hz", "horizon", "queue_size", "max_streams", "searches_per_s"):
         _positive(name, opts.get(name))
     if opts.get("workers") is not None and opts.get("shard") is not None:
         raise ConfigError("--workers and --shard exclude each other: --workers starts its own shards")
@@ -381,6 +384,7 @@ def from_args(argv: list[str] | None = None) -> ServeConfig:
                                   max_streams=int(opts.get("max_streams", 4096)),
                                   judge_every=int(opts.get("judge_every", JUDGE_EVERY)),
                                   structure_every=int(opts.get("structure_every", STRUCTURE_EVERY)),
+                                  searches_per_s=float(opts.get("searches_per_s", SEARCHES_PER_S)),
                                   limits=_limits(doc, args["config"], opts))
     except DataShapeError as exc:
         raise ConfigError(str(exc)) from None

@@ -12,18 +12,22 @@ Rules
 * **Window.** Either sliding (the last ``⌈window_s / update_s⌉`` blocks, exactly — see
   :mod:`servoid.core.windows`) or exponential forgetting ``λ`` per sample. The sums are kept per
   sub-block (at least 20 per window) for the block resampling of the judgement and the band.
-* **Identification** (:func:`servoid.core.trust.identify_window`): the data are judged, and the
-  horizon and order chosen by held-out prediction over the window's blocks, on the first update,
-  then every ``structure_every`` updates and whenever a judgement changes the status; in between
-  the structure is reused (``structure.selection`` says ``reused``). The band comes from the same
-  blocks, and so do the intervals of the bandwidth, the phase delay and (with a template) the
-  physical parameters.
-* **Tracking** (:func:`servoid.core.trust.track`): between two judgements of an ``ok`` model
-  (every ``judge_every`` updates), an update is the point fit at the judged structure alone, kept
-  while its response stays inside the judged band (``structure.selection`` ``tracked``, the band and
-  intervals those of the judgement at block ``info.judged_at_block``); an estimate that leaves the
-  band is judged at once (``rejudged_on_change``). A stream whose last model is not ``ok`` is judged
-  at every update. Costs and the measurements behind the defaults: docs/resources.md, "Time".
+* **Identification** (:func:`servoid.core.trust.identify_window`): a *judgement* judges the data,
+  fits at the stream's structure and bounds the model (band, intervals of the bandwidth, the phase
+  delay and, with a template, the physical parameters), every ``judge_every`` updates. The horizon
+  and order are *searched* (held-out prediction over the window's blocks) on the first judgement,
+  at the judgement after a status change, and every ``structure_every`` updates; in between the
+  structure is reused (``structure.selection`` ``reused``). Searches take a token of the service's
+  :class:`SearchBudget` (``searches_per_s``): a search due beyond it waits, and a stream that has
+  no structure yet says so (``uncertain``, :data:`DEFERRED`).
+* **Between judgements** an ``ok`` model is *tracked* (:func:`servoid.core.trust.track`): the point fit
+  at the judged structure alone, kept while its response stays within half the judged band (the
+  band and intervals those of the judgement at block ``info.judged_at_block``; ``structure.selection``
+  ``tracked``); an estimate that leaves it is judged at once (``rejudged_on_change``). A verdict that
+  is not ``ok`` is *carried* once the window is full (the same model and message, ``judged_at_block``)
+  and judged again ``judge_every`` updates later; while the window grows, and when the data were
+  refused before any fit (``insufficient_data``, …), every update is judged. Costs and the
+  measurements behind the defaults: docs/resources.md, "Time".
 * **Segments.** No correlation pair spans missing data. A new segment starts when the driver's
   ``segment_id`` changes, when batches are lost (a ``seq`` jump), when the samples' clock jumps,
   at NaN rows (missing values), and after a clock reset (which also empties the window).
@@ -45,10 +49,11 @@ from servoid.core.wire import SampleBatch, StreamStatus
 
 from servoid.core.windows import ForgettingWindow, LagWindow, SlidingWindow, Snapshot, sub_blocks
 
-#: Updates between two structure searches, and between two judgements of an ``ok`` stream (tracked in
-#: between); docs/resources.md, "Time", has the measurements behind them.
-STRUCTURE_EVERY = 60
-JUDGE_EVERY = 10
+#: Updates between two scheduled structure searches and between two judgements of a stream, and structure
+#: searches per second for all streams (module docstring); docs/resources.md, "Time", has the measurements.
+STRUCTURE_EVERY = 20
+JUDGE_EVERY = 20
+SEARCHES_PER_S = 5.0
 
 #: Samples whose spacing differs from ``1/rate_hz`` by more than this fraction of it are a gap.
 GAP_TOLERANCE = 0.5
@@ -104,8 +109,10 @@ class PipelineConfig:
         template, if any, and its known parameters: every model then carries its ``physical`` block).
     overrides : ``((vehicle, actuator, IdentifyOptions), …)`` per-actuator identification options.
     structure_every : updates between two structure searches (module docstring).
-    judge_every : updates between two judgements of an ``ok`` stream, tracked in between (1: judge
-        every update).
+    judge_every : updates between two judgements of a stream, tracked (``ok``) or carried (not ``ok``, full
+        window) in between (1: judge every update); at most the window's length in updates.
+    searches_per_s : structure searches per second of host time for all streams together (``None``: no
+        limit); a search due beyond it waits (:class:`SearchBudget`).
     trust : how data are judged and models bounded.
     max_streams : streams kept at most; batches of further streams are rejected.
     limits : what a batch, a stream and all streams may cost (:class:`Limits`).
@@ -118,6 +125,7 @@ class PipelineConfig:
     overrides: tuple[tuple[str, str, IdentifyOptions], ...] = ()
     structure_every: int = STRUCTURE_EVERY
     judge_every: int = JUDGE_EVERY
+    searches_per_s: float | None = SEARCHES_PER_S
     trust: TrustConfig = DEFAULT_TRUST
     max_streams: int = 4096
     limits: Limits = field(default_factory=Limits)
@@ -133,6 +141,9 @@ class PipelineConfig:
             raise DataShapeError(f"forgetting must be in (0, 1), got {self.forgetting!r}")
         if self.max_streams < 1:
             raise DataShapeError(f"max_streams must be >= 1, got {self.max_streams}")
+        if self.searches_per_s is not None and not (isinstance(self.searches_per_s, (int, float))
+                                                    and self.searches_per_s > 0):
+            raise DataShapeError(f"searches_per_s must be positive or None, got {self.searches_per_s!r}")
         for name in ("structure_every", "judge_every"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
@@ -226,8 +237,10 @@ class StreamCounters:
     models: int = 0
     judged: int = 0
     tracked: int = 0
+    carried: int = 0
     rejudged_on_change: int = 0
     structure_searches: int = 0
+    searches_deferred: int = 0
     coalesced_blocks: int = 0
     rejected_too_many_rows: int = 0
     rejected_fragmented: int = 0
@@ -266,6 +279,30 @@ class BatchResult:
     rejected: str = ""
 
 
+DEFERRED = ("no structure yet: this stream's horizon and order search waits for the service's search budget "
+            "(--searches-per-s); other streams' searches come first")
+
+
+class SearchBudget:
+    """Structure searches the service makes at most: ``rate`` per second of host time, ``burst`` at once
+    (a token bucket). A restart in front of a fleet would otherwise search every stream at once."""
+
+    def __init__(self, rate: float | None, burst: float):
+        self.rate, self.burst = rate, burst
+        self.tokens, self.last = burst, None
+
+    def take(self, now: float) -> bool:
+        if self.rate is None:
+            return True
+        if self.last is not None:
+            self.tokens = min(self.burst, self.tokens + max(now - self.last, 0.0) * self.rate)
+        self.last = now
+        if self.tokens >= 1.0:
+            self.tokens -= 1.0
+            return True
+        return False
+
+
 def _identify(snapshot: Snapshot, options: IdentifyOptions, trust: TrustConfig, structure: Structure | None) -> Model:
     window = snapshot.window
     try:
@@ -280,7 +317,7 @@ def _identify(snapshot: Snapshot, options: IdentifyOptions, trust: TrustConfig, 
 class _Stream:
     """State of one ``(vehicle, actuator)`` stream."""
 
-    def __init__(self, batch: SampleBatch, config: PipelineConfig):
+    def __init__(self, batch: SampleBatch, config: PipelineConfig, budget: "SearchBudget"):
         self.vehicle, self.actuator = batch.vehicle, batch.actuator
         self.shape = batch.channels
         self.rate_hz = batch.rate_hz
@@ -295,8 +332,13 @@ class _Stream:
                        else ForgettingWindow(self.lw, config.forgetting, config.update_s))
         self.structure: Structure | None = None  # the last searched structure, reused in between
         self.since_search = 0
-        self.judged: tuple[int, Model, Structure] | None = None  # the last ok judgement: block, model, tracked
+        self.judged: tuple[int, Model, Structure] | None = None  # the last fitted judgement: block, model, tracked
         self.since_judged = 0
+        self.search_due = False
+        self.last_judged_ok = False
+        self.budget = budget
+        # At least one judgement per window length: a window's data are never all unjudged.
+        self.judge_period = min(config.judge_every, config.window_blocks or config.judge_every)
         self.counters = StreamCounters()
         self.last_seq: int | None = None
         self.last_segment_id: int | None = None
@@ -475,7 +517,7 @@ class _Stream:
         self._batch_models += 1
         if snap is None:
             return []
-        model = self._identify(snap, block)
+        model = self._identify(snap, block, now)
         info = WindowInfo(snap.start_us / 1e6, (snap.end_us + self.ts_us) / 1e6, snap.samples, snap.segments,
                           snap.effective_samples, self.config.mode)
         self.counters.models += 1
@@ -483,40 +525,56 @@ class _Stream:
         self.last_update = update
         return [update]
 
-    def _identify(self, snap: Snapshot, block: int) -> Model:
-        """Track an ``ok`` model between judgements; judge, searching the structure now and then (module
-        docstring)."""
+    def _identify(self, snap: Snapshot, block: int, now: float) -> Model:
+        """Track or carry the last judgement; judge, searching the structure when due and the service's
+        search budget allows (module docstring)."""
         c, cfg = self.counters, self.config
-        if self.judged is not None and self.since_judged + 1 < cfg.judge_every:
+        if self.judged is not None and self.since_judged + 1 < self.judge_period:
             judged_block, judged, tracked_structure = self.judged
-            model = track(snap.window, judged, estimate_d=self.options.estimate_d, point=snap.point,
-                          config=cfg.trust, structure=tracked_structure)
-            if model is not None:
-                self.since_judged += 1
-                self.since_search += 1
-                c.tracked += 1
-                return replace(model, info={**model.info, "judged_at_block": judged_block})
-            c.rejudged_on_change += 1
+            if judged.ok:
+                model = track(snap.window, judged, estimate_d=self.options.estimate_d, point=snap.point,
+                              config=cfg.trust, structure=tracked_structure)
+                if model is not None:
+                    return self._between(model, judged_block, "tracked")
+                c.rejudged_on_change += 1
+            elif snap.samples <= judged.info.get("samples", 0):  # a full window: the verdict stands a while
+                return self._between(judged, judged_block, "carried")
         last_status = None if self.last_update is None else self.last_update.model.status
-        searching = self.structure is None or self.since_search + 1 >= cfg.structure_every
+        due = self.structure is None or self.search_due or self.since_search + 1 >= cfg.structure_every
+        searching = due and self.budget.take(now)
+        if due and not searching:
+            c.searches_deferred += 1
+            if self.structure is None:
+                return Model.failed("uncertain", DEFERRED, ts=snap.window.ts, n_u=self.shape[1], n_y=self.shape[2],
+                                    method="corr", info={"samples": snap.samples, "segments": snap.segments})
         model = _identify(snap, self.options, cfg.trust, None if searching else self.structure)
         c.judged += 1
         if searching:
             c.structure_searches += 1
-            self.since_search = 0
+            self.since_search, self.search_due = 0, False
             if model.structure is not None and model.structure.selection == "holdout":
                 self.structure = Structure(model.structure.horizon, model.structure.order, "holdout",
                                            model.structure.candidates,
                                            f"{model.structure.reason} (searched at block {block})")
         else:
             self.since_search += 1
-            if last_status is not None and model.status != last_status:
-                self.since_search = cfg.structure_every  # a changed status: search at the next update
+            if last_status == "ok" and not model.ok:
+                self.search_due = True  # no longer ok: the structure may be stale, search at the next judgement
         self.since_judged = 0
+        # An ok model is tracked once a second judgement in a row confirms it: one lucky window is not carried.
+        confirmed = not model.ok or self.last_judged_ok
+        self.last_judged_ok = model.ok
         self.judged = None
-        if model.ok and model.structure is not None:
+        if model.structure is not None and confirmed:
             self.judged = (block, model, replace(model.structure, selection="tracked"))
         return model
+
+    def _between(self, model: Model, judged_block: int, how: str) -> Model:
+        """An update between two judgements: ``tracked`` (a new point fit) or ``carried`` (the verdict)."""
+        self.since_judged += 1
+        self.since_search += 1
+        setattr(self.counters, how, getattr(self.counters, how) + 1)
+        return replace(model, info={**model.info, "judged_at_block": judged_block})
 
     # --- reporting -----------------------------------------------------------------------------
     def status(self) -> StreamStatus:
@@ -547,6 +605,7 @@ class Pipeline:
 
     def __init__(self, config: PipelineConfig):
         self.config = config
+        self.search_budget = SearchBudget(config.searches_per_s, max(2.0 * (config.searches_per_s or 0.0), 4.0))
         self._streams: dict[tuple[str, str], _Stream] = {}
         self._budgets: dict[tuple[str, str], int] = {}
         self.rejected_batches = 0
@@ -587,7 +646,7 @@ class Pipeline:
         """A new stream within the limits, or ``None`` and why (one of :data:`STREAM_REFUSALS`)."""
         if len(self._streams) >= self.config.max_streams:
             return None, "too_many_streams"
-        stream = _Stream(batch, self.config)
+        stream = _Stream(batch, self.config, self.search_budget)
         budget = self.budget(stream)
         if budget > self.config.limits.stream_bytes:
             return None, "stream_too_large"

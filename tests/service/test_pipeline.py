@@ -33,7 +33,7 @@ def fast_servo() -> PlantSpec:
 
 
 #: Every update judged and its structure searched, as ``servoid identify`` does on one window.
-JUDGED_EVERY_UPDATE = {"structure_every": 1, "judge_every": 1}
+JUDGED_EVERY_UPDATE = {"structure_every": 1, "judge_every": 1, "searches_per_s": None}
 
 
 def run(pipeline: Pipeline, batches: list[SampleBatch]):
@@ -281,24 +281,31 @@ def test_ok_models_are_tracked_between_judgements_and_a_plant_change_is_judged_a
     options = IdentifyOptions(order=2)
     batches = to_batches(both, "uav1", "roll", 500)
     tracking = Pipeline(PipelineConfig(window_s=80.0, update_s=4.0, identification=options, judge_every=10))
-    judging = Pipeline(PipelineConfig(window_s=80.0, update_s=4.0, identification=options, judge_every=1))
+    judging = Pipeline(PipelineConfig(window_s=80.0, update_s=4.0, identification=options, **JUDGED_EVERY_UPDATE))
     tracked_updates, status = run(tracking, batches)
     judged_updates, _ = run(judging, batches)
     c = status.counters
-    assert c["tracked"] >= 40 and c["judged"] + c["tracked"] == c["models"] == 80
+    assert c["tracked"] >= 40 and c["judged"] + c["tracked"] + c["carried"] == c["models"] == 80
     assert c["rejudged_on_change"] >= 5
     judged_by_block = {u.block: u.model for u in tracked_updates if u.model.structure
                        and u.model.structure.selection != "tracked"}
+    differences, only_tracking_ok, only_judging_ok = [], 0, 0
     for t, j in zip(tracked_updates, judged_updates):
-        assert t.model.status == j.model.status
-        if t.model.order:  # what is published matches what judging every window would have said
-            assert frequency_response_error(t.model, j.model) < 0.05
+        only_tracking_ok += t.model.ok and not j.model.ok
+        only_judging_ok += j.model.ok and not t.model.ok
+        plant_of_window = slow if t.window.end <= 160 else fast if t.window.start >= 160 else None
+        if t.model.ok and plant_of_window is not None:  # an ok model describes the plant its window holds
+            differences.append(frequency_response_error(t.model, plant_of_window.truth))
         if t.model.structure is not None and t.model.structure.selection == "tracked":
             judged = judged_by_block[t.model.info["judged_at_block"]]
             assert t.model.uncertainty is judged.uncertainty and t.model.characteristics == judged.characteristics
             assert t.model.info["judged_at_block"] >= t.block - 9
             if 164 < t.window.end <= 244:  # the window holds both plants: its judgement is at most 3 updates old
                 assert t.block - t.model.info["judged_at_block"] <= 3, (t.window.end, t.model.info)
+    print(f"ok models against the truth: median {np.median(differences):.3f}, max {max(differences):.3f}; ok "
+          f"only when tracking {only_tracking_ok}, only when judging every window {only_judging_ok}")
+    assert np.median(differences) < 0.15 and max(differences) < 0.3
+    assert only_tracking_ok == 0 and only_judging_ok <= 12  # never ok where a judgement is not; more cautious
 
 
 def test_a_sensor_that_dies_is_not_carried_as_ok():
@@ -312,3 +319,20 @@ def test_a_sensor_that_dies_is_not_carried_as_ok():
     last_ok = max(u.window.end for u in updates if u.model.ok)
     assert last_ok <= 70  # within one judgement period of the death; a window of 80 % good data is still ok
     assert all(u.model.status == "output_not_excited" for u in updates if u.window.start >= 60)
+
+
+def test_structure_searches_keep_to_the_service_budget_and_waiting_streams_say_so():
+    data = servo_data(8000, seed=11)  # 40 s of the servo at 200 Hz, the same loop on 8 streams at once
+    pipeline = Pipeline(PipelineConfig(window_s=20.0, update_s=1.0, searches_per_s=0.5))
+    by_stream = [to_batches(data, f"uav{i}", "roll", 100) for i in range(8)]
+    updates = []
+    for k, group in enumerate(zip(*by_stream)):
+        for b in group:  # host time = vehicle time (real time), so 0.5 searches per second of it
+            updates += pipeline.on_batch(b, now=k * 0.5).models
+    statuses = [pipeline.status(f"uav{i}", "roll").counters for i in range(8)]
+    searches = sum(c["structure_searches"] for c in statuses)
+    assert searches <= 4 + 0.5 * 40  # the burst, then the rate
+    assert sum(c["searches_deferred"] for c in statuses) > 0
+    waiting = [u.model for u in updates if u.model.message.startswith("no structure yet")]
+    assert waiting and all(m.status == "uncertain" and m.order == 0 for m in waiting)
+    assert all(u.model.structure is not None for u in updates[-8:])  # every stream got its structure in the end
