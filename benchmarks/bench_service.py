@@ -470,7 +470,10 @@ def breakdown(args, data: list[np.ndarray]) -> dict:
             s = u.model.structure
             times["none" if s is None else s.selection].append(t2 - t1)
             t3 = time.perf_counter()
-            u.to_json(identified_at=0.0, service="bench")
+            if hasattr(u, "to_json"):
+                u.to_json(identified_at=0.0, service="bench")
+            else:  # an older servoid (--breakdown of a baseline commit)
+                json.dumps(u.to_dict(identified_at=0.0, service="bench"))
             t4 = time.perf_counter()
             json.dumps(pipeline.status(v, a).to_dict(service="bench", time=0.0))
             t5 = time.perf_counter()
