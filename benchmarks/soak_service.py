@@ -5,8 +5,8 @@ publishing at ``--flood-factor`` × its rate.
 Feeding is the one of ``benchmarks/bench_service.py`` (its helpers are reused): the service is a
 subprocess pinned to ``--service-cpu``, this process (pinned to ``--publisher-cpu``) puts one 50 ms
 batch per stream per period, spread over the period, BLOCK congestion control, seq attachment,
-stream ``i``'s clock offset by ``i mod P`` batches; a receiver process stamps the model puts and keeps
-the latest status per stream.
+stream ``i``'s clock offset by ``i mod P`` batches, actuator ``a<k>`` flying fleet loop ``k mod 3``;
+a receiver process stamps the model puts and keeps the latest status per stream.
 
 Every ``--sample-s`` (10 s) a sampler thread reads the service's ``VmRSS`` (and ``VmHWM``, threads)
 from ``/proc/<pid>/status`` and sends a zenoh ``get`` for two model keys (the flooded stream's and the
@@ -43,17 +43,18 @@ import zenoh
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_service import (
     cpu_seconds,
+    fleet_blocks,
+    fleet_data,
     free_port,
     header,
     open_publishers,
     payload,
+    rss_kib,
     runqueue_wait_s,
     stall_probe,
     start_service,
 )
 from servoid.core.wire import MODEL_KEYS, STATUS_KEYS, SampleBatch, model_key, status_key
-from servoid.sim import simulate_closed_loop
-from servoid.sim.plants.specs import servo
 
 from servoid.edge.bus import make_config
 
@@ -117,6 +118,7 @@ def sampler(pid: int, session, keys: list[str], period: float, t0: float, stop: 
             stop.wait(next_t - now)
             continue
         st = proc_status(pid)
+        st["VmRSS"] = int(rss_kib(pid))  # the process tree (hub and shards with --workers)
         replies, get_ms = get_models(session, keys)
         row = {"t": round(time.monotonic() - t0, 2), "rss_kb": st.get("VmRSS"), "hwm_kb": st.get("VmHWM"),
                "threads": st.get("Threads"), "get_replies": replies, "get_keys": len(keys),
@@ -144,10 +146,9 @@ def run(args, data) -> dict:
     offset_us = [(i % phases) * batch * step_us for i in range(n)]
     update_us = int(round(args.update_s * 1e6))
     names = [(f"v{i // 8:03d}", f"a{i % 8}") for i in range(n)]
-    length = len(data) - len(data) % batch
-    blocks = [data[i:i + batch].astype("<f8").tobytes() for i in range(0, length, batch)]
-    check = SampleBatch.decode(payload(b"v", b"a", 7, args.rate, np.arange(batch) * step_us, blocks[0]))
-    assert check.seq == 7 and np.array_equal(np.hstack([check.r, check.u, check.y]), data[:batch])
+    loops = fleet_blocks(data, batch)  # actuator a<k> flies loop k mod 3 (ESC, rate axis, servo)
+    check = SampleBatch.decode(payload(b"v", b"a", 7, args.rate, np.arange(batch) * step_us, loops[0][0]))
+    assert check.seq == 7 and np.array_equal(np.hstack([check.r, check.u, check.y]), data[0][:batch])
     ctx = multiprocessing.get_context("spawn")
     seq = [0] * n
     put_ns: dict[tuple[int, int], int] = {}
@@ -184,6 +185,7 @@ def run(args, data) -> dict:
                     for _ in range(puts):
                         s = seq[i]
                         t = offset_us[i] + step_us * np.arange(s * batch, (s + 1) * batch, dtype=np.int64)
+                        blocks = loops[(i % 8) % len(loops)]
                         pub.put(payload(vehicle, actuator, s, args.rate, t, blocks[s % len(blocks)]),
                                 attachment=f"seq={s}".encode())
                         seq[i] = s + 1
@@ -320,6 +322,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--window-s", type=float, default=20.0, help="service window [20]")
     p.add_argument("--update-s", type=float, default=1.0, help="service update period [1]")
     p.add_argument("--service-cpu", type=int, default=0)
+    p.add_argument("--workers", type=int, default=0, help="shards (servoid serve --workers N) [0]")
+    p.add_argument("--service-cpus", default="0,1", help="CPUs of the hub and shards with --workers [0,1]")
     p.add_argument("--publisher-cpu", type=int, default=1)
     p.add_argument("--quiet", action="store_true", help="no per-sample lines on stderr")
     p.add_argument("--json", type=Path, help="write every figure (and the RSS samples) to this file")
@@ -327,9 +331,7 @@ def main(argv: list[str] | None = None) -> int:
     args.rrd = args.state_dir = args.aligned = args.burst = False  # for bench_service's helpers
     args.duration = args.minutes * 60
     os.sched_setaffinity(0, {args.publisher_cpu})
-    spec = servo(ts=1.0 / args.rate)
-    sig = simulate_closed_loop(spec, 60_000, np.random.default_rng(1)).signals
-    data = np.hstack([sig.r, sig.u, sig.y])
+    data = fleet_data(args.rate, 120.0)
     print(header(args).replace("bench_service", "soak_service").replace("per level", "run"), flush=True)
     stalls, worst = stall_probe(args.service_cpu)
     print(f"# before the run, a busy loop on CPU {args.service_cpu} saw {stalls} scheduler stalls > 10 ms in 3 s "
