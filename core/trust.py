@@ -60,8 +60,8 @@ class TrustConfig:
         better than predicting zero; held-out blocks carry their own noise, so even the true model
         scores well below 100 % on short records);
     check_feedback : run the exogeneity test (off only when ``r`` is known to be exogenous).
-    track_fraction : a tracked estimate (:func:`track`) must stay within this fraction of the judged
-        band's half-width of the judged response, at every judged frequency.
+    track_ratio : a judged model is kept between judgements (:func:`track`) while its prediction error on
+        the new window stays within this multiple of its error on the window it was judged on.
     """
 
     horizons: tuple[int, ...] = HORIZONS
@@ -75,7 +75,7 @@ class TrustConfig:
     min_holdout_fit_pct: float = 0.0
     check_feedback: bool = True
     frequencies: int = 60
-    track_fraction: float = 0.5
+    track_ratio: float = 4.0
 
 
 DEFAULT_TRUST = TrustConfig()
@@ -528,44 +528,40 @@ def _identify_window(window: WindowSums, *, order: int | str = "auto", horizon: 
     return replace(model, **meaning)
 
 
-def track(window: WindowSums, judged: Model, *, estimate_d: bool = False, point: Correlations | None = None,
-          config: TrustConfig = DEFAULT_TRUST, structure: Structure | None = None) -> Model | None:
-    """A cheap update between two judgements (docs/trust.md, "Tracking"): the point fit at ``judged``'s
-    structure on ``window`` (step 4 alone), kept when its frequency response stays within
-    ``config.track_fraction`` of ``judged``'s simultaneous band around the judged response, at every
-    judged frequency; ``None`` when it does not, or ``judged`` is not an ``ok``
-    model with a band (the caller then judges the window afresh).
+def prediction_error(model: Model, corr: Correlations) -> float:
+    """How well ``model`` predicts a window: ``‖R_yr − R̂_yr‖² / ‖R_yr‖²`` over its structure's lag window,
+    ``R̂_yr`` driven by the window's ``R_ur`` with the correlation initial state fitted on the same window
+    (the residual of step 4, for a model fitted elsewhere)."""
+    f = model.structure.horizon
+    n_r, n_u, n_y = corr.channels
+    k = slice(-f - corr.tau0, -f - corr.tau0 + window_length(f, n_r, n_u, n_y))
+    pair = (corr.r_ur[k][None], corr.r_yr[k][None])
+    energy = float(np.sum(pair[1] ** 2))
+    return float(_held_out_errors(_as_fit(model, n_r), pair, pair)[0]) / energy if energy > 0 else float("inf")
 
-    The kept model carries ``judged``'s band, held-out fit, characteristics and physical block (what the
-    replicates said then) and reports ``structure`` (default: ``judged``'s, selection ``tracked``; a
-    caller tracking many updates passes one, whose JSON is then made once): inside the band, the new
-    estimate is one the judged data could not tell from the judged one. A change that matters (a plant that moved, a sensor that died) moves the
-    estimate out of the band and so is judged at once.
+
+def track(window: WindowSums, judged: Model, baseline: float, *, point: Correlations | None = None,
+          config: TrustConfig = DEFAULT_TRUST, structure: Structure | None = None) -> Model | None:
+    """A cheap update between two judgements (docs/trust.md §7): ``judged`` itself, kept while it still
+    predicts the new window — its :func:`prediction_error` there at most ``config.track_ratio`` times
+    ``baseline`` (its error on the window it was judged on); ``None`` when it does not, or ``judged`` is
+    not an ``ok`` model with a structure (the caller then judges the window afresh).
+
+    The model is not refitted: a fit at a fixed structure can drift away from the plant over a few
+    windows where a judgement (which searches the structure) would not (measured: docs/trust.md §7). The
+    kept model reports ``structure`` (default: ``judged``'s, selection ``tracked``; a caller tracking many
+    updates passes one, whose JSON is then made once) and the new window's samples, segments and ratio.
     """
-    unc = judged.uncertainty
-    if not judged.ok or unc is None or judged.structure is None:
+    if not judged.ok or judged.structure is None or not np.isfinite(baseline):
+        return None
+    corr = window.correlations() if point is None else point
+    ratio = prediction_error(judged, corr) / max(baseline, 1e-12)
+    if not ratio <= config.track_ratio:
         return None
     structure = structure or replace(judged.structure, selection="tracked")
-    f, n = structure.horizon, structure.order
-    corr = window.correlations() if point is None else point
-    proj = project(corr, f, hu_singular_values=False)
-    if no_dynamics(proj):
-        return None
-    fit = fit_order(proj, n, estimate_d)
-    if fit is None or not fit.valid[0]:
-        return None
-    mag, ph = _mag_phase(_response(fit, window.ts, unc.freq_hz)[0])
-    judged_at = _judged(unc.freq_hz, unc.mag_db, 1.0 / ((f + proj.columns) * window.ts))
-    k = config.track_fraction
-    dmag, dph = mag - unc.mag_db, _wrap(ph - unc.phase_deg)
-    inside = ((dmag >= k * (unc.mag_db_lo - unc.mag_db)) & (dmag <= k * (unc.mag_db_hi - unc.mag_db))
-              & (dph >= k * (unc.phase_deg_lo - unc.phase_deg)) & (dph <= k * (unc.phase_deg_hi - unc.phase_deg)))
-    if not inside[judged_at].all():
-        return None
-    return replace(judged, a=fit.a[0], b=fit.b[0], c=fit.c[0], d=fit.d[0], singular_values=proj.singular_values[0],
-                   order_selection="tracked", structure=structure,
-                   fit={**judged.fit, "correlation_fit_pct": float(fit.fit_pct[0])},
-                   info={**judged.info, "samples": corr.samples, "segments": corr.segments})
+    return replace(judged, order_selection="tracked", structure=structure,
+                   info={**judged.info, "samples": corr.samples, "segments": corr.segments,
+                         "prediction_ratio": round(ratio, 3)})
 
 
 def _verdict(model: Model, finding: Finding | None, unc: Band | None, failed: int, replicates: int,

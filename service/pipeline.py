@@ -20,10 +20,11 @@ Rules
   structure is reused (``structure.selection`` ``reused``). Searches take a token of the service's
   :class:`SearchBudget` (``searches_per_s``): a search due beyond it waits, and a stream that has
   no structure yet says so (``uncertain``, :data:`DEFERRED`).
-* **Between judgements** an ``ok`` model is *tracked* (:func:`servoid.core.trust.track`): the point fit
-  at the judged structure alone, kept while its response stays within half the judged band (the
-  band and intervals those of the judgement at block ``info.judged_at_block``; ``structure.selection``
-  ``tracked``); an estimate that leaves it is judged at once (``rejudged_on_change``). A verdict that
+* **Between judgements** an ``ok`` model is *tracked* (:func:`servoid.core.trust.track`): republished
+  while it still predicts the new window's correlations (its prediction error at most
+  ``TrustConfig.track_ratio`` times the one on its own window; ``structure.selection`` ``tracked``,
+  ``info.judged_at_block``, ``info.prediction_ratio``); a window it no longer predicts is judged at once
+  (``rejudged_on_change``). A verdict that
   is not ``ok`` is *carried* once the window is full (the same model and message, ``judged_at_block``)
   and judged again ``judge_every`` updates later; while the window grows, and when the data were
   refused before any fit (``insufficient_data``, …), every update is judged. Costs and the
@@ -44,7 +45,7 @@ import numpy as np
 
 from servoid.core.errors import DataShapeError, ServoIdError
 from servoid.core.model import Model, Structure
-from servoid.core.trust import DEFAULT_TRUST, IdentifyOptions, TrustConfig, identify_window, track
+from servoid.core.trust import DEFAULT_TRUST, IdentifyOptions, TrustConfig, identify_window, prediction_error, track
 from servoid.core.wire import SampleBatch, StreamStatus
 
 from servoid.core.windows import ForgettingWindow, LagWindow, SlidingWindow, Snapshot, sub_blocks
@@ -283,6 +284,20 @@ DEFERRED = ("no structure yet: this stream's horizon and order search waits for 
             "(--searches-per-s); other streams' searches come first")
 
 
+#: An ok model whose band is wider than this fraction of the usable width (TrustConfig.max_width_db, …_deg)
+#: is *marginal*: ok only on a structure searched on its own window, never tracked or carried (module
+#: docstring; docs/trust.md §7 has the measurements).
+MARGINAL_FRACTION = 0.5
+MARGINAL = ("the 95 % band is ±{db:.1f} dB / ±{deg:.0f}°, close to the usable limit: a model this uncertain is "
+            "ok only on a horizon and order searched on its own window; searching at the next update")
+
+
+def _marginal(model: Model, trust: TrustConfig) -> bool:
+    u = model.uncertainty
+    return u is None or (u.width_db > MARGINAL_FRACTION * trust.max_width_db
+                         or u.width_deg > MARGINAL_FRACTION * trust.max_width_deg)
+
+
 class SearchBudget:
     """Structure searches the service makes at most: ``rate`` per second of host time, ``burst`` at once
     (a token bucket). A restart in front of a fleet would otherwise search every stream at once."""
@@ -332,7 +347,7 @@ class _Stream:
                        else ForgettingWindow(self.lw, config.forgetting, config.update_s))
         self.structure: Structure | None = None  # the last searched structure, reused in between
         self.since_search = 0
-        self.judged: tuple[int, Model, Structure] | None = None  # the last fitted judgement: block, model, tracked
+        self.judged: tuple | None = None  # the last fitted judgement: block, model, tracked structure, its error
         self.since_judged = 0
         self.search_due = False
         self.last_judged_ok = False
@@ -530,10 +545,10 @@ class _Stream:
         search budget allows (module docstring)."""
         c, cfg = self.counters, self.config
         if self.judged is not None and self.since_judged + 1 < self.judge_period:
-            judged_block, judged, tracked_structure = self.judged
+            judged_block, judged, tracked_structure, baseline = self.judged
             if judged.ok:
-                model = track(snap.window, judged, estimate_d=self.options.estimate_d, point=snap.point,
-                              config=cfg.trust, structure=tracked_structure)
+                model = track(snap.window, judged, baseline, point=snap.point, config=cfg.trust,
+                              structure=tracked_structure)
                 if model is not None:
                     return self._between(model, judged_block, "tracked")
                 c.rejudged_on_change += 1
@@ -561,12 +576,20 @@ class _Stream:
             if last_status == "ok" and not model.ok:
                 self.search_due = True  # no longer ok: the structure may be stale, search at the next judgement
         self.since_judged = 0
-        # An ok model is tracked once a second judgement in a row confirms it: one lucky window is not carried.
-        confirmed = not model.ok or self.last_judged_ok
+        marginal = model.ok and _marginal(model, cfg.trust)
+        if marginal:
+            self.search_due = True  # judged again, on a structure searched on its own window, at the next update
+            if not searching:
+                u = model.uncertainty
+                model = model.rejected("uncertain", MARGINAL.format(db=u.width_db, deg=u.width_deg))
+        # An ok model is tracked once a second judgement in a row confirms it (one lucky window is not carried)
+        # and only when its band is well inside the limits.
+        confirmed = not model.ok or (self.last_judged_ok and not marginal)
         self.last_judged_ok = model.ok
         self.judged = None
-        if model.structure is not None and confirmed:
-            self.judged = (block, model, replace(model.structure, selection="tracked"))
+        if model.structure is not None and confirmed and not marginal:
+            baseline = prediction_error(model, snap.point or snap.window.correlations()) if model.ok else math.nan
+            self.judged = (block, model, replace(model.structure, selection="tracked"), baseline)
         return model
 
     def _between(self, model: Model, judged_block: int, how: str) -> Model:

@@ -14,6 +14,7 @@ from servoid.core.wire import SampleBatch
 from servoid.service.pipeline import Pipeline, PipelineConfig
 from servoid.core.windows import sub_block_of, sub_blocks
 from servoid.sim import Controller, PlantSpec, plant, simulate_closed_loop
+from servoid.sim.plants.fleet import fleet_plants
 
 from service_helpers import to_batches
 
@@ -285,8 +286,8 @@ def test_ok_models_are_tracked_between_judgements_and_a_plant_change_is_judged_a
     tracked_updates, status = run(tracking, batches)
     judged_updates, _ = run(judging, batches)
     c = status.counters
-    assert c["tracked"] >= 40 and c["judged"] + c["tracked"] + c["carried"] == c["models"] == 80
-    assert c["rejudged_on_change"] >= 5
+    assert c["tracked"] >= 30 and c["judged"] + c["tracked"] + c["carried"] == c["models"] == 80
+    assert c["rejudged_on_change"] >= 3
     judged_by_block = {u.block: u.model for u in tracked_updates if u.model.structure
                        and u.model.structure.selection != "tracked"}
     differences, only_tracking_ok, only_judging_ok = [], 0, 0
@@ -309,16 +310,18 @@ def test_ok_models_are_tracked_between_judgements_and_a_plant_change_is_judged_a
 
 
 def test_a_sensor_that_dies_is_not_carried_as_ok():
-    data = servo_data(24_000, seed=4)
+    esc = fleet_plants()[0]  # 1 kHz ESC loop: ok and tracked from a 20 s window
+    data = simulate_closed_loop(esc, 100_000, np.random.default_rng(7)).signals
     y = data.y.copy()
-    y[12_000:] = np.random.default_rng(3).standard_normal(y[12_000:].shape) * data.y.std()  # dead from t = 60 s
+    y[60_000:] = np.random.default_rng(3).standard_normal(y[60_000:].shape) * data.y.std()  # dead from t = 60 s
     dead = Signals(r=data.r, u=data.u, y=y, ts=data.ts)
-    updates, status = run(Pipeline(PipelineConfig(window_s=20.0, update_s=1.0, judge_every=10)),
-                          to_batches(dead, "uav1", "roll", 100))
-    assert status.counters["tracked"] > 0
-    last_ok = max(u.window.end for u in updates if u.model.ok)
-    assert last_ok <= 70  # within one judgement period of the death; a window of 80 % good data is still ok
-    assert all(u.model.status == "output_not_excited" for u in updates if u.window.start >= 60)
+    updates, status = run(Pipeline(PipelineConfig(window_s=20.0, update_s=1.0)), to_batches(dead, "uav1", "esc1", 250))
+    assert status.counters["tracked"] > 20 and status.counters["rejudged_on_change"] >= 1
+    tracked = [u for u in updates if u.model.structure is not None and u.model.structure.selection == "tracked"]
+    assert all(u.model.info["prediction_ratio"] <= 4.0 for u in tracked)
+    assert max(u.window.end for u in tracked) <= 66  # the dead signal breaks the judged model's prediction at once
+    assert max(u.window.end for u in updates if u.model.ok) <= 75  # a window of 3/4 good data can still be ok
+    assert not any(u.model.ok for u in updates if u.window.start >= 60)
 
 
 def test_structure_searches_keep_to_the_service_budget_and_waiting_streams_say_so():
