@@ -80,10 +80,6 @@ class LevelResult:
     samples_per_s: float
     models_received: int
     models_expected: int
-    provisional_models: int
-    windows_judged_pct: float
-    final_latency_p50_ms: float
-    final_latency_p99_ms: float
     models_ok_pct: float
     batches_reported: int
     batches_published: int
@@ -96,7 +92,6 @@ class LevelResult:
     latency_max_ms: float
     in_service_max_ms: float
     service_cpu_pct: float
-    steady_cpu_pct: float
     cpu_per_stream_pct: float
     cpu_per_batch_us: float
     worker_runqueue_wait_pct: float
@@ -230,7 +225,7 @@ def receive(endpoint: str, out_path: str, ready, stop) -> None:
     ends = []
     for t, key, body in models:
         obj = json.loads(body)
-        ends.append((t, key, obj["window"]["end"], obj["status"], "judging_block" in obj.get("info", {})))
+        ends.append((t, key, obj["window"]["end"], obj["status"]))
     Path(out_path).write_text(json.dumps({"models": ends, "statuses": statuses}))
 
 
@@ -353,15 +348,10 @@ def run_level(layout: str, args, blocks) -> LevelResult:
             while time.monotonic() < start:
                 time.sleep(0.001)
             cpu0, wait0 = cpu_seconds(proc.pid), runqueue_wait_s(proc.pid)
-            warm_at, warm_cpu = start + (args.warmup_s if args.warmup_s is not None else args.window_s + 10), None
-            while any(child.is_alive() for child, _ in publishers):
-                if warm_cpu is None and time.monotonic() >= warm_at:
-                    warm_cpu = (cpu_seconds(proc.pid), time.monotonic())
-                time.sleep(0.2)
+            for child, _ in publishers:
+                child.join()
             elapsed = time.monotonic() - start
             cpu, wait = cpu_seconds(proc.pid) - cpu0, runqueue_wait_s(proc.pid) - wait0
-            steady = ((cpu_seconds(proc.pid) - warm_cpu[0]) / (time.monotonic() - warm_cpu[1]) if warm_cpu
-                      else float("nan"))
             time.sleep(max(2.5, 2 * args.update_s))  # last models and the periodic statuses
             rss1 = rss_kib(proc.pid)
         finally:
@@ -380,55 +370,40 @@ def run_level(layout: str, args, blocks) -> LevelResult:
     put_ns = {(i, e): t for pub in pubs for i, e, t in pub["put_ns"]}
     lag_max = max(pub["lag_max"] for pub in pubs)
     pub_cpu = sum(pub["cpu_s"] for pub in pubs)
-    return summarise(layout, names, offset_us, ticks, batch, update_us, put_ns, received, elapsed, cpu, steady,
+    return summarise(layout, names, offset_us, ticks, batch, update_us, put_ns, received, elapsed, cpu,
                      wait, lag_max, pub_cpu, (rss0, rss1), getattr(args, "workers", 0),
                      int(1e6 * (args.warmup_s if args.warmup_s is not None else args.window_s + 10)), step_us)
 
 
-def summarise(layout, names, offset_us, ticks, batch, update_us, put_ns, received, elapsed, cpu, steady, wait,
+def summarise(layout, names, offset_us, ticks, batch, update_us, put_ns, received, elapsed, cpu, wait,
               lag_max, pub_cpu, rss, workers, warmup_us, step_us) -> LevelResult:
     n = len(names)
     index = {model_key(v, a): i for i, (v, a) in enumerate(names)}
     span_end = [o + ticks * batch * step_us for o in offset_us]
     expected = sum(e // update_us - o // update_us for o, e in zip(offset_us, span_end))
-    first: dict[tuple[int, int], int] = {}  # the first model of each window (provisional or not)
-    final: dict[tuple[int, int], int] = {}  # its judged (not provisional) model
+    latencies = []
     kinds = Counter()
-    provisional = 0
-    for received_ns, key, end, status, pending in received["models"]:
+    for received_ns, key, end, status in received["models"]:
         i = index[key]
-        kinds["provisional" if pending else status] += 1
-        provisional += pending
-        window = (i, int(round(end * 1e6)))
-        first[window] = min(first.get(window, received_ns), received_ns)
-        if not pending:
-            final[window] = min(final.get(window, received_ns), received_ns)
-    def counted(table) -> np.ndarray:
-        return np.array([(t - put_ns[w]) / 1e6 for w, t in table.items()
-                         if w[1] >= offset_us[w[0]] + warmup_us and w in put_ns])
-
-    lat = counted(first)
-    lat = lat if len(lat) else np.array([np.nan])
-    lat_final = counted(final)
-    lat_final = lat_final if len(lat_final) else np.array([np.nan])
+        kinds[status] += 1
+        end_us = int(round(end * 1e6))
+        if end_us >= offset_us[i] + warmup_us and (i, end_us) in put_ns:
+            latencies.append((received_ns - put_ns[(i, end_us)]) / 1e6)
+    lat = np.array(latencies) if latencies else np.array([np.nan])
     statuses = [received["statuses"].get(status_key(v, a), {}) for v, a in names]
     total = lambda name: int(sum(s.get(name, 0) or 0 for s in statuses))  # noqa: E731
-    models = len(received["models"])  # noqa: F841
+    models = len(received["models"])
     return LevelResult(
         layout=layout, streams=n, workers=workers, seconds=round(elapsed, 2),
         batches_per_s=round(n * ticks / elapsed, 1), samples_per_s=round(n * ticks * batch / elapsed, 0),
-        models_received=len(first), models_expected=expected, provisional_models=provisional,
-        windows_judged_pct=round(100 * len(final) / max(len(first), 1), 1),
-        final_latency_p50_ms=round(float(np.percentile(lat_final, 50)), 2),
-        final_latency_p99_ms=round(float(np.percentile(lat_final, 99)), 2),
-        models_ok_pct=round(100 * kinds.get("ok", 0) / max(sum(kinds.values()) - provisional, 1), 1),
+        models_received=models, models_expected=expected,
+        models_ok_pct=round(100 * kinds.get("ok", 0) / max(models, 1), 1),
         batches_reported=total("batches"), batches_published=n * ticks,
         lost_batches=total("lost_batches"), queue_drops=total("queue_drops"), decode_errors=total("decode_errors"),
         latency_p50_ms=round(float(np.percentile(lat, 50)), 2), latency_p95_ms=round(float(np.percentile(lat, 95)), 2),
         latency_p99_ms=round(float(np.percentile(lat, 99)), 2), latency_max_ms=round(float(lat.max()), 2),
         in_service_max_ms=round(max((s.get("latency_max_ms") or 0.0) for s in statuses), 2),
-        service_cpu_pct=round(100 * cpu / elapsed, 1), steady_cpu_pct=round(100 * steady, 1),
-        cpu_per_stream_pct=round(100 * steady / n, 3),
+        service_cpu_pct=round(100 * cpu / elapsed, 1), cpu_per_stream_pct=round(100 * cpu / elapsed / n, 3),
         cpu_per_batch_us=round(1e6 * cpu / (n * ticks), 1),
         worker_runqueue_wait_pct=round(100 * wait / elapsed, 1),
         publisher_cpu_pct=round(100 * pub_cpu / elapsed, 1), publisher_lag_max_ms=round(1e3 * lag_max, 2),
@@ -576,9 +551,9 @@ def main(argv: list[str] | None = None) -> int:
     stalls, worst = stall_probe(probe_cpu)
     print(f"# before the run, a busy loop on CPU {probe_cpu} saw {stalls} scheduler stalls > 10 ms in 3 s "
           f"(longest {worst:.0f} ms): latency tails below include such stalls", flush=True)
-    cols = ["layout", "streams", "windows with a model (ok %)", "lost", "drops", "p50 ms", "p95 ms", "p99 ms", "max ms",
-            "judged model p50/p99 ms", "service CPU % (after warm-up)", "CPU/stream %", "CPU/batch µs", "runq wait %",
-            "pub CPU %", "pub lag ms", "RSS MiB", "KiB/stream", "judged/tracked/rejudged/searched", "result"]
+    cols = ["layout", "streams", "models (ok %)", "lost", "drops", "p50 ms", "p95 ms", "p99 ms", "max ms",
+            "service CPU %", "CPU/stream %", "CPU/batch µs", "runq wait %", "pub CPU %", "pub lag ms", "RSS MiB",
+            "KiB/stream", "judged/tracked/rejudged/searched", "result"]
     print(" | ".join(cols), flush=True)
     layouts = (args.layouts.split(",") if args.layouts else
                args.streams.split(",") if args.streams else ["13x8", "25x8", "38x8", "50x8", "63x8"])
@@ -590,9 +565,7 @@ def main(argv: list[str] | None = None) -> int:
         print(" | ".join(str(x) for x in [
             res.layout, res.streams, f"{res.models_received}/{res.models_expected} ({res.models_ok_pct})",
             res.lost_batches, res.queue_drops, res.latency_p50_ms, res.latency_p95_ms, res.latency_p99_ms,
-            res.latency_max_ms, f"{res.final_latency_p50_ms}/{res.final_latency_p99_ms}",
-            f"{res.service_cpu_pct} ({res.steady_cpu_pct})",
-            res.cpu_per_stream_pct, res.cpu_per_batch_us,
+            res.latency_max_ms, res.service_cpu_pct, res.cpu_per_stream_pct, res.cpu_per_batch_us,
             res.worker_runqueue_wait_pct, res.publisher_cpu_pct, res.publisher_lag_max_ms,
             f"{res.rss_start_mib}→{res.rss_end_mib}", res.rss_per_stream_kib,
             f"{res.judged}/{res.tracked}/{res.rejudged_on_change}/{res.structure_searches}", verdict]), flush=True)

@@ -23,13 +23,10 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import sys
 import threading
 import time
 from collections import Counter, deque
-from concurrent.futures import ThreadPoolExecutor
-from dataclasses import replace
 from typing import TextIO
 
 import zenoh
@@ -153,21 +150,17 @@ class _ModelTable:
     """Latest model JSON per model key, read by the queryable (zenoh thread), written by the worker."""
 
     def __init__(self):
-        self._rows: dict[str, tuple[zenoh.KeyExpr, str, float]] = {}
+        self._rows: dict[str, tuple[zenoh.KeyExpr, str]] = {}
         self._lock = threading.Lock()
 
-    def set(self, key: str, body: str, end: float = -math.inf) -> None:
-        """Keep ``body`` unless the table holds a later window's model (``end``: the window's end): a
-        judgement finished in the background never replaces the newer windows published meanwhile."""
+    def set(self, key: str, body: str) -> None:
         with self._lock:
-            row = self._rows.get(key)
-            if row is None or end >= row[2]:
-                self._rows[key] = (row[0] if row is not None else zenoh.KeyExpr(key), body, end)
+            self._rows[key] = (zenoh.KeyExpr(key), body)
 
     def matching(self, expr: zenoh.KeyExpr) -> list[tuple[str, str]]:
         with self._lock:
             rows = list(self._rows.items())
-        return [(key, body) for key, (kexpr, body, _) in rows if kexpr.intersects(expr)]
+        return [(key, body) for key, (kexpr, body) in rows if kexpr.intersects(expr)]
 
     def __len__(self) -> int:
         return len(self._rows)
@@ -185,7 +178,7 @@ class Service:
         # A shard subscribes to its own expressions; a --keys narrower than everything then filters them.
         self._keys = None if config.shard is None or config.keys in ("servoid/**", SAMPLES_KEYS) else zenoh.KeyExpr(
             config.keys)
-        self.pipeline = Pipeline(replace(config.pipeline, background_judgements=True))
+        self.pipeline = Pipeline(config.pipeline)
         self._queue = _BatchQueue(config.queue_size, config.queue_bytes)
         self.rejections = _BoundedCounter()  # by (kind, vehicle/actuator): oversized payloads, limits
         self._kind_log = _KindLog()
@@ -199,10 +192,6 @@ class Service:
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._dirty: set[tuple[str, str]] = set()
         self._latency_ms: dict[tuple[str, str], tuple[float, float]] = {}
-        # Judgements (25–150 ms each) run on their own thread, so that batches and the models of other
-        # windows never wait behind one (docs/resources.md, "Time").
-        self._judge = ThreadPoolExecutor(max_workers=1, thread_name_prefix="servoid-judge")
-        self._judging: list = []  # (judgement, future)
         self.batches = 0
         self.models = 0
         self.internal_errors = 0
@@ -354,14 +343,10 @@ class Service:
                     if self.internal_errors == 1:  # the first with its traceback, the rest counted
                         log.exception("internal error on a batch from %s", item[0])
                     self._kind_log.add(f"internal error ({type(exc).__name__})", item[0])
-            if self._judging:
-                self._finish_judgements()
             if now >= next_status:
                 self._publish_dirty_statuses()
                 self._kind_log.flush(now)
                 next_status = now + period
-        self._judge.shutdown(wait=True, cancel_futures=True)
-        self._finish_judgements()
         for key, _, _ in self._queue.drain():  # arrived but never taken: counted as drops
             self.drops.add(key)
             self.unprocessed += 1
@@ -385,40 +370,13 @@ class Service:
         if not result.accepted:
             return
         self._dirty.add((vehicle, actuator))
+        bodies = [self._publish_model(update) for update in result.models]
+        if result.models:
+            self._publish_status(self.pipeline.status(vehicle, actuator))
         self._record(lambda rec: rec.on_batch(batch))
-        self._publish_updates(result.models)
-        for job in self.pipeline.take_judgements():
-            self._judging.append((job, self._judge.submit(job.run)))
-
-    def _publish_updates(self, updates) -> None:
-        bodies = [self._publish_model(update) for update in updates]
-        for stream in dict.fromkeys((u.vehicle, u.actuator) for u in updates):
-            self._publish_status(self.pipeline.status(*stream))
-        for update, body in zip(updates, bodies):
+        for update, body in zip(result.models, bodies):
             self._record(lambda rec, u=update: rec.on_model(u))
             self._persist(update, body)
-
-    def _finish_judgements(self) -> None:
-        """Publish the judgements the judging thread has finished (a failed one is counted, as a batch is)."""
-        running = []
-        for job, future in self._judging:
-            if not future.done():
-                running.append((job, future))
-                continue
-            if future.cancelled():
-                continue
-            try:
-                updates = self.pipeline.complete(job, future.result())
-            except Exception as exc:  # a bug in a judgement must not stop the service
-                self.internal_errors += 1
-                if self.internal_errors == 1:
-                    log.error("internal error in a judgement of %s/%s: %r", job.stream.vehicle, job.stream.actuator,
-                              exc)
-                continue
-            self._publish_updates(updates)
-        self._judging = running
-        for job in self.pipeline.take_judgements():  # the windows that waited for these
-            self._judging.append((job, self._judge.submit(job.run)))
 
     def _count_decode_error(self, key: str, exc: DecodeError) -> None:
         try:
@@ -444,9 +402,9 @@ class Service:
     def _publish_model(self, update: ModelUpdate) -> str:
         key = model_key(update.vehicle, update.actuator)
         body = update.to_json(identified_at=time.time(), service=self.config.service_id)
-        self.latest.set(key, body, update.window.end)
+        self.latest.set(key, body)
         if update.model.ok:
-            self.latest_ok.set(key, body, update.window.end)
+            self.latest_ok.set(key, body)
         self._publisher(key, reliable=True).put(body)
         self.models += 1
         latency = 1e3 * (time.time() - update.host_time)
@@ -540,7 +498,6 @@ def main(argv: list[str] | None = None) -> int:
     except UsageError as exc:
         return usage_failure(PROG, exc)
     stop = threading.Event()
-    sys.setswitchinterval(0.001)  # the worker gets the GIL back from the judging thread within 1 ms, not 5
     with stop_on_signals(stop):
         if config.workers:
             return run_workers(list(sys.argv[1:] if argv is None else argv), config, stop)

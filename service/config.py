@@ -141,8 +141,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--truth", action="append", type=Path, metavar="FILE.json",
                    help="true model (servoid.model/1 with vehicle and actuator) to draw in the recording; repeatable")
     p.add_argument("--judge-every", type=int, metavar="N",
-                   help="judge a stream every N updates (at least once per window), track or carry its model "
-                   "in between [20]")
+                   help="judge a stream every N updates (at most once per window), track or carry its model in between [20]")
     p.add_argument("--structure-every", type=int, metavar="N", help="search horizon and order every N updates "
                    "(and after a status change) [20]")
     p.add_argument("--searches-per-s", type=float, metavar="R",

@@ -114,9 +114,6 @@ class PipelineConfig:
         window) in between (1: judge every update); at most the window's length in updates.
     searches_per_s : structure searches per second of host time for all streams together (``None``: no
         limit); a search due beyond it waits (:class:`SearchBudget`).
-    background_judgements : plan judgements for the caller to run (:meth:`Pipeline.take_judgements`,
-        :meth:`Pipeline.complete`) instead of making them inside :meth:`Pipeline.on_batch`; the window
-        publishes at once what still stands (module docstring).
     trust : how data are judged and models bounded.
     max_streams : streams kept at most; batches of further streams are rejected.
     limits : what a batch, a stream and all streams may cost (:class:`Limits`).
@@ -130,7 +127,6 @@ class PipelineConfig:
     structure_every: int = STRUCTURE_EVERY
     judge_every: int = JUDGE_EVERY
     searches_per_s: float | None = SEARCHES_PER_S
-    background_judgements: bool = False
     trust: TrustConfig = DEFAULT_TRUST
     max_streams: int = 4096
     limits: Limits = field(default_factory=Limits)
@@ -333,30 +329,10 @@ def _identify(snapshot: Snapshot, options: IdentifyOptions, trust: TrustConfig, 
                             n_y=window.layout.n_y, method="corr")
 
 
-JUDGING = "this window is being judged; its model follows (the last one no longer predicts the data)"
-
-
-@dataclass(frozen=True, slots=True, eq=False)
-class Judgement:
-    """A judgement to make of one stream's window: :meth:`run` is pure (it may run on another thread);
-    :meth:`Pipeline.complete` takes its model back. ``structure``: reused (``None``: searched)."""
-
-    stream: "_Stream"
-    snapshot: Snapshot
-    block: int
-    now: float
-    searching: bool
-    structure: Structure | None
-
-    def run(self) -> Model:
-        s = self.stream
-        return _identify(self.snapshot, s.options, s.config.trust, self.structure)
-
-
 class _Stream:
     """State of one ``(vehicle, actuator)`` stream."""
 
-    def __init__(self, batch: SampleBatch, config: PipelineConfig, budget: "SearchBudget", jobs: list):
+    def __init__(self, batch: SampleBatch, config: PipelineConfig, budget: "SearchBudget"):
         self.vehicle, self.actuator = batch.vehicle, batch.actuator
         self.shape = batch.channels
         self.rate_hz = batch.rate_hz
@@ -375,11 +351,6 @@ class _Stream:
         self.since_judged = 0
         self.search_due = False
         self.last_judged_ok = False
-        self.last_judged: Model | None = None
-        self.pending: Judgement | None = None  # a judgement running in the background (one at a time)
-        self.waiting: tuple | None = None  # the newest window that closed meanwhile: judged next
-        self._info: dict[int, WindowInfo] = {}  # where the windows of pending judgements lie
-        self.jobs = jobs
         self.budget = budget
         # At least one judgement per window length: a window's data are never all unjudged.
         self.judge_period = min(config.judge_every, config.window_blocks or config.judge_every)
@@ -561,49 +532,29 @@ class _Stream:
         self._batch_models += 1
         if snap is None:
             return []
+        model = self._identify(snap, block, now)
         info = WindowInfo(snap.start_us / 1e6, (snap.end_us + self.ts_us) / 1e6, snap.samples, snap.segments,
                           snap.effective_samples, self.config.mode)
-        outcome = self._identify(snap, block, now)
-        if isinstance(outcome, Judgement) or (self.waiting is not None and self.waiting[1] == block):
-            self._info[block] = info  # kept for the judgement's model, made later
-        if isinstance(outcome, Judgement):
-            if self.config.background_judgements:
-                self.pending = outcome
-                self.jobs.append(outcome)
-                return [self._publish(self._meanwhile(snap, outcome), info, block, now)]
-            return self.complete(outcome, outcome.run())
-        return [self._publish(outcome, info, block, now)]
-
-    def _publish(self, model: Model, info: "WindowInfo", block: int, now: float) -> ModelUpdate:
         self.counters.models += 1
-        self.last_update = ModelUpdate(self.vehicle, self.actuator, model, info, block, now)
-        return self.last_update
+        update = ModelUpdate(self.vehicle, self.actuator, model, info, block, now)
+        self.last_update = update
+        return [update]
 
-    def _identify(self, snap: Snapshot, block: int, now: float) -> "Model | Judgement":
-        """Track or carry the last judgement, or plan a judgement (searching the structure when due and the
-        service's search budget allows; module docstring)."""
+    def _identify(self, snap: Snapshot, block: int, now: float) -> Model:
+        """Track or carry the last judgement; judge, searching the structure when due and the service's
+        search budget allows (module docstring)."""
         c, cfg = self.counters, self.config
-        between = self.judged is not None and (self.pending is not None or self.since_judged + 1 < self.judge_period)
-        if between:
+        if self.judged is not None and self.since_judged + 1 < self.judge_period:
             judged_block, judged, tracked_structure, baseline = self.judged
             if judged.ok:
                 model = track(snap.window, judged, baseline, point=snap.point, config=cfg.trust,
                               structure=tracked_structure)
                 if model is not None:
                     return self._between(model, judged_block, "tracked")
-                if self.pending is None:
-                    c.rejudged_on_change += 1
-            elif self.pending is not None or snap.samples <= judged.info.get("samples", 0):
-                return self._between(judged, judged_block, "carried")  # a full window: the verdict stands a while
-        if self.pending is not None:  # one judgement at a time per stream: the newest window waiting is next
-            self.waiting = (snap, block, now)
-            return Model.failed("uncertain", JUDGING, ts=snap.window.ts, n_u=self.shape[1], n_y=self.shape[2],
-                                method="corr", info={"samples": snap.samples, "segments": snap.segments,
-                                                     "judging_block": block})
-        return self._plan(snap, block, now)
-
-    def _plan(self, snap: Snapshot, block: int, now: float) -> "Model | Judgement":
-        c, cfg = self.counters, self.config
+                c.rejudged_on_change += 1
+            elif snap.samples <= judged.info.get("samples", 0):  # a full window: the verdict stands a while
+                return self._between(judged, judged_block, "carried")
+        last_status = None if self.last_update is None else self.last_update.model.status
         due = self.structure is None or self.search_due or self.since_search + 1 >= cfg.structure_every
         searching = due and self.budget.take(now)
         if due and not searching:
@@ -611,38 +562,15 @@ class _Stream:
             if self.structure is None:
                 return Model.failed("uncertain", DEFERRED, ts=snap.window.ts, n_u=self.shape[1], n_y=self.shape[2],
                                     method="corr", info={"samples": snap.samples, "segments": snap.segments})
-        return Judgement(self, snap, block, now, searching, None if searching else self.structure)
-
-    def _meanwhile(self, snap: Snapshot, job: "Judgement") -> Model:
-        """What a window whose judgement runs in the background publishes at once: the last judgement while
-        it still stands (tracked if ok and it predicts this window, carried if not ok), else "judging"."""
-        if self.judged is not None:
-            judged_block, judged, tracked_structure, baseline = self.judged
-            if not judged.ok:
-                return self._between(judged, judged_block, "carried", advance=False)
-            model = track(snap.window, judged, baseline, point=snap.point, config=self.config.trust,
-                          structure=tracked_structure)
-            if model is not None:
-                return self._between(model, judged_block, "tracked", advance=False)
-        return Model.failed("uncertain", JUDGING, ts=snap.window.ts, n_u=self.shape[1], n_y=self.shape[2],
-                            method="corr", info={"samples": snap.samples, "segments": snap.segments,
-                                                 "judging_block": job.block})
-
-    def complete(self, job: "Judgement", model: Model) -> list[ModelUpdate]:
-        """Take the judgement ``job`` made (module docstring): the stream's structure, tracking and search
-        bookkeeping follow it; returns its model update (for ``job.block``, at ``job.now``), and plans the
-        judgement of the newest window that waited for it."""
-        c, cfg = self.counters, self.config
-        self.pending = None
-        last_status = None if self.last_judged is None else self.last_judged.status
+        model = _identify(snap, self.options, cfg.trust, None if searching else self.structure)
         c.judged += 1
-        if job.searching:
+        if searching:
             c.structure_searches += 1
             self.since_search, self.search_due = 0, False
             if model.structure is not None and model.structure.selection == "holdout":
                 self.structure = Structure(model.structure.horizon, model.structure.order, "holdout",
                                            model.structure.candidates,
-                                           f"{model.structure.reason} (searched at block {job.block})")
+                                           f"{model.structure.reason} (searched at block {block})")
         else:
             self.since_search += 1
             if last_status == "ok" and not model.ok:
@@ -651,43 +579,23 @@ class _Stream:
         marginal = model.ok and _marginal(model, cfg.trust)
         if marginal:
             self.search_due = True  # judged again, on a structure searched on its own window, at the next update
-            if not job.searching:
+            if not searching:
                 u = model.uncertainty
                 model = model.rejected("uncertain", MARGINAL.format(db=u.width_db, deg=u.width_deg))
         # An ok model is tracked once a second judgement in a row confirms it (one lucky window is not carried)
         # and only when its band is well inside the limits.
         confirmed = not model.ok or (self.last_judged_ok and not marginal)
         self.last_judged_ok = model.ok
-        self.last_judged = model
         self.judged = None
         if model.structure is not None and confirmed and not marginal:
-            snap = job.snapshot
             baseline = prediction_error(model, snap.point or snap.window.correlations()) if model.ok else math.nan
-            self.judged = (job.block, model, replace(model.structure, selection="tracked"), baseline)
-        update = ModelUpdate(self.vehicle, self.actuator, model, self._info.pop(job.block), job.block, job.now)
-        self._info = {b: i for b, i in self._info.items() if b > job.block}
-        self.counters.models += 1
-        if self.last_update is None or self.last_update.block <= job.block:
-            self.last_update = update
-        updates = [update]
-        if self.waiting is not None:
-            snap, block, now = self.waiting
-            self.waiting = None
-            outcome = self._plan(snap, block, now)
-            if isinstance(outcome, Judgement):
-                self.pending = outcome
-                self.jobs.append(outcome)
-            else:
-                updates.append(self._publish(outcome, self._info.pop(block), block, now))
-        return updates
+            self.judged = (block, model, replace(model.structure, selection="tracked"), baseline)
+        return model
 
-    def _between(self, model: Model, judged_block: int, how: str, *, advance: bool = True) -> Model:
-        """An update between two judgements: ``tracked`` (the judged model, still predicting) or ``carried``
-        (the verdict); ``advance=False``: published while this window's own judgement runs (the clocks of
-        judgements and searches stand)."""
-        if advance:
-            self.since_judged += 1
-            self.since_search += 1
+    def _between(self, model: Model, judged_block: int, how: str) -> Model:
+        """An update between two judgements: ``tracked`` (a new point fit) or ``carried`` (the verdict)."""
+        self.since_judged += 1
+        self.since_search += 1
         setattr(self.counters, how, getattr(self.counters, how) + 1)
         return replace(model, info={**model.info, "judged_at_block": judged_block})
 
@@ -721,7 +629,6 @@ class Pipeline:
     def __init__(self, config: PipelineConfig):
         self.config = config
         self.search_budget = SearchBudget(config.searches_per_s, max(2.0 * (config.searches_per_s or 0.0), 4.0))
-        self._jobs: list[Judgement] = []  # planned in background mode, taken by take_judgements()
         self._streams: dict[tuple[str, str], _Stream] = {}
         self._budgets: dict[tuple[str, str], int] = {}
         self.rejected_batches = 0
@@ -762,7 +669,7 @@ class Pipeline:
         """A new stream within the limits, or ``None`` and why (one of :data:`STREAM_REFUSALS`)."""
         if len(self._streams) >= self.config.max_streams:
             return None, "too_many_streams"
-        stream = _Stream(batch, self.config, self.search_budget, self._jobs)
+        stream = _Stream(batch, self.config, self.search_budget)
         budget = self.budget(stream)
         if budget > self.config.limits.stream_bytes:
             return None, "stream_too_large"
@@ -770,20 +677,6 @@ class Pipeline:
             return None, "service_full"
         self._streams[key], self._budgets[key] = stream, budget
         return stream, ""
-
-    def take_judgements(self) -> list[Judgement]:
-        """The judgements planned since the last call (``background_judgements``): run each (:meth:`Judgement.run`,
-        on any thread) and give its model to :meth:`complete`."""
-        jobs, self._jobs[:] = list(self._jobs), []
-        return jobs
-
-    def complete(self, job: Judgement, model: Model) -> list[ModelUpdate]:
-        """The model updates of a finished judgement (:meth:`_Stream.complete`); none when its stream is gone
-        (reset or replaced meanwhile)."""
-        stream = self._streams.get((job.stream.vehicle, job.stream.actuator))
-        if stream is not job.stream:
-            return []
-        return stream.complete(job, model)
 
     def streams(self) -> list[tuple[str, str]]:
         return sorted(self._streams)

@@ -234,17 +234,6 @@ def _models(session) -> dict[str, tuple[Model, dict]]:
     return out
 
 
-def _final_models(session) -> dict[str, tuple[Model, dict]]:
-    """:func:`_models`, once none is provisional (a last window still being judged in the background
-    publishes a provisional model first: docs/contracts.md), or after :data:`CATCH_UP_TIMEOUT_S`."""
-    deadline = time.monotonic() + CATCH_UP_TIMEOUT_S
-    while True:
-        models = _models(session)
-        if time.monotonic() > deadline or not any("judging_block" in obj.get("info", {}) for _, obj in models.values()):
-            return models
-        time.sleep(0.1)
-
-
 def _print(t0: float, text: str) -> None:
     print(f"[{time.monotonic() - t0:5.1f} s] {text}", flush=True)
 
@@ -421,7 +410,7 @@ def run_online(args: DemoArgs) -> int:
             if args.source in ("can", "both"):
                 truths.update(_run_can(args, procs, work, hub, t0))
             _wait_for_models(bus, truths, t0)
-            models = _final_models(session)
+            models = _models(session)
             bus.close()
             session.close()
             rc = procs.stop(service)

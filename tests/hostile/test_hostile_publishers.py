@@ -180,10 +180,7 @@ def test_samples_seconds_apart_give_no_flood_of_models(service, session):
     s = session(svc.endpoint)
     statuses = Statuses(s)
     seen: list[str] = []
-    final = []  # judged models, without the provisional ones of windows judged in the background
-    sub = s.declare_subscriber("servoid/evil/*/model", lambda sample: (
-        seen.append(str(sample.key_expr)),
-        final.append(str(sample.key_expr)) if b"judging_block" not in sample.payload.to_bytes() else None))
+    sub = s.declare_subscriber("servoid/evil/*/model", lambda sample: seen.append(str(sample.key_expr)))
     rng = np.random.default_rng(2)
     n = 30_000
     sparse = SampleBatch.of("evil", "sparse", 0, 0, 200.0, np.arange(n, dtype=np.int64) * 1_000_000,
@@ -198,8 +195,7 @@ def test_samples_seconds_apart_give_no_flood_of_models(service, session):
     sub.undeclare()
     assert statuses.wait("servoid/evil/sparse/status")["rejected_time_span"] == 1
     assert statuses.wait("servoid/evil/long/status")["coalesced_blocks"] == 10
-    assert final.count("servoid/evil/long/model") == 2 and seen.count("servoid/evil/long/model") <= 4
-    assert "servoid/evil/sparse/model" not in seen
+    assert seen.count("servoid/evil/long/model") == 2 and "servoid/evil/sparse/model" not in seen
     assert latency < 5.0
     took = stop_time(svc)
     assert took < 5.0

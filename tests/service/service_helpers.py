@@ -115,8 +115,5 @@ def publish(session, batches: list[SampleBatch]) -> None:
 
 
 def get_models(session, selector: str = "servoid/*/*/model", timeout_s: float = 5.0) -> dict[str, dict]:
-    """The latest judged model per key: a provisional one (its window still being judged in the background,
-    ``info.judging_block``) counts as not there yet."""
-    replies = {str(r.ok.key_expr): json.loads(r.ok.payload.to_string())
-               for r in session.get(selector, timeout=timeout_s) if r.ok is not None}
-    return {key: obj for key, obj in replies.items() if "judging_block" not in obj.get("info", {})}
+    return {str(r.ok.key_expr): json.loads(r.ok.payload.to_string())
+            for r in session.get(selector, timeout=timeout_s) if r.ok is not None}

@@ -36,10 +36,9 @@ def servo_batches(vehicle: str, actuator: str, n: int, seed: int, **kw):
 
 
 def model_ending_at(session, key: str, end: float):
-    def found():  # the window's judged model (a window being judged publishes a provisional one first)
+    def found():
         obj = get_models(session, key).get(key)
-        final = obj is not None and "judging_block" not in obj.get("info", {})
-        return obj if final and obj["window"]["end"] == pytest.approx(end) else None
+        return obj if obj is not None and obj["window"]["end"] == pytest.approx(end) else None
 
     return wait_for(found, what=f"a model of {key} ending at {end} s")
 
@@ -74,10 +73,7 @@ def test_serve_identifies_streams_across_processes_and_stops_cleanly(serve, clie
     session.put(samples_key("uav1", "roll"), b"not a sample batch")
     status = wait_for(lambda: (s := statuses.get("servoid/uav1/roll/status")) and s["decode_errors"] == 1 and s,
                       what="a status counting the decode error")
-    assert (status["batches"], status["lost_batches"], status["queue_drops"]) == (80, 0, 0)
-    # A model per window (provisional while a judgement of an earlier window runs; the newest waiting one is
-    # judged next), and the judged ones besides.
-    assert 8 <= status["models"] <= 16 and status["judged"] >= 2
+    assert (status["batches"], status["lost_batches"], status["queue_drops"], status["models"]) == (80, 0, 0, 8)
     assert status["model_status"] == "ok" and status["latency_ms"] >= 0
     sub.undeclare()
 
@@ -97,8 +93,7 @@ def test_serve_identifies_streams_across_processes_and_stops_cleanly(serve, clie
     assert re.search(rf"uav1/roll .* bw {number} Hz  phase delay {number} ms", watch.stdout), watch.stdout
 
     assert svc.stop(signal.SIGINT) == 0
-    stopped = re.search(r"stopped: 120 batches, (\d+) models, 1 decode errors, 0 queue drops", svc.stdout)
-    assert stopped and 12 <= int(stopped.group(1)) <= 24, svc.stdout  # 12 windows, some judged in the background
+    assert "stopped: 120 batches, 12 models, 1 decode errors, 0 queue drops" in svc.stdout
     from rerun.chunk import RrdReader
 
     paths = {c.entity_path for c in RrdReader(str(tmp_path / "run.rrd")).stream().to_chunks()}
@@ -189,7 +184,7 @@ def test_get_serves_the_latest_model_or_the_latest_ok_one(client):
         latest = model_ending_at(session, "servoid/uav1/roll/model", 20.0)
         # r is zero inside the window but the segment runs on from the excited block, so its lagged
         # products still see the last excited rows: "constant" or "does not reach u" depending on rounding
-        assert latest["status"] == "insufficient_excitation", latest["message"]
+        assert latest["status"] == "insufficient_excitation"
         assert re.match(r"r\[0\] is constant|r does not reach u", latest["message"]), latest["message"]
         ok = get_models(session, "servoid/uav1/roll/model?status=ok")["servoid/uav1/roll/model"]
         assert ok["status"] == "ok" and ok["window"]["end"] == pytest.approx(10.0)

@@ -118,9 +118,7 @@ def test_workers_shard_the_fleet_behind_one_hub_and_stop_cleanly(workers, client
 
     def all_models():
         models = get_models(session, "servoid/**/model")
-        final = all("judging_block" not in m.get("info", {}) for m in models.values())  # not a provisional one
-        if len(models) == len(VEHICLES) and final and all(m["window"]["end"] == pytest.approx(SECONDS)
-                                                          for m in models.values()):
+        if len(models) == len(VEHICLES) and all(m["window"]["end"] == pytest.approx(SECONDS) for m in models.values()):
             return models
         return None
 
@@ -150,10 +148,8 @@ def test_workers_shard_the_fleet_behind_one_hub_and_stop_cleanly(workers, client
         # Only its own batches reached a shard: all of them, none of the other shard's.
         batches = int(re.search(r"stopped: (\d+) batches", stop[0]).group(1))
         assert batches == sum(len(streams[v]) for v in VEHICLES if shard[v] == k) == 48, stop[0]
-        # A model every 2 s of each of its two vehicles (and a provisional one first where a window was judged in
-        # the background); nothing lost or refused.
-        models = int(re.search(r"batches, (\d+) models", stop[0]).group(1))
-        assert 12 <= models <= 24 and stop[0].endswith(" models, 0 decode errors, 0 queue drops"), stop[0]
+        # A model every 2 s of each of its two vehicles; nothing lost or refused.
+        assert stop[0].endswith(": stopped: 48 batches, 12 models, 0 decode errors, 0 queue drops"), stop[0]
     assert "Traceback" not in hub.stderr and "restart" not in hub.stdout
     assert not [pid for pid in shard_pids if alive(pid)]  # the hub waited for its shards
 
