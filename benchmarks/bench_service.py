@@ -92,6 +92,7 @@ class LevelResult:
     latency_max_ms: float
     in_service_max_ms: float
     service_cpu_pct: float
+    steady_cpu_pct: float
     cpu_per_stream_pct: float
     cpu_per_batch_us: float
     worker_runqueue_wait_pct: float
@@ -348,10 +349,15 @@ def run_level(layout: str, args, blocks) -> LevelResult:
             while time.monotonic() < start:
                 time.sleep(0.001)
             cpu0, wait0 = cpu_seconds(proc.pid), runqueue_wait_s(proc.pid)
-            for child, _ in publishers:
-                child.join()
+            warm_at, warm_cpu = start + (args.warmup_s if args.warmup_s is not None else args.window_s + 10), None
+            while any(child.is_alive() for child, _ in publishers):
+                if warm_cpu is None and time.monotonic() >= warm_at:
+                    warm_cpu = (cpu_seconds(proc.pid), time.monotonic())
+                time.sleep(0.2)
             elapsed = time.monotonic() - start
             cpu, wait = cpu_seconds(proc.pid) - cpu0, runqueue_wait_s(proc.pid) - wait0
+            steady = ((cpu_seconds(proc.pid) - warm_cpu[0]) / (time.monotonic() - warm_cpu[1]) if warm_cpu
+                      else float("nan"))
             time.sleep(max(2.5, 2 * args.update_s))  # last models and the periodic statuses
             rss1 = rss_kib(proc.pid)
         finally:
@@ -370,12 +376,12 @@ def run_level(layout: str, args, blocks) -> LevelResult:
     put_ns = {(i, e): t for pub in pubs for i, e, t in pub["put_ns"]}
     lag_max = max(pub["lag_max"] for pub in pubs)
     pub_cpu = sum(pub["cpu_s"] for pub in pubs)
-    return summarise(layout, names, offset_us, ticks, batch, update_us, put_ns, received, elapsed, cpu,
+    return summarise(layout, names, offset_us, ticks, batch, update_us, put_ns, received, elapsed, cpu, steady,
                      wait, lag_max, pub_cpu, (rss0, rss1), getattr(args, "workers", 0),
                      int(1e6 * (args.warmup_s if args.warmup_s is not None else args.window_s + 10)), step_us)
 
 
-def summarise(layout, names, offset_us, ticks, batch, update_us, put_ns, received, elapsed, cpu, wait,
+def summarise(layout, names, offset_us, ticks, batch, update_us, put_ns, received, elapsed, cpu, steady, wait,
               lag_max, pub_cpu, rss, workers, warmup_us, step_us) -> LevelResult:
     n = len(names)
     index = {model_key(v, a): i for i, (v, a) in enumerate(names)}
@@ -403,7 +409,8 @@ def summarise(layout, names, offset_us, ticks, batch, update_us, put_ns, receive
         latency_p50_ms=round(float(np.percentile(lat, 50)), 2), latency_p95_ms=round(float(np.percentile(lat, 95)), 2),
         latency_p99_ms=round(float(np.percentile(lat, 99)), 2), latency_max_ms=round(float(lat.max()), 2),
         in_service_max_ms=round(max((s.get("latency_max_ms") or 0.0) for s in statuses), 2),
-        service_cpu_pct=round(100 * cpu / elapsed, 1), cpu_per_stream_pct=round(100 * cpu / elapsed / n, 3),
+        service_cpu_pct=round(100 * cpu / elapsed, 1), steady_cpu_pct=round(100 * steady, 1),
+        cpu_per_stream_pct=round(100 * steady / n, 3),
         cpu_per_batch_us=round(1e6 * cpu / (n * ticks), 1),
         worker_runqueue_wait_pct=round(100 * wait / elapsed, 1),
         publisher_cpu_pct=round(100 * pub_cpu / elapsed, 1), publisher_lag_max_ms=round(1e3 * lag_max, 2),
@@ -552,8 +559,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"# before the run, a busy loop on CPU {probe_cpu} saw {stalls} scheduler stalls > 10 ms in 3 s "
           f"(longest {worst:.0f} ms): latency tails below include such stalls", flush=True)
     cols = ["layout", "streams", "models (ok %)", "lost", "drops", "p50 ms", "p95 ms", "p99 ms", "max ms",
-            "service CPU %", "CPU/stream %", "CPU/batch µs", "runq wait %", "pub CPU %", "pub lag ms", "RSS MiB",
-            "KiB/stream", "judged/tracked/rejudged/searched", "result"]
+            "service CPU % (after warm-up)", "CPU/stream %", "CPU/batch µs", "runq wait %", "pub CPU %", "pub lag ms",
+            "RSS MiB", "KiB/stream", "judged/tracked/rejudged/searched", "result"]
     print(" | ".join(cols), flush=True)
     layouts = (args.layouts.split(",") if args.layouts else
                args.streams.split(",") if args.streams else ["13x8", "25x8", "38x8", "50x8", "63x8"])
@@ -565,7 +572,8 @@ def main(argv: list[str] | None = None) -> int:
         print(" | ".join(str(x) for x in [
             res.layout, res.streams, f"{res.models_received}/{res.models_expected} ({res.models_ok_pct})",
             res.lost_batches, res.queue_drops, res.latency_p50_ms, res.latency_p95_ms, res.latency_p99_ms,
-            res.latency_max_ms, res.service_cpu_pct, res.cpu_per_stream_pct, res.cpu_per_batch_us,
+            res.latency_max_ms, f"{res.service_cpu_pct} ({res.steady_cpu_pct})", res.cpu_per_stream_pct,
+            res.cpu_per_batch_us,
             res.worker_runqueue_wait_pct, res.publisher_cpu_pct, res.publisher_lag_max_ms,
             f"{res.rss_start_mib}→{res.rss_end_mib}", res.rss_per_stream_kib,
             f"{res.judged}/{res.tracked}/{res.rejudged_on_change}/{res.structure_searches}", verdict]), flush=True)
