@@ -145,7 +145,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--structure-every", type=int, metavar="N", help="search horizon and order every N updates "
                    "(and after a status change) [20]")
     p.add_argument("--searches-per-s", type=float, metavar="R",
-                   help="structure searches per second for all streams together [5]")
+                   help="structure searches per second for all streams together [2]")
     p.add_argument("--workers", type=int, metavar="N", help="run N shards as processes behind a hub listening "
                    "here (one per core); each has its own state (DIR/shard-K) and recording (FILE-shard-K.rrd)")
     p.add_argument("--shard", metavar="K/N", help="serve only shard K of N of the vehicles (by the last character "

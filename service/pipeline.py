@@ -54,7 +54,7 @@ from servoid.core.windows import ForgettingWindow, LagWindow, SlidingWindow, Sna
 #: searches per second for all streams (module docstring); docs/resources.md, "Time", has the measurements.
 STRUCTURE_EVERY = 20
 JUDGE_EVERY = 20
-SEARCHES_PER_S = 5.0
+SEARCHES_PER_S = 2.0
 
 #: Samples whose spacing differs from ``1/rate_hz`` by more than this fraction of it are a gap.
 GAP_TOLERANCE = 0.5
@@ -288,8 +288,11 @@ DEFERRED = ("no structure yet: this stream's horizon and order search waits for 
 #: is *marginal*: ok only on a structure searched on its own window, never tracked or carried (module
 #: docstring; docs/trust.md §7 has the measurements).
 MARGINAL_FRACTION = 0.5
+#: Updates between two structure searches of a marginal stream (it is judged, and not ok, in between).
+MARGINAL_SEARCH_EVERY = 5
 MARGINAL = ("the 95 % band is ±{db:.1f} dB / ±{deg:.0f}°, close to the usable limit: a model this uncertain is "
-            "ok only on a horizon and order searched on its own window; searching at the next update")
+            "ok only on a horizon and order searched on its own window; searching again within "
+            f"{MARGINAL_SEARCH_EVERY} updates")
 
 
 def _marginal(model: Model, trust: TrustConfig) -> bool:
@@ -350,6 +353,7 @@ class _Stream:
         self.judged: tuple | None = None  # the last fitted judgement: block, model, tracked structure, its error
         self.since_judged = 0
         self.search_due = False
+        self.marginal = False
         self.last_judged_ok = False
         self.budget = budget
         # At least one judgement per window length: a window's data are never all unjudged.
@@ -555,7 +559,8 @@ class _Stream:
             elif snap.samples <= judged.info.get("samples", 0):  # a full window: the verdict stands a while
                 return self._between(judged, judged_block, "carried")
         last_status = None if self.last_update is None else self.last_update.model.status
-        due = self.structure is None or self.search_due or self.since_search + 1 >= cfg.structure_every
+        due = (self.structure is None or self.search_due or self.since_search + 1 >= cfg.structure_every
+               or (self.marginal and self.since_search + 1 >= MARGINAL_SEARCH_EVERY))
         searching = due and self.budget.take(now)
         if due and not searching:
             c.searches_deferred += 1
@@ -577,8 +582,8 @@ class _Stream:
                 self.search_due = True  # no longer ok: the structure may be stale, search at the next judgement
         self.since_judged = 0
         marginal = model.ok and _marginal(model, cfg.trust)
+        self.marginal = marginal  # judged at every update, searched every MARGINAL_SEARCH_EVERY
         if marginal:
-            self.search_due = True  # judged again, on a structure searched on its own window, at the next update
             if not searching:
                 u = model.uncertainty
                 model = model.rejected("uncertain", MARGINAL.format(db=u.width_db, deg=u.width_deg))

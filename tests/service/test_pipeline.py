@@ -306,7 +306,7 @@ def test_ok_models_are_tracked_between_judgements_and_a_plant_change_is_judged_a
     print(f"ok models against the truth: median {np.median(differences):.3f}, max {max(differences):.3f}; ok "
           f"only when tracking {only_tracking_ok}, only when judging every window {only_judging_ok}")
     assert np.median(differences) < 0.15 and max(differences) < 0.3
-    assert only_tracking_ok == 0 and only_judging_ok <= 12  # never ok where a judgement is not; more cautious
+    assert only_tracking_ok == 0 and only_judging_ok <= 20  # never ok where a judgement is not; more cautious
 
 
 def test_a_sensor_that_dies_is_not_carried_as_ok():
