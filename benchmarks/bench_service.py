@@ -32,7 +32,7 @@ the first batch) / streams.
 ``--breakdown`` measures, in this process and without the bus, what one batch and one model cost
 the service (decode, window sums, tracked / judged / searched models, JSON) on the same fleet.
 
-    python benchmarks/bench_service.py                              # 100 … 500 streams on one core
+    python benchmarks/bench_service.py                              # 32, 48, 64 streams on one core
     python benchmarks/bench_service.py --workers 2 --layouts 100x8,125x8 --publishers 2 --json two.json
     python benchmarks/bench_service.py --breakdown --streams 60
     python benchmarks/bench_service.py --aligned --streams 50,100,200
@@ -519,7 +519,7 @@ def print_breakdown(out: dict, args) -> None:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--streams", help="stream counts to run (8 per vehicle), e.g. 100,200")
-    p.add_argument("--layouts", help="fleets to run as VEHICLESxACTUATORS, e.g. 25x8,50x8 [13x8,25x8,38x8,50x8,63x8]")
+    p.add_argument("--layouts", help="fleets to run as VEHICLESxACTUATORS, e.g. 25x8,50x8 [4x8,6x8,8x8]")
     p.add_argument("--duration", type=float, default=60.0, help="seconds of load per level [60]")
     p.add_argument("--warmup-s", type=float, help="latency counts windows ending after this [window + 10 s]")
     p.add_argument("--rate", type=float, default=1000.0, help="samples per second per stream [1000]")
@@ -563,7 +563,7 @@ def main(argv: list[str] | None = None) -> int:
             "RSS MiB", "KiB/stream", "judged/tracked/rejudged/searched", "result"]
     print(" | ".join(cols), flush=True)
     layouts = (args.layouts.split(",") if args.layouts else
-               args.streams.split(",") if args.streams else ["13x8", "25x8", "38x8", "50x8", "63x8"])
+               args.streams.split(",") if args.streams else ["4x8", "6x8", "8x8"])
     results = []
     for layout in layouts:
         res = run_level(layout, args, blocks)
