@@ -14,21 +14,25 @@ Rules
   sub-block (at least 20 per window) for the block resampling of the judgement and the band.
 * **Identification** (:func:`servoid.core.trust.identify_window`): a *judgement* judges the data,
   fits at the stream's structure and bounds the model (band, intervals of the bandwidth, the phase
-  delay and, with a template, the physical parameters), every ``judge_every`` updates. The horizon
-  and order are *searched* (held-out prediction over the window's blocks) on the first judgement,
-  at the judgement after a status change, and every ``structure_every`` updates; in between the
-  structure is reused (``structure.selection`` ``reused``). Searches take a token of the service's
-  :class:`SearchBudget` (``searches_per_s``): a search due beyond it waits, and a stream that has
-  no structure yet says so (``uncertain``, :data:`DEFERRED`).
+  delay and, with a template, the physical parameters), every ``judge_every`` updates and at least
+  once per window length. The horizon and order are *searched* (held-out prediction over the
+  window's blocks) on the first judgement, after a model stops being ``ok``, and every
+  ``structure_every`` updates; in between the structure is reused (``structure.selection``
+  ``reused``). Searches take a token of the service's :class:`SearchBudget` (``searches_per_s``): a
+  search due beyond it waits, and a stream that has no structure yet says so (``uncertain``,
+  :data:`DEFERRED`).
+* **Marginal models**: an ``ok`` judgement whose band is wider than half the usable width is ``ok``
+  only on a structure searched on its own window (else ``uncertain``, :data:`MARGINAL`); it is never
+  tracked, and the stream is searched again every :data:`MARGINAL_SEARCH_EVERY` updates.
 * **Between judgements** an ``ok`` model is *tracked* (:func:`servoid.core.trust.track`): republished
   while it still predicts the new window's correlations (its prediction error at most
   ``TrustConfig.track_ratio`` times the one on its own window; ``structure.selection`` ``tracked``,
-  ``info.judged_at_block``, ``info.prediction_ratio``); a window it no longer predicts is judged at once
-  (``rejudged_on_change``). A verdict that
+  ``info.judged_at_block``, ``info.prediction_ratio``); a window it no longer predicts is judged at
+  once (``rejudged_on_change``). Tracking starts after two ``ok`` judgements in a row. A verdict that
   is not ``ok`` is *carried* once the window is full (the same model and message, ``judged_at_block``)
   and judged again ``judge_every`` updates later; while the window grows, and when the data were
   refused before any fit (``insufficient_data``, …), every update is judged. Costs and the
-  measurements behind the defaults: docs/resources.md, "Time".
+  measurements behind the defaults: docs/resources.md, "Time"; the trust they keep: docs/trust.md §7.
 * **Segments.** No correlation pair spans missing data. A new segment starts when the driver's
   ``segment_id`` changes, when batches are lost (a ``seq`` jump), when the samples' clock jumps,
   at NaN rows (missing values), and after a clock reset (which also empties the window).
@@ -598,7 +602,8 @@ class _Stream:
         return model
 
     def _between(self, model: Model, judged_block: int, how: str) -> Model:
-        """An update between two judgements: ``tracked`` (a new point fit) or ``carried`` (the verdict)."""
+        """An update between two judgements: ``tracked`` (the judged model, still predicting) or ``carried``
+        (a verdict that is not ok)."""
         self.since_judged += 1
         self.since_search += 1
         setattr(self.counters, how, getattr(self.counters, how) + 1)
