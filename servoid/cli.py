@@ -8,12 +8,12 @@ each other and ``servoid identify`` does not pay for zenoh or rerun.
 from __future__ import annotations
 
 import importlib
-import os
 import sys
 
+from servoid.edge.blas import single_threaded
+
 #: Subcommands whose linear algebra is many small matrices on one core each (the service and its shards):
-#: one BLAS thread, set before numpy loads; a BLAS thread pool costs more than it saves there and takes
-#: the other shard's core (docs/resources.md, "Time").
+#: one BLAS thread, set before numpy loads (servoid.edge.blas).
 SINGLE_THREADED = {("serve",)}
 
 #: ``subcommand words → (module, function, one-line help)``
@@ -50,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
     for words, (module, func, _) in sorted(COMMANDS.items(), key=lambda kv: -len(kv[0])):
         if tuple(args[:len(words)]) == words:
             if words in SINGLE_THREADED:
-                os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+                single_threaded()
             try:
                 entry = getattr(importlib.import_module(module), func)
             except ModuleNotFoundError as exc:
