@@ -16,14 +16,15 @@ Rules
   fits at the stream's structure and bounds the model (band, intervals of the bandwidth, the phase
   delay and, with a template, the physical parameters), every ``judge_every`` updates and at least
   once per window length. The horizon and order are *searched* (held-out prediction over the
-  window's blocks) on the first judgement, after a model stops being ``ok``, and every
-  ``structure_every`` updates; in between the structure is reused (``structure.selection``
+  window's blocks) on the first judgement, on the first full window, after a model stops being
+  ``ok``, and every ``structure_every`` updates; in between the structure is reused (``structure.selection``
   ``reused``). Searches take a token of the service's :class:`SearchBudget` (``searches_per_s``): a
   search due beyond it waits, and a stream that has no structure yet says so (``uncertain``,
   :data:`DEFERRED`).
 * **Marginal models**: an ``ok`` judgement whose band is wider than half the usable width is ``ok``
-  only on a structure searched on its own window (else ``uncertain``, :data:`MARGINAL`); it is never
-  tracked, and the stream is searched again every :data:`MARGINAL_SEARCH_EVERY` updates.
+  only on a structure searched on its own window: at a reused structure the window is searched at
+  once, budget permitting (else ``uncertain``, :data:`MARGINAL`); it is never tracked, so the stream
+  is judged at every update.
 * **Between judgements** an ``ok`` model is *tracked* (:func:`servoid.core.trust.track`): republished
   while it still predicts the new window's correlations (its prediction error at most
   ``TrustConfig.track_ratio`` times the one on its own window; ``structure.selection`` ``tracked``,
@@ -292,11 +293,9 @@ DEFERRED = ("no structure yet: this stream's horizon and order search waits for 
 #: is *marginal*: ok only on a structure searched on its own window, never tracked or carried (module
 #: docstring; docs/trust.md §7 has the measurements).
 MARGINAL_FRACTION = 0.5
-#: Updates between two structure searches of a marginal stream (it is judged, and not ok, in between).
-MARGINAL_SEARCH_EVERY = 5
 MARGINAL = ("the 95 % band is ±{db:.1f} dB / ±{deg:.0f}°, close to the usable limit: a model this uncertain is "
-            "ok only on a horizon and order searched on its own window; searching again within "
-            f"{MARGINAL_SEARCH_EVERY} updates")
+            "ok only on a horizon and order searched on its own window, and the service's search budget is spent "
+            "for now (--searches-per-s)")
 
 
 def _marginal(model: Model, trust: TrustConfig) -> bool:
@@ -323,6 +322,11 @@ class SearchBudget:
             self.tokens -= 1.0
             return True
         return False
+
+    def refund(self) -> None:
+        """Give back the token of a search that did not happen (the data were refused before any fit)."""
+        if self.rate is not None:
+            self.tokens = min(self.burst, self.tokens + 1.0)
 
 
 def _identify(snapshot: Snapshot, options: IdentifyOptions, trust: TrustConfig, structure: Structure | None) -> Model:
@@ -357,7 +361,7 @@ class _Stream:
         self.judged: tuple | None = None  # the last fitted judgement: block, model, tracked structure, its error
         self.since_judged = 0
         self.search_due = False
-        self.marginal = False
+        self.searched_full = False  # the last search saw a full window
         self.last_judged_ok = False
         self.budget = budget
         # At least one judgement per window length: a window's data are never all unjudged.
@@ -563,8 +567,9 @@ class _Stream:
             elif snap.samples <= judged.info.get("samples", 0):  # a full window: the verdict stands a while
                 return self._between(judged, judged_block, "carried")
         last_status = None if self.last_update is None else self.last_update.model.status
+        full = cfg.forgetting is None and len(snap.window.blocks) >= cfg.window_blocks * self.window.sub
         due = (self.structure is None or self.search_due or self.since_search + 1 >= cfg.structure_every
-               or (self.marginal and self.since_search + 1 >= MARGINAL_SEARCH_EVERY))
+               or (full and not self.searched_full))  # a structure chosen on a filling window: search again
         searching = due and self.budget.take(now)
         if due and not searching:
             c.searches_deferred += 1
@@ -572,9 +577,16 @@ class _Stream:
                 return Model.failed("uncertain", DEFERRED, ts=snap.window.ts, n_u=self.shape[1], n_y=self.shape[2],
                                     method="corr", info={"samples": snap.samples, "segments": snap.segments})
         model = _identify(snap, self.options, cfg.trust, None if searching else self.structure)
+        if not searching and model.ok and _marginal(model, cfg.trust) and self.budget.take(now):
+            searching = True  # marginal at a reused structure: ok only on one searched on this window
+            model = _identify(snap, self.options, cfg.trust, None)
         c.judged += 1
+        if searching and model.structure is None:  # refused before any fit: nothing was searched
+            self.budget.refund()
+            searching = False
         if searching:
             c.structure_searches += 1
+            self.searched_full = full
             self.since_search, self.search_due = 0, False
             if model.structure is not None and model.structure.selection == "holdout":
                 self.structure = Structure(model.structure.horizon, model.structure.order, "holdout",
@@ -585,8 +597,7 @@ class _Stream:
             if last_status == "ok" and not model.ok:
                 self.search_due = True  # no longer ok: the structure may be stale, search at the next judgement
         self.since_judged = 0
-        marginal = model.ok and _marginal(model, cfg.trust)
-        self.marginal = marginal  # judged at every update, searched every MARGINAL_SEARCH_EVERY
+        marginal = model.ok and _marginal(model, cfg.trust)  # never tracked: judged at every update
         if marginal:
             if not searching:
                 u = model.uncertainty

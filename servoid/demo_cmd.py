@@ -249,7 +249,8 @@ def _service_config(args: DemoArgs, work: Path) -> Path:
     path = work / "serve.toml"
     tables = "".join(f'\n[[actuator]]\nvehicle = "{v}"\nname = "{a}"\ntemplate = "{t}"\n'
                      for (v, a), t in _templates(args).items())
-    path.write_text(f"[serve]\nupdate_s = {UPDATE_S:g}\n{tables}")
+    # The flight runs at --speed x real time: the search budget is per second of host time, so it scales too.
+    path.write_text(f"[serve]\nupdate_s = {UPDATE_S:g}\nsearches_per_s = {2 * args.speed:g}\n{tables}")
     return path
 
 

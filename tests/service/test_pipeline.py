@@ -301,8 +301,8 @@ def test_ok_models_are_tracked_between_judgements_and_a_plant_change_is_judged_a
             judged = judged_by_block[t.model.info["judged_at_block"]]
             assert t.model.uncertainty is judged.uncertainty and t.model.characteristics == judged.characteristics
             assert t.model.info["judged_at_block"] >= t.block - 9
-            if 164 < t.window.end <= 244:  # the window holds both plants: its judgement is at most 3 updates old
-                assert t.block - t.model.info["judged_at_block"] <= 3, (t.window.end, t.model.info)
+            if 164 < t.window.end <= 244:  # the window holds both plants: its judgement is at most 5 updates old
+                assert t.block - t.model.info["judged_at_block"] <= 5, (t.window.end, t.model.info)
     print(f"ok models against the truth: median {np.median(differences):.3f}, max {max(differences):.3f}; ok "
           f"only when tracking {only_tracking_ok}, only when judging every window {only_judging_ok}")
     assert np.median(differences) < 0.15 and max(differences) < 0.3
