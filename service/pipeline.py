@@ -598,10 +598,9 @@ class _Stream:
                 self.search_due = True  # no longer ok: the structure may be stale, search at the next judgement
         self.since_judged = 0
         marginal = model.ok and _marginal(model, cfg.trust)  # never tracked: judged at every update
-        if marginal:
-            if not searching:
-                u = model.uncertainty
-                model = model.rejected("uncertain", MARGINAL.format(db=u.width_db, deg=u.width_deg))
+        if marginal and not searching:
+            u = model.uncertainty
+            model = model.rejected("uncertain", MARGINAL.format(db=u.width_db, deg=u.width_deg))
         # An ok model is tracked once a second judgement in a row confirms it (one lucky window is not carried)
         # and only when its band is well inside the limits.
         confirmed = not model.ok or (self.last_judged_ok and not marginal)
