@@ -19,8 +19,10 @@ Setup (all on 127.0.0.1, scouting off):
   update), so block ends — and identifications — are spread over the update period the way
   independent vehicles are; ``--aligned`` puts every block end on the same tick (worst case).
 
-Latency = arrival of the model put at a receiver process − put time of the batch that holds the
-window's last sample (same host, ``CLOCK_MONOTONIC``: transport both ways included); "in-service" is
+Latency = arrival of a window's first model at a receiver process − put time of the batch that holds
+the window's last sample (same host, ``CLOCK_MONOTONIC``: transport both ways included); a judgement
+that finishes later republishes the stream's latest window with its verdict (counted apart: "verdict
+delay", arrival of the republished model − that put time); "in-service" is
 the service's own receive-to-publish maximum from its status. Latency counts the windows ending
 after ``--warmup-s`` of each stream's data (default: the window + 10 s, when every stream has its
 first structure search behind it); loss is counted over the whole run. "No batch lost" = every
@@ -90,6 +92,9 @@ class LevelResult:
     latency_p95_ms: float
     latency_p99_ms: float
     latency_max_ms: float
+    republished: int
+    verdict_delay_p50_ms: float
+    verdict_delay_p99_ms: float
     in_service_max_ms: float
     service_cpu_pct: float
     steady_cpu_pct: float
@@ -191,6 +196,7 @@ def start_service(args, endpoint: str, workdir: Path) -> subprocess.Popen:
     cmd = [sys.executable, "-m", "servoid.cli", "serve", "--listen", endpoint, "--id", "bench",
            "--window-s", str(args.window_s), "--update-s", str(args.update_s)]
     cmd += ["--workers", str(workers)] if workers else []
+    cmd += ["--judge", args.judge] if getattr(args, "judge", None) else []
     if args.rrd:
         cmd += ["--rrd", str(workdir / "bench.rrd")]
     if args.state_dir:
@@ -387,18 +393,22 @@ def summarise(layout, names, offset_us, ticks, batch, update_us, put_ns, receive
     index = {model_key(v, a): i for i, (v, a) in enumerate(names)}
     span_end = [o + ticks * batch * step_us for o in offset_us]
     expected = sum(e // update_us - o // update_us for o, e in zip(offset_us, span_end))
-    latencies = []
+    latencies, delays = [], []
     kinds = Counter()
-    for received_ns, key, end, status in received["models"]:
+    seen: set[tuple[int, int]] = set()
+    for received_ns, key, end, status in sorted(received["models"]):
         i = index[key]
         kinds[status] += 1
         end_us = int(round(end * 1e6))
         if end_us >= offset_us[i] + warmup_us and (i, end_us) in put_ns:
-            latencies.append((received_ns - put_ns[(i, end_us)]) / 1e6)
+            # a window's latency is its first model's; a judgement finished later republishes it (its delay)
+            (delays if (i, end_us) in seen else latencies).append((received_ns - put_ns[(i, end_us)]) / 1e6)
+        seen.add((i, end_us))
     lat = np.array(latencies) if latencies else np.array([np.nan])
+    delay = np.array(delays) if delays else np.array([np.nan])
     statuses = [received["statuses"].get(status_key(v, a), {}) for v, a in names]
     total = lambda name: int(sum(s.get(name, 0) or 0 for s in statuses))  # noqa: E731
-    models = len(received["models"])
+    models = len(seen)
     return LevelResult(
         layout=layout, streams=n, workers=workers, seconds=round(elapsed, 2),
         batches_per_s=round(n * ticks / elapsed, 1), samples_per_s=round(n * ticks * batch / elapsed, 0),
@@ -408,6 +418,8 @@ def summarise(layout, names, offset_us, ticks, batch, update_us, put_ns, receive
         lost_batches=total("lost_batches"), queue_drops=total("queue_drops"), decode_errors=total("decode_errors"),
         latency_p50_ms=round(float(np.percentile(lat, 50)), 2), latency_p95_ms=round(float(np.percentile(lat, 95)), 2),
         latency_p99_ms=round(float(np.percentile(lat, 99)), 2), latency_max_ms=round(float(lat.max()), 2),
+        republished=len(received["models"]) - models, verdict_delay_p50_ms=round(float(np.percentile(delay, 50)), 1),
+        verdict_delay_p99_ms=round(float(np.percentile(delay, 99)), 1),
         in_service_max_ms=round(max((s.get("latency_max_ms") or 0.0) for s in statuses), 2),
         service_cpu_pct=round(100 * cpu / elapsed, 1), steady_cpu_pct=round(100 * steady, 1),
         cpu_per_stream_pct=round(100 * steady / n, 3),
@@ -436,7 +448,7 @@ def header(args) -> str:
             f"{getattr(args, 'publisher_cpus', args.publisher_cpu)}; {args.rate:g} Hz streams, "
             f"{args.batch_ms:g} ms batches, window {args.window_s:g} s, update {args.update_s:g} s, "
             f"{'aligned' if args.aligned else 'staggered'} block ends, {'burst' if args.burst else 'spread'} puts, "
-            f"{args.duration:g} s per level"
+            f"{args.duration:g} s per level, judgements {getattr(args, 'judge', None) or 'process (default)'}"
             f"{', recording to .rrd' if args.rrd else ''}{', state dir' if args.state_dir else ''}")
 
 
@@ -521,6 +533,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--streams", help="stream counts to run (8 per vehicle), e.g. 100,200")
     p.add_argument("--layouts", help="fleets to run as VEHICLESxACTUATORS, e.g. 25x8,50x8 [4x8,6x8,8x8]")
     p.add_argument("--duration", type=float, default=60.0, help="seconds of load per level [60]")
+    p.add_argument("--judge", choices=("process", "inline"), help="the service's --judge [its default: process]")
     p.add_argument("--warmup-s", type=float, help="latency counts windows ending after this [window + 10 s]")
     p.add_argument("--rate", type=float, default=1000.0, help="samples per second per stream [1000]")
     p.add_argument("--batch-ms", type=float, default=50.0, help="batch period of a driver [50]")
@@ -560,7 +573,8 @@ def main(argv: list[str] | None = None) -> int:
           f"(longest {worst:.0f} ms): latency tails below include such stalls", flush=True)
     cols = ["layout", "streams", "models (ok %)", "lost", "drops", "p50 ms", "p95 ms", "p99 ms", "max ms",
             "service CPU % (after warm-up)", "CPU/stream %", "CPU/batch µs", "runq wait %", "pub CPU %", "pub lag ms",
-            "RSS MiB", "KiB/stream", "judged/tracked/rejudged/searched", "result"]
+            "RSS MiB", "KiB/stream", "judged/tracked/rejudged/searched", "republished (verdict delay p50/p99 ms)",
+            "result"]
     print(" | ".join(cols), flush=True)
     layouts = (args.layouts.split(",") if args.layouts else
                args.streams.split(",") if args.streams else ["4x8", "6x8", "8x8"])
@@ -576,7 +590,8 @@ def main(argv: list[str] | None = None) -> int:
             res.cpu_per_batch_us,
             res.worker_runqueue_wait_pct, res.publisher_cpu_pct, res.publisher_lag_max_ms,
             f"{res.rss_start_mib}→{res.rss_end_mib}", res.rss_per_stream_kib,
-            f"{res.judged}/{res.tracked}/{res.rejudged_on_change}/{res.structure_searches}", verdict]), flush=True)
+            f"{res.judged}/{res.tracked}/{res.rejudged_on_change}/{res.structure_searches}",
+            f"{res.republished} ({res.verdict_delay_p50_ms}/{res.verdict_delay_p99_ms})", verdict]), flush=True)
     best = max((r.streams for r in results if r.passed), default=0)
     print(f"# sustained with no loss and p99 <= {TARGET_LATENCY_MS:g} ms: {best} streams")
     if args.json:

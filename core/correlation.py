@@ -29,6 +29,7 @@ for any shift.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -132,25 +133,37 @@ class Layout:
 
     @property
     def s_rows(self) -> np.ndarray:
-        """Row indices of ``[u, y, r]`` in ``[r | u | y]``."""
-        return np.r_[self.n_r:self.width, 0:self.n_r]
+        """Row indices of ``[u, y, r]`` in ``[r | u | y]`` (read-only)."""
+        return _indices(self.n_r, self.n_u, self.n_y)[0]
 
     @property
     def q_rows(self) -> np.ndarray:
-        """Row indices of ``[r, y]`` in ``[r | u | y]``."""
-        return np.r_[0:self.n_r, self.n_r + self.n_u:self.width]
+        """Row indices of ``[r, y]`` in ``[r | u | y]`` (read-only)."""
+        return _indices(self.n_r, self.n_u, self.n_y)[1]
 
     @property
     def needed(self) -> tuple[np.ndarray, np.ndarray]:
         """``(s index, q index)`` of the products the sums use: everything with ``r`` or the constant on the
         ``q`` side, ``y·y`` and the constant against ``y``; not ``u·y``, ``r·y`` (unused) nor ``1·1`` (the pair
-        counts are set exactly)."""
-        s_idx, q_idx = np.meshgrid(np.arange(self.n_s + 1), np.arange(self.n_q + 1), indexing="ij")
-        s_kind = np.r_[np.zeros(self.n_u, int), np.ones(self.n_y, int), np.full(self.n_r, 2), [3]]  # u y r 1
-        q_kind = np.r_[np.full(self.n_r, 2), np.ones(self.n_y, int), [3]]  # r y 1
-        sk, qk = s_kind[s_idx], q_kind[q_idx]
-        keep = ((qk == 2) | ((qk == 3) & (sk != 3)) | ((qk == 1) & ((sk == 1) | (sk == 3))))
-        return s_idx[keep], q_idx[keep]
+        counts are set exactly). Read-only."""
+        return _indices(self.n_r, self.n_u, self.n_y)[2]
+
+
+@functools.lru_cache(maxsize=64)
+def _indices(n_r: int, n_u: int, n_y: int) -> tuple:
+    """:attr:`Layout.s_rows`, :attr:`Layout.q_rows`, :attr:`Layout.needed`, made once per layout (they are on
+    the path of every piece of sums)."""
+    width, n_s, n_q = n_r + n_u + n_y, n_u + n_y + n_r, n_r + n_y
+    s_rows, q_rows = np.r_[n_r:width, 0:n_r], np.r_[0:n_r, n_r + n_u:width]
+    s_idx, q_idx = np.meshgrid(np.arange(n_s + 1), np.arange(n_q + 1), indexing="ij")
+    s_kind = np.r_[np.zeros(n_u, int), np.ones(n_y, int), np.full(n_r, 2), [3]]  # u y r 1
+    q_kind = np.r_[np.full(n_r, 2), np.ones(n_y, int), [3]]  # r y 1
+    sk, qk = s_kind[s_idx], q_kind[q_idx]
+    keep = ((qk == 2) | ((qk == 3) & (sk != 3)) | ((qk == 1) & ((sk == 1) | (sk == 3))))
+    out = (s_rows, q_rows, s_idx[keep], q_idx[keep])
+    for a in out:
+        a.setflags(write=False)
+    return out[0], out[1], (out[2], out[3])
 
 
 def _xcorr(p_spec: np.ndarray, q_spec: np.ndarray, n: int, lags: np.ndarray, which=None) -> np.ndarray:

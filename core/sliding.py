@@ -20,9 +20,12 @@ segment's first sample (the segment *shift*) for precision.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import numpy as np
+
+import scipy.fft as sfft
 
 from servoid.core.correlation import (CorrelationAccumulator, Correlations, Layout, RawSums, Totals, as_block,
                           check_lags, extended_signals, pair_sums)
@@ -78,7 +81,7 @@ class WindowSums:
     tau1: int
     layout: Layout
     ts: float
-    _prefix: tuple | None = field(default=None, init=False, repr=False)  # see _inner_sums
+    _prefix: tuple | None = field(default=None, repr=False)  # see _inner_sums
     _whole: list = field(default_factory=list, init=False, repr=False)  # the whole window's correlations, once
 
     @property
@@ -139,14 +142,14 @@ class WindowSums:
         totals.add_run(self._run_sums(a, b), run[0].shift[self.layout.s_rows], sum(p.samples for p in run))
 
     def _inner_sums(self) -> tuple[np.ndarray, np.ndarray]:
-        """Prefix sums over the pieces of ``internal + cross`` (``pairs``, ``sq``; index ``k``: pieces
-        before ``k``), made once per window: any run's sums are then one difference, so that the 30-odd
-        subsets a judgement needs (replicates, folds) cost what one does."""
+        """Running sums over the pieces of ``internal + cross`` (``pairs``, ``sq``; index ``k``: pieces up to
+        ``k``, plus any constant): any run's sums are then one difference, so that the 30-odd subsets a
+        judgement needs (replicates, folds) cost what one does. :class:`SlidingCorrelations` passes its
+        own, kept as pieces close; otherwise they are made here, once."""
         if self._prefix is None:
             pairs = np.cumsum([p.internal.pairs + p.cross.pairs for p in self.pieces], axis=0)
             sq = np.cumsum([p.internal.sq + p.cross.sq for p in self.pieces], axis=0)
-            object.__setattr__(self, "_prefix", (np.concatenate([np.zeros_like(pairs[:1]), pairs]),
-                                                 np.concatenate([np.zeros_like(sq[:1]), sq])))
+            object.__setattr__(self, "_prefix", (pairs, sq))
         return self._prefix
 
     def _run_sums(self, a: int, b: int) -> RawSums:
@@ -155,7 +158,7 @@ class WindowSums:
         if b - a == 1:
             return first.internal
         pairs, sq = self._inner_sums()
-        total = RawSums(first.internal.pairs + pairs[b] - pairs[a + 1], first.internal.sq + sq[b] - sq[a + 1])
+        total = RawSums(first.internal.pairs + pairs[b - 1] - pairs[a], first.internal.sq + sq[b - 1] - sq[a])
         if len(first.pre) == 0 or len(first.head) >= self.reach:
             return total  # no pair of a later piece reaches back past the run's start
         head = np.vstack([p.head for p in self.pieces[a:b]])[:self.reach]
@@ -178,14 +181,59 @@ def crossing(before: np.ndarray, after: np.ndarray, lo: int, hi: int, layout: La
     return RawSums(pairs, np.zeros(layout.n_s))
 
 
+@functools.lru_cache(maxsize=64)
+def _with_ones(layout: Layout) -> tuple[np.ndarray, np.ndarray]:
+    """Rows of ``s`` and ``q`` in channel-first ``[r | u | y | 1]``."""
+    return np.r_[layout.s_rows, layout.width], np.r_[layout.q_rows, layout.width]
+
+
+def piece_sums(pre: np.ndarray, rows: np.ndarray, lo: int, hi: int, layout: Layout) -> tuple[RawSums, RawSums]:
+    """A closed piece's ``internal`` and ``cross`` sums (:class:`Piece`) from two small stacked FFTs: the same
+    numbers as an accumulator over ``rows`` and :func:`crossing` of ``pre`` with the piece's head, in fewer
+    and shorter transforms (a piece closes once per stream and block: the service's most frequent sum).
+
+    The crossing pairs are the cross terms of ``pre`` and the head placed after it, ``P ⋆ H + H ⋆ P``."""
+    reach = max(hi, -lo)
+    head = rows[:reach]
+    m, nb, na = len(rows), len(pre), len(head)
+    lags = np.arange(lo, hi + 1, dtype=np.int64)
+    i, j = layout.needed
+    s_rows, q_rows = _with_ones(layout)
+
+    def lagged(signals: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """Spectra of ``s`` and ``q`` of channel-first ``signals (…, width + 1, n)``."""
+        return sfft.rfft(signals[..., s_rows, :], axis=-1), sfft.rfft(signals[..., q_rows, :], axis=-1)
+
+    n = sfft.next_fast_len(m + reach, real=True)
+    own = np.zeros((layout.width + 1, n))
+    own[:-1, :m], own[-1, :m] = rows.T, 1.0
+    spec_s, spec_q = lagged(own, n)
+    internal = np.zeros((len(lags), layout.n_s + 1, layout.n_q + 1))
+    internal[:, i, j] = sfft.irfft(spec_s[i] * np.conj(spec_q[j]), n, axis=-1)[:, lags % n].T
+    cross = np.zeros_like(internal)
+    if nb:
+        n = sfft.next_fast_len(nb + na + reach, real=True)
+        parts = np.zeros((2, layout.width + 1, n))  # pre, and the head where it follows pre
+        parts[0, :-1, :nb], parts[0, -1, :nb] = pre.T, 1.0
+        parts[1, :-1, nb:nb + na], parts[1, -1, nb:nb + na] = head.T, 1.0
+        spec_s, spec_q = lagged(parts, n)
+        both = spec_s[0, i] * np.conj(spec_q[1, j]) + spec_s[1, i] * np.conj(spec_q[0, j])
+        cross[:, i, j] = sfft.irfft(both, n, axis=-1)[:, lags % n].T
+    gap = np.abs(lags)  # the pair counts are known exactly (the FFT would leave them rounded)
+    internal[:, -1, -1] = np.maximum(m - gap, 0)
+    cross[:, -1, -1] = np.maximum(nb + na - gap, 0) - np.maximum(nb - gap, 0) - np.maximum(na - gap, 0)
+    s0 = rows[:, layout.s_rows]
+    return RawSums(internal, np.einsum("ki,ki->i", s0, s0)), RawSums(cross, np.zeros(layout.n_s))
+
+
 class _OpenPiece:
     """The piece being filled: an accumulator, its first rows and the rows before it."""
 
     __slots__ = ("block", "segment", "acc", "pending", "pending_rows", "head", "pre", "samples", "shift")
 
-    def __init__(self, acc: CorrelationAccumulator, block: int, segment: int, pre: np.ndarray, width: int,
-                 shift: np.ndarray):
-        self.block, self.segment, self.pre, self.acc, self.shift = block, segment, pre, acc, shift
+    def __init__(self, block: int, segment: int, pre: np.ndarray, width: int, shift: np.ndarray):
+        self.block, self.segment, self.pre, self.shift = block, segment, pre, shift
+        self.acc: CorrelationAccumulator | None = None  # made when the piece outgrows PENDING_ROWS
         self.pending: list[np.ndarray] = []  # rows not yet in the accumulator (one push per many batches)
         self.pending_rows = 0
         self.head = np.zeros((0, width))
@@ -248,6 +296,8 @@ class SlidingCorrelations:
     def reset(self) -> None:
         """Forget everything (e.g. after a clock reset)."""
         self._pieces: list[Piece] = []
+        self._running: list[tuple[np.ndarray, np.ndarray]] = []  # WindowSums._inner_sums, per piece
+        self._since_rebase = 0
         self._open: _OpenPiece | None = None
         self._tail_segment: int | None = None
         self._shift: np.ndarray | None = None
@@ -275,9 +325,7 @@ class SlidingCorrelations:
         if piece is None or piece.block != block or piece.segment != segment:
             self.close()
             pre = self._tail(self._reach) if self._tail_segment == segment else np.zeros((0, self._width))
-            acc = CorrelationAccumulator(self._lo, self._hi, n_r=self.n_r, n_u=self.n_u, n_y=self.n_y, ts=self.ts,
-                                         shift=None)
-            piece = self._open = _OpenPiece(acc, block, segment, pre, self._width, self._shift)
+            piece = self._open = _OpenPiece(block, segment, pre, self._width, self._shift)
         piece.pending.append(rows)
         piece.pending_rows += len(rows)
         if piece.pending_rows >= PENDING_ROWS:
@@ -292,7 +340,12 @@ class SlidingCorrelations:
             self._recent_rows -= len(self._recent.pop(0))
 
     def _feed(self, piece: _OpenPiece) -> None:
+        """Push the pending rows into the piece's accumulator (a long piece's; a short one is summed at once
+        when it closes, :func:`piece_sums`)."""
         if piece.pending:
+            if piece.acc is None:
+                piece.acc = CorrelationAccumulator(self._lo, self._hi, n_r=self.n_r, n_u=self.n_u, n_y=self.n_y,
+                                                   ts=self.ts, shift=None)
             piece.acc.push_rows(piece.pending[0] if len(piece.pending) == 1 else np.vstack(piece.pending))
             piece.pending, piece.pending_rows = [], 0
 
@@ -309,26 +362,43 @@ class SlidingCorrelations:
         piece, self._open = self._open, None
         if piece is None:
             return
-        self._feed(piece)
-        internal = piece.acc.raw_sums()
-        self._pieces.append(Piece(piece.block, piece.segment, piece.samples, internal,
-                                  crossing(piece.pre, piece.head, self._lo, self._hi, self.layout),
-                                  piece.pre, piece.head, piece.shift))
+        if piece.acc is None:
+            rows = piece.pending[0] if len(piece.pending) == 1 else np.vstack(piece.pending)
+            internal, cross = piece_sums(piece.pre, rows, self._lo, self._hi, self.layout)
+        else:
+            self._feed(piece)
+            internal = piece.acc.raw_sums()
+            cross = crossing(piece.pre, piece.head, self._lo, self._hi, self.layout)
+        self._pieces.append(Piece(piece.block, piece.segment, piece.samples, internal, cross, piece.pre, piece.head,
+                                  piece.shift))
+        joined = (internal.pairs + cross.pairs, internal.sq + cross.sq)
+        if self._running and self._since_rebase < self.blocks:
+            last = self._running[-1]
+            self._running.append((last[0] + joined[0], last[1] + joined[1]))
+            self._since_rebase += 1
+        else:  # restart the running sums now and then, so that they never grow far beyond a window's
+            self._running = list(zip(np.cumsum([p.internal.pairs + p.cross.pairs for p in self._pieces], axis=0),
+                                     np.cumsum([p.internal.sq + p.cross.sq for p in self._pieces], axis=0)))
+            self._since_rebase = 0
 
     def evict(self, block: int) -> None:
         """Close the open piece and drop the blocks older than the window ending at ``block``."""
         self.close()
         first_block = block - self.blocks + 1
-        self._pieces = [p for p in self._pieces if p.block >= first_block]
+        drop = next((k for k, p in enumerate(self._pieces) if p.block >= first_block), len(self._pieces))
+        if drop:
+            del self._pieces[:drop], self._running[:drop]
 
     def window(self, block: int) -> WindowSums | None:
         """Close the open piece, evict blocks older than the window ending at ``block``, and freeze
         the window's pieces. ``None`` when the window holds no samples."""
         self.evict(block)
-        inside = tuple(p for p in self._pieces if p.block <= block)
-        if not inside:
+        count = next((k for k, p in enumerate(self._pieces) if p.block > block), len(self._pieces))
+        if not count:
             return None
-        return WindowSums(inside, self.tau0, self.tau1, self.layout, self.ts)
+        running = self._running[:count]
+        prefix = (np.stack([r[0] for r in running]), np.stack([r[1] for r in running]))
+        return WindowSums(tuple(self._pieces[:count]), self.tau0, self.tau1, self.layout, self.ts, prefix)
 
     def correlations(self, block: int) -> Correlations | None:
         """The correlations of the window ending at ``block`` (``None`` when it holds no samples)."""

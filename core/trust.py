@@ -30,6 +30,7 @@ import math
 from dataclasses import dataclass, field, replace
 
 import numpy as np
+import scipy.fft as sfft
 from scipy.optimize import linear_sum_assignment
 
 from servoid.core.correlation import Correlations
@@ -531,17 +532,66 @@ def _identify_window(window: WindowSums, *, order: int | str = "auto", horizon: 
 def prediction_error(model: Model, corr: Correlations) -> float:
     """How well ``model`` predicts a window: ``‖R_yr − R̂_yr‖² / ‖R_yr‖²`` over its structure's lag window,
     ``R̂_yr`` driven by the window's ``R_ur`` with the correlation initial state fitted on the same window
-    (the residual of step 4, for a model fitted elsewhere)."""
-    f = model.structure.horizon
-    n_r, n_u, n_y = corr.channels
-    k = slice(-f - corr.tau0, -f - corr.tau0 + window_length(f, n_r, n_u, n_y))
-    pair = (corr.r_ur[k][None], corr.r_yr[k][None])
-    energy = float(np.sum(pair[1] ** 2))
-    return float(_held_out_errors(_as_fit(model, n_r), pair, pair)[0]) / energy if energy > 0 else float("inf")
+    (the residual of step 4, for a model fitted elsewhere). :class:`Predictor` gives the same number for
+    many windows at a fraction of the cost."""
+    return Predictor.of(model, corr.channels[0]).error(corr)
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Predictor:
+    """:func:`prediction_error` of one fixed model, with all that depends only on the model made once: the
+    spectrum of its Markov parameters over the lag window, and an orthonormal basis of its observability
+    powers (the initial state's least squares is then a projection). Tracking evaluates it at every
+    update between two judgements (docs/resources.md, "Time")."""
+
+    horizon: int
+    length: int
+    markov_spectrum: np.ndarray  # (F, n_y, n_u): rfft over the lags of M_0 … M_{L−1}
+    nfft: int
+    basis: np.ndarray  # (L·n_y, rank)
+    valid: bool
+
+    @classmethod
+    def of(cls, model: Model, n_r: int) -> "Predictor":
+        f = model.structure.horizon
+        n_y, n_u = model.d.shape
+        length = window_length(f, n_r, n_u, n_y)
+        fit = _as_fit(model, n_r)
+        with np.errstate(all="ignore"):
+            powers = observability_powers(fit.a, fit.c, length)[0]  # (L, n_y, n)
+            markov = np.concatenate([fit.d, powers[:-1] @ fit.b[0]], axis=0)  # (L, n_y, n_u)
+            flat = powers.reshape(length * n_y, model.order)
+            valid = bool(np.isfinite(markov).all() and np.isfinite(flat).all())
+            if valid:
+                u, sv, _ = np.linalg.svd(flat, full_matrices=False)
+                rank = int((sv > sv[0] * max(flat.shape) * np.finfo(float).eps).sum()) if sv.size and sv[0] > 0 else 0
+                basis = u[:, :rank]
+            else:
+                basis = np.zeros((length * n_y, 0))
+        nfft = sfft.next_fast_len(max(2 * length - 1, 1), real=True)
+        return cls(f, length, sfft.rfft(np.where(np.isfinite(markov), markov, 0.0), nfft, axis=0), nfft, basis,
+                   valid)
+
+    def error(self, corr: Correlations) -> float:
+        if not self.valid:
+            return float("inf")
+        k = slice(-self.horizon - corr.tau0, -self.horizon - corr.tau0 + self.length)
+        r_ur, r_yr = corr.r_ur[k], corr.r_yr[k]
+        energy = float(np.sum(r_yr ** 2))
+        if not energy > 0:
+            return float("inf")
+        with np.errstate(all="ignore"):
+            forced = sfft.irfft(self.markov_spectrum @ sfft.rfft(r_ur, self.nfft, axis=0), self.nfft,
+                                axis=0)[:self.length]
+            resid = (r_yr - forced).reshape(self.length * r_yr.shape[1], r_yr.shape[2])
+            resid = resid - self.basis @ (self.basis.T @ resid)
+            err = float(np.sum(resid ** 2))
+        return err / energy if np.isfinite(err) else float("inf")
 
 
 def track(window: WindowSums, judged: Model, baseline: float, *, point: Correlations | None = None,
-          config: TrustConfig = DEFAULT_TRUST, structure: Structure | None = None) -> Model | None:
+          config: TrustConfig = DEFAULT_TRUST, structure: Structure | None = None,
+          predictor: Predictor | None = None) -> Model | None:
     """A cheap update between two judgements (docs/trust.md §7): ``judged`` itself, kept while it still
     predicts the new window — its :func:`prediction_error` there at most ``config.track_ratio`` times
     ``baseline`` (its error on the window it was judged on); ``None`` when it does not, or ``judged`` is
@@ -550,12 +600,14 @@ def track(window: WindowSums, judged: Model, baseline: float, *, point: Correlat
     The model is not refitted: a fit at a fixed structure can drift away from the plant over a few
     windows where a judgement (which searches the structure) would not (measured: docs/trust.md §7). The
     kept model reports ``structure`` (default: ``judged``'s, selection ``tracked``; a caller tracking many
-    updates passes one, whose JSON is then made once) and the new window's samples, segments and ratio.
+    updates passes one, whose JSON is then made once, and ``judged``'s :class:`Predictor`) and the new
+    window's samples, segments and ratio.
     """
     if not judged.ok or judged.structure is None or not np.isfinite(baseline):
         return None
     corr = window.correlations() if point is None else point
-    ratio = prediction_error(judged, corr) / max(baseline, 1e-12)
+    predictor = predictor or Predictor.of(judged, corr.channels[0])
+    ratio = predictor.error(corr) / max(baseline, 1e-12)
     if not ratio <= config.track_ratio:
         return None
     structure = structure or replace(judged.structure, selection="tracked")

@@ -38,6 +38,7 @@ from servoid.edge.bus import endpoints, make_config
 from servoid.edge.cli import silence_broken_stdout, stop_on_signals, usage_failure
 
 from servoid.service.config import ServeConfig, from_args
+from servoid.service.judge import JudgeProcess
 from servoid.service.pipeline import ModelUpdate, Pipeline
 from servoid.service.state import ModelStore, StateError
 from servoid.service.workers import run_workers
@@ -178,7 +179,8 @@ class Service:
         # A shard subscribes to its own expressions; a --keys narrower than everything then filters them.
         self._keys = None if config.shard is None or config.keys in ("servoid/**", SAMPLES_KEYS) else zenoh.KeyExpr(
             config.keys)
-        self.pipeline = Pipeline(config.pipeline)
+        self.judge = JudgeProcess() if config.judge == "process" else None
+        self.pipeline = Pipeline(config.pipeline, judge=self.judge)
         self._queue = _BatchQueue(config.queue_size, config.queue_bytes)
         self.rejections = _BoundedCounter()  # by (kind, vehicle/actuator): oversized payloads, limits
         self._kind_log = _KindLog()
@@ -236,6 +238,8 @@ class Service:
 
     def _abandon(self) -> None:
         """Undo a half-done ``__enter__`` (declarations go with the session)."""
+        if self.judge is not None:
+            self.judge.shutdown()
         if self.session is not None:
             self.session.close()
             self.session = None
@@ -293,6 +297,8 @@ class Service:
             pub.undeclare()
         if self.session is not None:
             self.session.close()
+        if self.judge is not None:
+            self.judge.shutdown()  # the judgement under way, if any, finishes first (at most a search)
         by_kind = Counter()
         for key, n in self.rejections.items():
             by_kind[key[0] if isinstance(key, tuple) else key] += n  # "other": past the counted keys
@@ -343,6 +349,13 @@ class Service:
                     if self.internal_errors == 1:  # the first with its traceback, the rest counted
                         log.exception("internal error on a batch from %s", item[0])
                     self._kind_log.add(f"internal error ({type(exc).__name__})", item[0])
+            try:
+                self._publish_judged()
+            except Exception as exc:  # as for a batch: counted, never the end of the service
+                self.internal_errors += 1
+                if self.internal_errors == 1:
+                    log.exception("internal error publishing a judged model")
+                self._kind_log.add(f"internal error ({type(exc).__name__})", "judge")
             if now >= next_status:
                 self._publish_dirty_statuses()
                 self._kind_log.flush(now)
@@ -370,11 +383,24 @@ class Service:
         if not result.accepted:
             return
         self._dirty.add((vehicle, actuator))
-        bodies = [self._publish_model(update) for update in result.models]
-        if result.models:
+        self._publish_updates(result.models, lambda: self._record(lambda rec: rec.on_batch(batch)))
+
+    def _publish_judged(self) -> None:
+        """The models of judgements the judge process has finished (:meth:`Pipeline.collect`)."""
+        if self.judge is None:
+            return
+        for update in self.pipeline.collect(now=time.time()):
+            self._publish_updates((update,))
+            self.models -= 1  # ``models`` is one per window; the streams' statuses count ``republished``
+
+    def _publish_updates(self, updates, record_batch=None) -> None:
+        """Put each model and the stream's status, then record and persist them (the batch first, if any)."""
+        bodies = [self._publish_model(update) for update in updates]
+        for vehicle, actuator in dict.fromkeys((u.vehicle, u.actuator) for u in updates):
             self._publish_status(self.pipeline.status(vehicle, actuator))
-        self._record(lambda rec: rec.on_batch(batch))
-        for update, body in zip(result.models, bodies):
+        if record_batch is not None:
+            record_batch()
+        for update, body in zip(updates, bodies):
             self._record(lambda rec, u=update: rec.on_model(u))
             self._persist(update, body)
 
@@ -462,7 +488,7 @@ def _describe_pipeline(cfg: ServeConfig) -> str:
         f" ({', '.join(f'{k} = {v:g}' for k, v in ident.fixed_params)} fixed)" if ident.fixed_params else "")
     return (f"identification: {window}, update every {p.update_s:g} s of vehicle time, {structure} (searched every "
             f"{p.structure_every} updates), ok models judged every {p.judge_every} updates and tracked in between"
-            f"{physical}"
+            f"{physical}, judgements {'in a judge process' if cfg.judge == 'process' else 'inline'}"
             + (f", {len(p.overrides)} per-actuator override(s)" if p.overrides else ""))
 
 

@@ -78,6 +78,9 @@ class ServeConfig:
     zenoh_mode : ``peer`` (the embedded hub) or ``client`` (a worker behind a hub or router).
     workers : ``n > 0``: run ``n`` shards as child processes behind a hub in this process
         (:mod:`servoid.service.workers`).
+    judge : where judgements run: ``process`` (a lower-priority child process beside the batches, so that
+        a structure search never holds up another stream's model; :mod:`servoid.service.judge`) or
+        ``inline`` (in the worker, between batches).
     """
 
     keys: str = DEFAULT_KEYS
@@ -99,11 +102,16 @@ class ServeConfig:
     shard: tuple[int, int] | None = None
     zenoh_mode: str = "peer"
     workers: int = 0
+    judge: str = "process"
 
     @property
     def subscriptions(self) -> tuple[str, ...]:
         """The key expressions subscribed to: ``keys``, or this shard's (then ``keys`` filters them)."""
         return (self.keys,) if self.shard is None else shard_keys(*self.shard)
+
+
+#: Where judgements run (:attr:`ServeConfig.judge`), the default first.
+JUDGES = ("process", "inline")
 
 
 def parser() -> argparse.ArgumentParser:
@@ -153,6 +161,8 @@ def parser() -> argparse.ArgumentParser:
                    "of their name): run one per machine or core behind a router")
     p.add_argument("--zenoh-mode", choices=("peer", "client"),
                    help="session mode: peer (the embedded hub, default) or client (behind a hub or router)")
+    p.add_argument("--judge", choices=JUDGES, help="where judgements and structure searches run: process (a "
+                   "lower-priority child process, default: no search holds up another stream's model) or inline")
     return p
 
 
@@ -218,7 +228,7 @@ _FILE_KEYS = {"keys", "listen", "connect", "zenoh_config", "window_s", "update_s
               "template",
               "rrd", "rerun_connect", "state_dir", "service_id", "id", "queue_size", "display_hz", "truth",
               "queue_mib", "max_streams", "max_memory_mib", "max_stream_mib", "max_payload_mib",
-              "judge_every", "structure_every", "searches_per_s", "workers", "shard", "zenoh_mode"}
+              "judge_every", "structure_every", "searches_per_s", "workers", "shard", "zenoh_mode", "judge"}
 
 
 def _file_options(doc: dict[str, Any], path: Path) -> dict[str, Any]:
@@ -367,6 +377,8 @@ def from_args(argv: list[str] | None = None) -> ServeConfig:
         raise ConfigError("--workers and --shard exclude each other: --workers starts its own shards")
     if opts.get("zenoh_mode", "peer") not in ("peer", "client"):
         raise ConfigError(f"zenoh_mode must be peer or client, got {_short(opts['zenoh_mode'])}")
+    if opts.get("judge", JUDGES[0]) not in JUDGES:
+        raise ConfigError(f"judge must be {' or '.join(JUDGES)}, got {_short(opts['judge'])}")
     try:
         horizon = opts.get("horizon")
         ident = IdentifyOptions(order=_order(opts.get("order", "auto")),
@@ -411,4 +423,5 @@ def from_args(argv: list[str] | None = None) -> ServeConfig:
         max_payload_bytes=_mib(opts.get("max_payload_mib", 16), "max_payload_mib"),
         actuators=tuple(names), truths=_truths(opts.get("truth")), shard=_shard(opts.get("shard")),
         zenoh_mode=str(opts.get("zenoh_mode", "peer")), workers=int(opts.get("workers") or 0),
+        judge=str(opts.get("judge", JUDGES[0])),
     )

@@ -43,6 +43,8 @@ Rules
 from __future__ import annotations
 
 import math
+from collections import deque
+from concurrent.futures import Executor, Future
 from dataclasses import dataclass, field, fields, replace
 from typing import Any, Literal
 
@@ -50,7 +52,7 @@ import numpy as np
 
 from servoid.core.errors import DataShapeError, ServoIdError
 from servoid.core.model import Model, Structure
-from servoid.core.trust import DEFAULT_TRUST, IdentifyOptions, TrustConfig, identify_window, prediction_error, track
+from servoid.core.trust import DEFAULT_TRUST, IdentifyOptions, Predictor, TrustConfig, identify_window, track
 from servoid.core.wire import SampleBatch, StreamStatus
 
 from servoid.core.windows import ForgettingWindow, LagWindow, SlidingWindow, Snapshot, sub_blocks
@@ -245,6 +247,9 @@ class StreamCounters:
     tracked: int = 0
     carried: int = 0
     rejudged_on_change: int = 0
+    awaiting: int = 0
+    republished: int = 0
+    judge_errors: int = 0
     structure_searches: int = 0
     searches_deferred: int = 0
     coalesced_blocks: int = 0
@@ -285,6 +290,9 @@ class BatchResult:
     rejected: str = ""
 
 
+JUDGING = "the first judgement of this stream is under way"
+NO_LONGER_PREDICTS = ("the last ok model no longer predicts this window (the plant or the data changed); a new "
+                      "judgement is under way")
 DEFERRED = ("no structure yet: this stream's horizon and order search waits for the service's search budget "
             "(--searches-per-s); other streams' searches come first")
 
@@ -340,10 +348,37 @@ def _identify(snapshot: Snapshot, options: IdentifyOptions, trust: TrustConfig, 
                             n_y=window.layout.n_y, method="corr")
 
 
+@dataclass(frozen=True, slots=True, eq=False)
+class _Judged:
+    """A stream's last judgement that later updates track (``ok``) or carry (not ``ok``): the block it was made
+    at, its model, the structure tracked models report, and (``ok``) the model's prediction error on its own
+    window with the :class:`~servoid.core.trust.Predictor` that measures it on the next ones."""
+
+    block: int
+    model: Model
+    structure: Structure | None
+    baseline: float
+    predictor: Predictor | None
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class _Job:
+    """A judgement under way: the block and window it judges, whether it searches the structure, whether the
+    window was full, the status published before it, and its result to come."""
+
+    block: int
+    snap: Snapshot
+    searching: bool
+    full: bool
+    last_status: str | None
+    future: Future | None
+
+
 class _Stream:
     """State of one ``(vehicle, actuator)`` stream."""
 
-    def __init__(self, batch: SampleBatch, config: PipelineConfig, budget: "SearchBudget"):
+    def __init__(self, batch: SampleBatch, config: PipelineConfig, budget: "SearchBudget", judge: Executor | None,
+                 finished: deque):
         self.vehicle, self.actuator = batch.vehicle, batch.actuator
         self.shape = batch.channels
         self.rate_hz = batch.rate_hz
@@ -358,7 +393,12 @@ class _Stream:
                        else ForgettingWindow(self.lw, config.forgetting, config.update_s))
         self.structure: Structure | None = None  # the last searched structure, reused in between
         self.since_search = 0
-        self.judged: tuple | None = None  # the last fitted judgement: block, model, tracked structure, its error
+        self.judged: _Judged | None = None  # the last fitted judgement, tracked or carried until the next
+        self.latest: _Judged | None = None  # the last verdict, whatever it was (published while one is under way)
+        self.job: _Job | None = None
+        self.judge, self.finished = judge, finished
+        self.wanted = False  # an update found a judgement under way where it was due one of its own
+        self.last_snap: Snapshot | None = None
         self.since_judged = 0
         self.search_due = False
         self.searched_full = False  # the last search saw a full window
@@ -544,6 +584,7 @@ class _Stream:
         self._batch_models += 1
         if snap is None:
             return []
+        self.last_snap = snap
         model = self._identify(snap, block, now)
         info = WindowInfo(snap.start_us / 1e6, (snap.end_us + self.ts_us) / 1e6, snap.samples, snap.segments,
                           snap.effective_samples, self.config.mode)
@@ -554,19 +595,62 @@ class _Stream:
 
     def _identify(self, snap: Snapshot, block: int, now: float) -> Model:
         """Track or carry the last judgement; judge, searching the structure when due and the service's
-        search budget allows (module docstring)."""
+        search budget allows (module docstring). With a judge executor the judgement runs beside the
+        batches: until it is done, updates publish the last verdict (:meth:`_last_verdict`)."""
+        self._collect(now)
+        model = self._between_judgements(snap)
+        if model is not None:
+            return model
+        if self.job is not None:  # one is under way: this window is judged when it is done (republish)
+            self.wanted = True
+            self.counters.awaiting += 1
+            return self._last_verdict(snap)
+        deferred = self._submit(snap, block, now)
+        if deferred is not None:
+            return deferred
+        self._collect(now)  # an inline judge is done at once
+        if self.job is None:
+            return self.latest.model
+        self.counters.awaiting += 1
+        return self._last_verdict(snap)
+
+    def republish(self, now: float) -> ModelUpdate | None:
+        """After a judgement beside the batches has finished: the latest window's model again, with the new
+        verdict; then the latest window is judged too if it was left waiting (``None``: nothing new yet)."""
+        if self.job is None or not self.job.future.done() or self.last_update is None:
+            return None
+        self._collect(now)
+        snap, block = self.last_snap, self.last_update.block
+        if self.job is None and self.wanted and block > self.latest.block:
+            self.wanted = False
+            self._submit(snap, block, now)
+        # the latest window's own judgement as it came; an older one as it fares on the latest window
+        model = self.latest.model if self.latest.block == block and self.job is None else self._last_verdict(snap)
+        self.counters.republished += 1  # not in ``models``: one per window
+        update = replace(self.last_update, model=model, host_time=now)
+        self.last_update = update
+        return update
+
+    def _between_judgements(self, snap: Snapshot) -> Model | None:
+        """The judged model tracked, or a verdict carried; ``None`` when the window is to be judged."""
+        if self.judged is None or self.since_judged + 1 >= self.judge_period:
+            return None
+        j = self.judged
+        if j.model.ok:
+            model = track(snap.window, j.model, j.baseline, point=snap.point, config=self.config.trust,
+                          structure=j.structure, predictor=j.predictor)
+            if model is not None:
+                return self._between(model, j.block, "tracked")
+            self.counters.rejudged_on_change += 1
+            return None
+        if snap.samples <= j.model.info.get("samples", 0):  # a full window: the verdict stands a while
+            return self._between(j.model, j.block, "carried")
+        return None
+
+    def _submit(self, snap: Snapshot, block: int, now: float) -> Model | None:
+        """Start a judgement of ``snap``; a structure search when due and the budget allows. Returns the
+        model to publish instead when there is nothing to judge with (no structure, no budget)."""
         c, cfg = self.counters, self.config
-        if self.judged is not None and self.since_judged + 1 < self.judge_period:
-            judged_block, judged, tracked_structure, baseline = self.judged
-            if judged.ok:
-                model = track(snap.window, judged, baseline, point=snap.point, config=cfg.trust,
-                              structure=tracked_structure)
-                if model is not None:
-                    return self._between(model, judged_block, "tracked")
-                c.rejudged_on_change += 1
-            elif snap.samples <= judged.info.get("samples", 0):  # a full window: the verdict stands a while
-                return self._between(judged, judged_block, "carried")
-        last_status = None if self.last_update is None else self.last_update.model.status
         full = cfg.forgetting is None and len(snap.window.blocks) >= cfg.window_blocks * self.window.sub
         due = (self.structure is None or self.search_due or self.since_search + 1 >= cfg.structure_every
                or (full and not self.searched_full))  # a structure chosen on a filling window: search again
@@ -576,25 +660,56 @@ class _Stream:
             if self.structure is None:
                 return Model.failed("uncertain", DEFERRED, ts=snap.window.ts, n_u=self.shape[1], n_y=self.shape[2],
                                     method="corr", info={"samples": snap.samples, "segments": snap.segments})
-        model = _identify(snap, self.options, cfg.trust, None if searching else self.structure)
-        if not searching and model.ok and _marginal(model, cfg.trust) and self.budget.take(now):
-            searching = True  # marginal at a reused structure: ok only on one searched on this window
-            model = _identify(snap, self.options, cfg.trust, None)
+        last_status = None if self.last_update is None else self.last_update.model.status
+        self._start(_Job(block, snap, searching, full, last_status, None))
+        return None
+
+    def _start(self, job: "_Job") -> None:
+        structure = None if job.searching else self.structure
+        args = (job.snap, self.options, self.config.trust, structure)
+        if self.judge is None:
+            future: Future = Future()
+            future.set_result(_identify(*args))
+        else:
+            future = self.judge.submit(_identify, *args)
+            key = (self.vehicle, self.actuator)
+            future.add_done_callback(lambda _: self.finished.append(key))
+        self.job = replace(job, future=future)
+
+    def _collect(self, now: float) -> None:
+        """Take the result of a finished judgement (docs/architecture.md, "Judgements")."""
+        while self.job is not None and self.job.future.done():
+            job, self.job = self.job, None
+            try:
+                model = job.future.result()
+            except Exception as exc:  # the judge process died or could not take the window: said, not raised
+                self.counters.judge_errors += 1
+                model = Model.failed("error", f"the judgement failed: {type(exc).__name__}: {exc}",
+                                     ts=job.snap.window.ts, n_u=self.shape[1], n_y=self.shape[2], method="corr")
+            if not job.searching and model.ok and _marginal(model, self.config.trust) and self.budget.take(now):
+                self._start(replace(job, searching=True))  # marginal at a reused structure: search this window
+                continue
+            self._apply(job, model)
+
+    def _apply(self, job: "_Job", model: Model) -> None:
+        """A finished judgement: the structure, the counters and the verdict later updates track or carry."""
+        c, cfg = self.counters, self.config
+        searching = job.searching
         c.judged += 1
         if searching and model.structure is None:  # refused before any fit: nothing was searched
             self.budget.refund()
             searching = False
         if searching:
             c.structure_searches += 1
-            self.searched_full = full
+            self.searched_full = job.full
             self.since_search, self.search_due = 0, False
             if model.structure is not None and model.structure.selection == "holdout":
                 self.structure = Structure(model.structure.horizon, model.structure.order, "holdout",
                                            model.structure.candidates,
-                                           f"{model.structure.reason} (searched at block {block})")
+                                           f"{model.structure.reason} (searched at block {job.block})")
         else:
             self.since_search += 1
-            if last_status == "ok" and not model.ok:
+            if job.last_status == "ok" and not model.ok:
                 self.search_due = True  # no longer ok: the structure may be stale, search at the next judgement
         self.since_judged = 0
         marginal = model.ok and _marginal(model, cfg.trust)  # never tracked: judged at every update
@@ -605,11 +720,29 @@ class _Stream:
         # and only when its band is well inside the limits.
         confirmed = not model.ok or (self.last_judged_ok and not marginal)
         self.last_judged_ok = model.ok
-        self.judged = None
-        if model.structure is not None and confirmed and not marginal:
-            baseline = prediction_error(model, snap.point or snap.window.correlations()) if model.ok else math.nan
-            self.judged = (block, model, replace(model.structure, selection="tracked"), baseline)
-        return model
+        predictor = Predictor.of(model, self.shape[0]) if model.ok and model.structure is not None else None
+        snap = job.snap
+        baseline = predictor.error(snap.point or snap.window.correlations()) if predictor else math.nan
+        structure = None if model.structure is None else replace(model.structure, selection="tracked")
+        self.latest = _Judged(job.block, model, structure, baseline, predictor)
+        self.judged = self.latest if model.structure is not None and confirmed and not marginal else None
+
+    def _last_verdict(self, snap: Snapshot) -> Model:
+        """The last verdict for this window (while a judgement runs, or when one has finished): an ok model
+        only while it still predicts the window. While a judgement runs, ``info.judging_block`` names the
+        block it judges: a later model of this window will carry its verdict."""
+        v = self.latest
+        judging = {} if self.job is None else {"judging_block": self.job.block}
+        if v is None:
+            return Model.failed("uncertain", JUDGING, ts=snap.window.ts, n_u=self.shape[1], n_y=self.shape[2],
+                                method="corr", info={"samples": snap.samples, "segments": snap.segments, **judging})
+        model = v.model
+        if model.ok:
+            model = track(snap.window, v.model, v.baseline, point=snap.point, config=self.config.trust,
+                          structure=v.structure, predictor=v.predictor)
+            if model is None:
+                model = v.model.rejected("uncertain", NO_LONGER_PREDICTS)
+        return replace(model, info={**model.info, "judged_at_block": v.block, **judging})
 
     def _between(self, model: Model, judged_block: int, how: str) -> Model:
         """An update between two judgements: ``tracked`` (the judged model, still predicting) or ``carried``
@@ -646,8 +779,13 @@ class Pipeline:
     [200]
     """
 
-    def __init__(self, config: PipelineConfig):
+    def __init__(self, config: PipelineConfig, judge: Executor | None = None):
+        """``judge``: where judgements run (``None``: inline, in ``on_batch``; an executor, e.g. the service's
+        judge process: beside the batches, each stream publishing its last verdict until its judgement is
+        done). The caller owns the executor."""
         self.config = config
+        self.judge = judge
+        self._finished: deque[tuple[str, str]] = deque()  # streams whose judgement has finished (the judge's thread)
         self.search_budget = SearchBudget(config.searches_per_s, max(2.0 * (config.searches_per_s or 0.0), 4.0))
         self._streams: dict[tuple[str, str], _Stream] = {}
         self._budgets: dict[tuple[str, str], int] = {}
@@ -685,11 +823,23 @@ class Pipeline:
         models, rejected = stream.feed(batch, now)
         return BatchResult(tuple(models), rejected=rejected)
 
+    def collect(self, now: float) -> tuple[ModelUpdate, ...]:
+        """Models of the judgements a judge executor has finished since the last call: each such stream's
+        latest window republished with the new verdict (``republished`` in its counters). Call it often
+        (the service does between batches); with an inline judge there is never anything."""
+        out = []
+        while self._finished:
+            stream = self._streams.get(self._finished.popleft())
+            update = None if stream is None else stream.republish(now)
+            if update is not None:
+                out.append(update)
+        return tuple(out)
+
     def _admit(self, key: tuple[str, str], batch: SampleBatch) -> tuple[_Stream | None, str]:
         """A new stream within the limits, or ``None`` and why (one of :data:`STREAM_REFUSALS`)."""
         if len(self._streams) >= self.config.max_streams:
             return None, "too_many_streams"
-        stream = _Stream(batch, self.config, self.search_budget)
+        stream = _Stream(batch, self.config, self.search_budget, self.judge, self._finished)
         budget = self.budget(stream)
         if budget > self.config.limits.stream_bytes:
             return None, "stream_too_large"

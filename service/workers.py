@@ -17,7 +17,6 @@ A child that exits on its own is reported and started again (at most once per
 
 from __future__ import annotations
 
-import ctypes
 import os
 import signal
 import subprocess
@@ -31,6 +30,7 @@ from typing import TextIO
 import zenoh
 
 from servoid.edge.bus import endpoints, make_config
+from servoid.edge.process import die_with_parent
 
 from servoid.service.config import ServeConfig
 
@@ -64,17 +64,6 @@ def child_argv(argv: list[str], config: ServeConfig, shard: int, hub: str) -> li
     return [sys.executable, "-m", "servoid.cli", "serve", *out]
 
 
-def _die_with_parent() -> None:
-    """In a shard, before exec: SIGTERM when the hub process dies, however it dies (Linux ``prctl``), so
-    that no shard outlives its hub; elsewhere the shard stops when its stdout pipe breaks."""
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
-    except (OSError, AttributeError):
-        pass
-
-
-_PR_SET_PDEATHSIG = 1
 
 
 @dataclass
@@ -123,7 +112,7 @@ class Workers:
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
         child.process = subprocess.Popen(child.argv, stdout=subprocess.PIPE, stderr=None, text=True, env=env,
                                          start_new_session=True,  # the terminal's ^C reaches this process only
-                                         preexec_fn=_die_with_parent)
+                                         preexec_fn=die_with_parent)
         child.started, child.ready = time.monotonic(), False
         threading.Thread(target=self._forward, args=(child, child.process), daemon=True).start()
 

@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 from servoid.core import CorrelationAccumulator, Correlations, RawSums, Signals, SlidingCorrelations, correlations
 from servoid.core.correlation import Layout
-from servoid.core.sliding import crossing, window_sums
+from servoid.core.sliding import crossing, piece_sums, window_sums
 
 TS = 0.01
 TAU0, TAU1, N_R, N_U, N_Y = -6, 17, 1, 1, 2  # reach 17
@@ -142,6 +142,20 @@ def test_crossing_sums_are_the_pairs_between_two_runs(nb, na):
     got = crossing(rows[:nb], rows[nb:], int(LAGS[0]), int(LAGS[-1]), LAYOUT)
     np.testing.assert_allclose(got.pairs, want.pairs, rtol=1e-9, atol=1e-9)
     assert np.abs(got.pairs[ZERO]).max() < 1e-9 and not got.sq.any()
+
+
+@pytest.mark.parametrize("nb, m", [(0, 30), (17, 30), (17, 5), (3, 1), (9, 17), (0, 1)])
+def test_a_closed_piece_sums_its_own_pairs_and_those_reaching_back_into_the_rows_before(nb, m):
+    """The stacked close of a piece: internal = the pairs inside it, cross = the pairs from ``pre`` into its head."""
+    rows = stream(3, nb + m)
+    internal, cross = piece_sums(rows[:nb], rows[nb:], int(LAGS[0]), int(LAGS[-1]), LAYOUT)
+    want = direct_raw(rows[nb:])
+    np.testing.assert_allclose(internal.pairs, want.pairs, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(internal.sq, want.sq, rtol=1e-12)
+    head = rows[nb:nb + max(-LAGS[0], LAGS[-1])]
+    np.testing.assert_allclose(cross.pairs, (direct_raw(np.vstack([rows[:nb], head])) - direct_raw(rows[:nb])
+                                             - direct_raw(head)).pairs, rtol=1e-9, atol=1e-9)
+    assert not cross.sq.any()
 
 
 def batch_without(x: np.ndarray, segments: np.ndarray, edges: np.ndarray, keep: set[int]) -> Correlations:

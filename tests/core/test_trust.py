@@ -173,3 +173,25 @@ def test_identify_options_are_checked():
         identify(sig, order=50)
     with pytest.raises(DataShapeError, match="horizon must be an integer >= 2"):
         identify(sig, horizon=1)
+
+
+@pytest.mark.parametrize("seed", [3, 4])
+def test_the_trackers_predictor_gives_the_prediction_error_of_its_definition(seed):
+    """``Predictor`` (the model's part made once) equals the residual of step 4 written out: the held-out
+    error of the model on the window with the initial state fitted by least squares, on a window it was
+    fitted on and on one of another seed."""
+    from servoid.core.sliding import window_sums
+    from servoid.core.trust import Predictor, _as_fit, _held_out_errors, lag_window, window_length
+
+    model = identify(servo(20_000, seed))
+    assert model.ok, model.message
+    lo, hi = lag_window(1, 1, 1)
+    f = model.structure.horizon
+    for data in (servo(20_000, seed), servo(20_000, seed + 100)):
+        corr = window_sums(data, lo, hi, blocks=4).correlations()
+        k = slice(-f - corr.tau0, -f - corr.tau0 + window_length(f, 1, 1, 1))
+        pair = (corr.r_ur[k][None], corr.r_yr[k][None])
+        want = float(_held_out_errors(_as_fit(model, 1), pair, pair)[0]) / float(np.sum(pair[1] ** 2))
+        got = Predictor.of(model, 1).error(corr)
+        assert 0 < want < 1
+        assert got == pytest.approx(want, rel=1e-6)

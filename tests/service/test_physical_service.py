@@ -118,6 +118,7 @@ def test_a_service_with_a_template_publishes_records_and_shows_the_physical_para
     def latest():
         models = get_models(session)
         done = all(models.get(f"servoid/uav1/{a}/model", {}).get("window", {}).get("end") == pytest.approx(20.0)
+                   and "judging_block" not in models[f"servoid/uav1/{a}/model"]["info"]  # its own verdict is in
                    for a in ("roll", "pitch"))
         return models if done else None
 

@@ -36,11 +36,13 @@ def servo_batches(vehicle: str, actuator: str, n: int, seed: int, **kw):
 
 
 def model_ending_at(session, key: str, end: float):
+    """The window's final model: the one without ``info.judging_block`` (a judgement of it under way)."""
     def found():
         obj = get_models(session, key).get(key)
-        return obj if obj is not None and obj["window"]["end"] == pytest.approx(end) else None
+        final = obj is not None and obj["window"]["end"] == pytest.approx(end) and "judging_block" not in obj["info"]
+        return obj if final else None
 
-    return wait_for(found, what=f"a model of {key} ending at {end} s")
+    return wait_for(found, what=f"the final model of {key} ending at {end} s")
 
 
 def test_serve_identifies_streams_across_processes_and_stops_cleanly(serve, client, tmp_path):
@@ -180,7 +182,9 @@ def test_get_serves_the_latest_model_or_the_latest_ok_one(client):
         good = servo_batches("uav1", "roll", 2000, seed=7)
         quiet = [type(b).of(b.vehicle, b.actuator, b.segment_id, b.seq, b.rate_hz, b.t_us, np.zeros_like(b.r), b.u, b.y)
                  for b in servo_batches("uav1", "roll", 2000, seed=8, t0_us=10_000_000, seq0=len(good))]
-        publish(session, good + quiet)  # 10 s excited, then 10 s without excitation (r = 0)
+        publish(session, good)  # 10 s excited, judged ok; then 10 s without excitation (r = 0)
+        assert model_ending_at(session, "servoid/uav1/roll/model", 10.0)["status"] == "ok"
+        publish(session, quiet)
         latest = model_ending_at(session, "servoid/uav1/roll/model", 20.0)
         # r is zero inside the window but the segment runs on from the excited block, so its lagged
         # products still see the last excited rows: "constant" or "does not reach u" depending on rounding
