@@ -234,6 +234,21 @@ def _models(session) -> dict[str, tuple[Model, dict]]:
     return out
 
 
+def _final_models(session, t0: float) -> dict[str, tuple[Model, dict]]:
+    """:func:`_models` once none is waiting for a judgement still under way (``info.judging_block``,
+    docs/contracts.md), or after :data:`CATCH_UP_TIMEOUT_S`."""
+    deadline = time.monotonic() + CATCH_UP_TIMEOUT_S
+    models = _models(session)
+    waiting = [k for k, (_, obj) in models.items() if "judging_block" in (obj.get("info") or {})]
+    if waiting:
+        _print(t0, f"waiting for the judgement of the last window of {', '.join(sorted(waiting))}")
+    while waiting and time.monotonic() < deadline:
+        time.sleep(0.5)
+        models = _models(session)
+        waiting = [k for k, (_, obj) in models.items() if "judging_block" in (obj.get("info") or {})]
+    return models
+
+
 def _print(t0: float, text: str) -> None:
     print(f"[{time.monotonic() - t0:5.1f} s] {text}", flush=True)
 
@@ -250,7 +265,10 @@ def _service_config(args: DemoArgs, work: Path) -> Path:
     tables = "".join(f'\n[[actuator]]\nvehicle = "{v}"\nname = "{a}"\ntemplate = "{t}"\n'
                      for (v, a), t in _templates(args).items())
     # The flight runs at --speed x real time: the search budget is per second of host time, so it scales too.
-    path.write_text(f"[serve]\nupdate_s = {UPDATE_S:g}\nsearches_per_s = {2 * args.speed:g}\n{tables}")
+    # Judged inline: a template's fit takes seconds and the flight is replayed faster than any judge process
+    # keeps up with, which would judge only the windows it reaches (docs/architecture.md, "Judgements").
+    path.write_text(f"[serve]\nupdate_s = {UPDATE_S:g}\nsearches_per_s = {2 * args.speed:g}\njudge = \"inline\"\n"
+                    f"{tables}")
     return path
 
 
@@ -411,7 +429,7 @@ def run_online(args: DemoArgs) -> int:
             if args.source in ("can", "both"):
                 truths.update(_run_can(args, procs, work, hub, t0))
             _wait_for_models(bus, truths, t0)
-            models = _models(session)
+            models = _final_models(session, t0)
             bus.close()
             session.close()
             rc = procs.stop(service)
