@@ -27,7 +27,9 @@ the service's own receive-to-publish maximum from its status. Latency counts the
 after ``--warmup-s`` of each stream's data (default: the window + 10 s, when every stream has its
 first structure search behind it); loss is counted over the whole run. "No batch lost" = every
 stream's final status reports all published batches, 0 lost batches, 0 queue drops, 0 decode errors,
-and every expected model arrived. A level passes with no loss and p99 ≤ 50 ms. CPU and memory are
+and every expected model arrived. "Judged in time" = windows after the warm-up whose last model rests on a
+judgement at most one window length old (its own, or the one it was tracked or carried from; not "the first
+judgement … is under way"). A level passes with no loss, p99 ≤ 50 ms and ≥ 95 % judged in time. CPU and memory are
 the service's whole process tree (hub and shards); memory per stream = (RSS at the end − RSS before
 the first batch) / streams.
 
@@ -63,6 +65,7 @@ import zenoh
 from servoid.core.wire import (ENCODING, MAGIC, MODEL_KEYS, STATUS_KEYS, VERSION, SampleBatch, model_key, samples_key,
                                status_key)
 from servoid.edge.bus import make_config
+from servoid.service.pipeline import JUDGING
 from servoid.sim import simulate_closed_loop
 from servoid.sim.plants.fleet import fleet_plants
 
@@ -70,6 +73,9 @@ from servoid.sim.plants.fleet import fleet_plants
 #: per-batch validation of SampleBatch, so that the publisher is not the bottleneck; checked by decode).
 HEADER = struct.Struct("<4sHHIHHHBBQQd")
 TARGET_LATENCY_MS = 50.0
+#: Windows (after the warm-up) whose final model rests on a judgement at most one window length old, at
+#: least: a service that publishes on time but judges too little does not pass.
+TARGET_JUDGED_PCT = 95.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -93,6 +99,8 @@ class LevelResult:
     latency_p99_ms: float
     latency_max_ms: float
     republished: int
+    judged_in_time_pct: float
+    final_ok_pct: float
     verdict_delay_p50_ms: float
     verdict_delay_p99_ms: float
     in_service_max_ms: float
@@ -118,8 +126,12 @@ class LevelResult:
                 and self.batches_reported == self.batches_published and self.models_received == self.models_expected)
 
     @property
+    def judged_enough(self) -> bool:
+        return self.judged_in_time_pct >= TARGET_JUDGED_PCT
+
+    @property
     def passed(self) -> bool:
-        return self.no_loss and self.latency_p99_ms <= TARGET_LATENCY_MS
+        return self.no_loss and self.latency_p99_ms <= TARGET_LATENCY_MS and self.judged_enough
 
 
 def free_port() -> int:
@@ -232,7 +244,9 @@ def receive(endpoint: str, out_path: str, ready, stop) -> None:
     ends = []
     for t, key, body in models:
         obj = json.loads(body)
-        ends.append((t, key, obj["window"]["end"], obj["status"]))
+        info = obj.get("info") or {}
+        ends.append((t, key, obj["window"]["end"], obj["status"], info.get("judged_at_block"),
+                     info.get("judging_block"), obj.get("message", "")))
     Path(out_path).write_text(json.dumps({"models": ends, "statuses": statuses}))
 
 
@@ -384,11 +398,12 @@ def run_level(layout: str, args, blocks) -> LevelResult:
     pub_cpu = sum(pub["cpu_s"] for pub in pubs)
     return summarise(layout, names, offset_us, ticks, batch, update_us, put_ns, received, elapsed, cpu, steady,
                      wait, lag_max, pub_cpu, (rss0, rss1), getattr(args, "workers", 0),
-                     int(1e6 * (args.warmup_s if args.warmup_s is not None else args.window_s + 10)), step_us)
+                     int(1e6 * (args.warmup_s if args.warmup_s is not None else args.window_s + 10)), step_us,
+                     args.window_s)
 
 
 def summarise(layout, names, offset_us, ticks, batch, update_us, put_ns, received, elapsed, cpu, steady, wait,
-              lag_max, pub_cpu, rss, workers, warmup_us, step_us) -> LevelResult:
+              lag_max, pub_cpu, rss, workers, warmup_us, step_us, window_s) -> LevelResult:
     n = len(names)
     index = {model_key(v, a): i for i, (v, a) in enumerate(names)}
     span_end = [o + ticks * batch * step_us for o in offset_us]
@@ -396,14 +411,21 @@ def summarise(layout, names, offset_us, ticks, batch, update_us, put_ns, receive
     latencies, delays = [], []
     kinds = Counter()
     seen: set[tuple[int, int]] = set()
-    for received_ns, key, end, status in sorted(received["models"]):
+    final: dict[tuple[int, int], tuple] = {}  # per window after the warm-up: its last model
+    for received_ns, key, end, status, judged_at, judging, message in sorted(received["models"]):
         i = index[key]
         kinds[status] += 1
         end_us = int(round(end * 1e6))
         if end_us >= offset_us[i] + warmup_us and (i, end_us) in put_ns:
             # a window's latency is its first model's; a judgement finished later republishes it (its delay)
             (delays if (i, end_us) in seen else latencies).append((received_ns - put_ns[(i, end_us)]) / 1e6)
+            final[(i, end_us)] = (status, judged_at, judging, message)
         seen.add((i, end_us))
+    window_blocks = round(window_s / (update_us / 1e6))
+    in_time = sum(1 for (i, end_us), (status, judged_at, judging, message) in final.items()
+                  if message != JUDGING and (judged_at is None and judging is None
+                                             or judged_at is not None and end_us // update_us - 1 - judged_at
+                                             <= window_blocks))
     lat = np.array(latencies) if latencies else np.array([np.nan])
     delay = np.array(delays) if delays else np.array([np.nan])
     statuses = [received["statuses"].get(status_key(v, a), {}) for v, a in names]
@@ -418,7 +440,10 @@ def summarise(layout, names, offset_us, ticks, batch, update_us, put_ns, receive
         lost_batches=total("lost_batches"), queue_drops=total("queue_drops"), decode_errors=total("decode_errors"),
         latency_p50_ms=round(float(np.percentile(lat, 50)), 2), latency_p95_ms=round(float(np.percentile(lat, 95)), 2),
         latency_p99_ms=round(float(np.percentile(lat, 99)), 2), latency_max_ms=round(float(lat.max()), 2),
-        republished=len(received["models"]) - models, verdict_delay_p50_ms=round(float(np.percentile(delay, 50)), 1),
+        republished=len(received["models"]) - models,
+        judged_in_time_pct=round(100 * in_time / max(len(final), 1), 1),
+        final_ok_pct=round(100 * sum(f[0] == "ok" for f in final.values()) / max(len(final), 1), 1),
+        verdict_delay_p50_ms=round(float(np.percentile(delay, 50)), 1),
         verdict_delay_p99_ms=round(float(np.percentile(delay, 99)), 1),
         in_service_max_ms=round(max((s.get("latency_max_ms") or 0.0) for s in statuses), 2),
         service_cpu_pct=round(100 * cpu / elapsed, 1), steady_cpu_pct=round(100 * steady, 1),
@@ -574,6 +599,7 @@ def main(argv: list[str] | None = None) -> int:
     cols = ["layout", "streams", "models (ok %)", "lost", "drops", "p50 ms", "p95 ms", "p99 ms", "max ms",
             "service CPU % (after warm-up)", "CPU/stream %", "CPU/batch µs", "runq wait %", "pub CPU %", "pub lag ms",
             "RSS MiB", "KiB/stream", "judged/tracked/rejudged/searched", "republished (verdict delay p50/p99 ms)",
+            "judged in time % (final ok %)",
             "result"]
     print(" | ".join(cols), flush=True)
     layouts = (args.layouts.split(",") if args.layouts else
@@ -582,7 +608,8 @@ def main(argv: list[str] | None = None) -> int:
     for layout in layouts:
         res = run_level(layout, args, blocks)
         results.append(res)
-        verdict = "PASS" if res.passed else ("MISS latency" if res.no_loss else "MISS loss")
+        verdict = ("PASS" if res.passed else "MISS loss" if not res.no_loss else
+                   "MISS latency" if res.latency_p99_ms > TARGET_LATENCY_MS else "MISS judged")
         print(" | ".join(str(x) for x in [
             res.layout, res.streams, f"{res.models_received}/{res.models_expected} ({res.models_ok_pct})",
             res.lost_batches, res.queue_drops, res.latency_p50_ms, res.latency_p95_ms, res.latency_p99_ms,
@@ -591,9 +618,11 @@ def main(argv: list[str] | None = None) -> int:
             res.worker_runqueue_wait_pct, res.publisher_cpu_pct, res.publisher_lag_max_ms,
             f"{res.rss_start_mib}→{res.rss_end_mib}", res.rss_per_stream_kib,
             f"{res.judged}/{res.tracked}/{res.rejudged_on_change}/{res.structure_searches}",
-            f"{res.republished} ({res.verdict_delay_p50_ms}/{res.verdict_delay_p99_ms})", verdict]), flush=True)
+            f"{res.republished} ({res.verdict_delay_p50_ms}/{res.verdict_delay_p99_ms})",
+            f"{res.judged_in_time_pct} ({res.final_ok_pct})", verdict]), flush=True)
     best = max((r.streams for r in results if r.passed), default=0)
-    print(f"# sustained with no loss and p99 <= {TARGET_LATENCY_MS:g} ms: {best} streams")
+    print(f"# sustained with no loss, p99 <= {TARGET_LATENCY_MS:g} ms and >= {TARGET_JUDGED_PCT:g} % of windows "
+          f"judged within a window length: {best} streams")
     if args.json:
         args.json.write_text(json.dumps({"header": header(args), "args": options,
                                          "results": [asdict(r) | {"passed": r.passed} for r in results],

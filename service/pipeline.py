@@ -34,6 +34,12 @@ Rules
   and judged again ``judge_every`` updates later; while the window grows, and when the data were
   refused before any fit (``insufficient_data``, …), every update is judged. Costs and the
   measurements behind the defaults: docs/resources.md, "Time"; the trust they keep: docs/trust.md §7.
+* **Judgements beside the batches** (a judge executor, docs/architecture.md "Judgements"): a stream has
+  one judgement under way at a time; a window due one meanwhile gets the last verdict (``ok`` only while
+  it predicts the window, as tracking; ``info.judging_block``, counter ``awaiting``), and when it ends
+  :meth:`Pipeline.collect` republishes the latest window with the new verdict (``republished``) and
+  submits that window's own judgement if it was left waiting. Without an executor, judgements run
+  inline and every rule above holds update by update.
 * **Segments.** No correlation pair spans missing data. A new segment starts when the driver's
   ``segment_id`` changes, when batches are lost (a ``seq`` jump), when the samples' clock jumps,
   at NaN rows (missing values), and after a clock reset (which also empties the window).

@@ -1,0 +1,150 @@
+"""Judgements beside the batches (docs/architecture.md, "Judgements"): a stream's windows while its
+judgement runs, the republication when it ends, a judge that fails, and the real judge process."""
+
+from __future__ import annotations
+
+import os
+from concurrent.futures import Executor, Future
+
+import numpy as np
+import pytest
+
+from servoid.core import Signals
+from servoid.service.judge import NICENESS, JudgeProcess
+from servoid.service.pipeline import JUDGING, NO_LONGER_PREDICTS, Pipeline, PipelineConfig
+from servoid.sim import simulate_closed_loop
+from servoid.sim.plants.fleet import fleet_plants
+
+from service_helpers import to_batches
+
+
+class HeldJudge(Executor):
+    """Runs nothing until :meth:`finish` (the test decides when a judgement ends); ``fail`` makes the next
+    ones raise, as a judge process that died would."""
+
+    def __init__(self):
+        self.held: list[tuple[Future, object, tuple]] = []
+        self.fail = False
+
+    def submit(self, fn, /, *args, **kwargs):
+        future = Future()
+        self.held.append((future, fn, args))
+        return future
+
+    def finish(self) -> int:
+        done, self.held = self.held, []
+        for future, fn, args in done:
+            if self.fail:
+                future.set_exception(RuntimeError("the judge process died"))
+            else:
+                future.set_result(fn(*args))
+        return len(done)
+
+
+def feed(pipeline: Pipeline, batches, t0: float = 0.0):
+    updates = []
+    for k, b in enumerate(batches):
+        updates += pipeline.on_batch(b, now=t0 + k * 0.05).models
+    return updates
+
+
+def esc_batches(seconds: float, seed: int):
+    """The 1 kHz ESC loop of the fleet benchmark (ok from a 20 s window), in 50 ms batches."""
+    data = simulate_closed_loop(fleet_plants()[0], int(seconds * 1000), np.random.default_rng(seed)).signals
+    return to_batches(data, "uav1", "roll", 50)
+
+
+def test_windows_get_the_last_verdict_while_a_judgement_runs_and_the_latest_is_republished_when_it_ends():
+    judge = HeldJudge()
+    pipeline = Pipeline(PipelineConfig(window_s=20.0, update_s=1.0, searches_per_s=None), judge=judge)
+    batches = esc_batches(40, seed=4)
+    first = feed(pipeline, batches[:100])  # 5 s: blocks 0-4, one judgement submitted at the first, held
+    assert len(first) == 5 and len(judge.held) == 1
+    assert all(u.model.status == "uncertain" and u.model.message == JUDGING for u in first)
+    assert all(u.model.info["judging_block"] == 0 for u in first)
+    assert pipeline.collect(now=5.0) == ()  # nothing has ended
+    judge.finish()
+    again = pipeline.collect(now=5.1)
+    assert [u.block for u in again] == [4]  # the latest window, with block 0's verdict
+    assert again[0].model.info["judged_at_block"] == 0 and again[0].model.info["judging_block"] == 4
+    assert len(judge.held) == 1  # block 4 was left waiting: its own judgement now
+    judge.finish()
+    final = pipeline.collect(now=5.2)
+    assert [u.block for u in final] == [4] and "judging_block" not in final[0].model.info
+    assert final[0].window == first[-1].window
+    c = pipeline.status("uav1", "roll").counters
+    assert (c["judged"], c["awaiting"], c["republished"], c["models"]) == (2, 5, 2, 5)
+    # From then on, each update judged in time (the judge finishing between updates) is its own verdict.
+    for k in range(100, 800, 20):
+        updates = feed(pipeline, batches[k:k + 20], t0=k * 0.05)
+        judge.finish()
+        republished = pipeline.collect(now=k * 0.05 + 1.0)
+        for u in (*updates, *republished):
+            assert not u.model.ok or u.model.info.get("prediction_ratio", 0.0) <= 4.0 or (
+                "judging_block" not in u.model.info)
+    last = pipeline.status("uav1", "roll")
+    assert last.model_status == "ok" and last.window["end"] == pytest.approx(40.0)
+
+
+def test_an_ok_verdict_is_not_republished_for_windows_it_no_longer_predicts():
+    esc = fleet_plants()[0]  # 1 kHz ESC loop, ok from a 20 s window
+    data = simulate_closed_loop(esc, 60_000, np.random.default_rng(7)).signals
+    y = data.y.copy()
+    y[40_000:] = np.random.default_rng(3).standard_normal(y[40_000:].shape) * data.y.std()  # dead from t = 40 s
+    batches = to_batches(Signals(r=data.r, u=data.u, y=y, ts=data.ts), "uav1", "esc1", 50)
+    judge = HeldJudge()
+    pipeline = Pipeline(PipelineConfig(window_s=20.0, update_s=1.0), judge=judge)
+    for k in range(0, 800, 20):  # 40 s of good data, every judgement done before the next update
+        feed(pipeline, batches[k:k + 20], t0=k * 0.05)
+        judge.finish()
+        pipeline.collect(now=k * 0.05 + 0.5)
+    assert pipeline.status("uav1", "esc1").model_status == "ok"
+    feed(pipeline, batches[800:820], t0=40.0)  # a judgement due at the first dead block, held from now on
+    dead = feed(pipeline, batches[820:], t0=41.0)
+    assert len(judge.held) == 1 and len(dead) == 19
+    waiting = [u for u in dead if "judging_block" in u.model.info]
+    assert waiting and all(not u.model.ok or u.model.info["prediction_ratio"] <= 4.0 for u in waiting)
+    assert not any(u.model.ok for u in waiting if u.window.start >= 40.0 - 1e-9)
+    assert any(u.model.message == NO_LONGER_PREDICTS for u in waiting)
+
+
+def test_a_judgement_that_fails_is_an_error_model_counted_and_the_stream_goes_on():
+    judge = HeldJudge()
+    pipeline = Pipeline(PipelineConfig(window_s=10.0, update_s=1.0, searches_per_s=None), judge=judge)
+    batches = esc_batches(25, seed=5)
+    feed(pipeline, batches[:40])
+    judge.fail = True
+    judge.finish()
+    (update,) = pipeline.collect(now=2.0)
+    assert update.model.status == "error" and "the judge process died" in update.model.message
+    assert pipeline.status("uav1", "roll").counters["judge_errors"] == 1
+    judge.fail = False
+    assert len(judge.held) == 1  # the waiting window is judged next
+    for k in range(40, len(batches), 20):
+        judge.finish()
+        pipeline.collect(now=k * 0.05)
+        feed(pipeline, batches[k:k + 20], t0=k * 0.05)
+    judge.finish()
+    pipeline.collect(now=100.0)
+    status = pipeline.status("uav1", "roll")
+    assert status.counters["judge_errors"] == 1 and status.counters["judged"] >= 3 and status.model_status == "ok"
+
+
+def test_the_judge_process_judges_at_a_lower_priority_and_its_models_come_back():
+    judge = JudgeProcess()
+    try:
+        assert judge.submit(os.nice, 0).result(timeout=60) == os.nice(0) + NICENESS
+        pipeline = Pipeline(PipelineConfig(window_s=20.0, update_s=1.0), judge=judge)
+        batches = esc_batches(30, seed=6)
+        updates = feed(pipeline, batches)
+        for stream in pipeline._streams.values():  # wait for the judgement under way, then the one left waiting
+            for _ in range(2):
+                if stream.job is not None:
+                    stream.job.future.result(timeout=120)
+                updates += pipeline.collect(now=100.0)
+        final = updates[-1]
+        assert final.window.end == pytest.approx(30.0) and "judging_block" not in final.model.info
+        assert final.model.status == "ok", final.model.message
+        assert pipeline.status("uav1", "roll").counters["judge_errors"] == 0
+    finally:
+        judge.shutdown()
