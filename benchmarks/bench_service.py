@@ -29,7 +29,7 @@ first structure search behind it); loss is counted over the whole run. "No batch
 stream's final status reports all published batches, 0 lost batches, 0 queue drops, 0 decode errors,
 and every expected model arrived. "Judged in time" = windows after the warm-up whose last model rests on a
 judgement at most one window length old (its own, or the one it was tracked or carried from; not "the first
-judgement … is under way"). A level passes with no loss, p99 ≤ 50 ms and ≥ 95 % judged in time. CPU and memory are
+judgement … is under way" nor "no structure yet"). A level passes with no loss, p99 ≤ 50 ms and ≥ 95 % judged in time. CPU and memory are
 the service's whole process tree (hub and shards); memory per stream = (RSS at the end − RSS before
 the first batch) / streams.
 
@@ -65,7 +65,7 @@ import zenoh
 from servoid.core.wire import (ENCODING, MAGIC, MODEL_KEYS, STATUS_KEYS, VERSION, SampleBatch, model_key, samples_key,
                                status_key)
 from servoid.edge.bus import make_config
-from servoid.service.pipeline import JUDGING
+from servoid.service.pipeline import DEFERRED, JUDGING
 from servoid.sim import simulate_closed_loop
 from servoid.sim.plants.fleet import fleet_plants
 
@@ -423,7 +423,7 @@ def summarise(layout, names, offset_us, ticks, batch, update_us, put_ns, receive
         seen.add((i, end_us))
     window_blocks = round(window_s / (update_us / 1e6))
     in_time = sum(1 for (i, end_us), (status, judged_at, judging, message) in final.items()
-                  if message != JUDGING and (judged_at is None and judging is None
+                  if message not in (JUDGING, DEFERRED) and (judged_at is None and judging is None
                                              or judged_at is not None and end_us // update_us - 1 - judged_at
                                              <= window_blocks))
     lat = np.array(latencies) if latencies else np.array([np.nan])

@@ -380,11 +380,35 @@ class _Job:
     future: Future | None
 
 
+class _Scheduler:
+    """Which stream the judge executor takes next (docs/architecture.md, "Judgements"): one judgement at a
+    time for the whole pipeline, on the chosen stream's latest window; the most urgent kind first — a
+    tracked model that stopped predicting (0), a stream's first or scheduled judgement (1), then the
+    every-update ones of growing windows and marginal models (2) — and among equals the longest waiting.
+    Under load the judge is never given more than it can do and the early judgements go first."""
+
+    def __init__(self) -> None:
+        self.wanting: dict[tuple[str, str], tuple[int, int]] = {}  # key → (priority, order of arrival)
+        self.arrivals = 0
+        self.running: tuple[str, str] | None = None
+        self.finished: deque[tuple[str, str]] = deque()  # appended by the executor's thread
+
+    def want(self, key: tuple[str, str], priority: int) -> None:
+        old = self.wanting.get(key)
+        self.arrivals += 1
+        self.wanting[key] = (priority, self.arrivals) if old is None else (min(priority, old[0]), old[1])
+
+    def next(self) -> tuple[str, str]:
+        key = min(self.wanting, key=self.wanting.__getitem__)
+        del self.wanting[key]
+        return key
+
+
 class _Stream:
     """State of one ``(vehicle, actuator)`` stream."""
 
     def __init__(self, batch: SampleBatch, config: PipelineConfig, budget: "SearchBudget", judge: Executor | None,
-                 finished: deque):
+                 scheduler: "_Scheduler"):
         self.vehicle, self.actuator = batch.vehicle, batch.actuator
         self.shape = batch.channels
         self.rate_hz = batch.rate_hz
@@ -402,8 +426,8 @@ class _Stream:
         self.judged: _Judged | None = None  # the last fitted judgement, tracked or carried until the next
         self.latest: _Judged | None = None  # the last verdict, whatever it was (published while one is under way)
         self.job: _Job | None = None
-        self.judge, self.finished = judge, finished
-        self.wanted = False  # an update found a judgement under way where it was due one of its own
+        self.judge, self.scheduler = judge, scheduler
+        self.changed = False  # this update's tracking failed: the most urgent kind of judgement
         self.last_snap: Snapshot | None = None
         self.since_judged = 0
         self.search_due = False
@@ -602,40 +626,49 @@ class _Stream:
     def _identify(self, snap: Snapshot, block: int, now: float) -> Model:
         """Track or carry the last judgement; judge, searching the structure when due and the service's
         search budget allows (module docstring). With a judge executor the judgement runs beside the
-        batches: until it is done, updates publish the last verdict (:meth:`_last_verdict`)."""
+        batches, when the pipeline's :class:`_Scheduler` gets to this stream; until then, and while it
+        runs, updates publish the last verdict (:meth:`_last_verdict`)."""
         self._collect(now)
+        self.changed = False
         model = self._between_judgements(snap)
         if model is not None:
             return model
-        if self.job is not None:  # one is under way: this window is judged when it is done (republish)
-            self.wanted = True
-            self.counters.awaiting += 1
-            return self._last_verdict(snap)
-        deferred = self._submit(snap, block, now)
-        if deferred is not None:
-            return deferred
-        self._collect(now)  # an inline judge is done at once
-        if self.job is None:
+        if self.judge is None:
+            deferred = self._submit(snap, block, now)
+            if deferred is not None:
+                return deferred
+            self._collect(now)  # an inline judge is done at once
             return self.latest.model
         self.counters.awaiting += 1
-        return self._last_verdict(snap)
+        first = self.latest is None or self.judged is None and self.latest.model.structure is None
+        self.scheduler.want((self.vehicle, self.actuator), 0 if self.changed else 1 if first or self.judged else 2)
+        return self._last_verdict(snap, block)
+
+    def dispatch(self, now: float) -> ModelUpdate | None:
+        """The scheduler's turn for this stream: judge its latest window, unless it has a verdict already.
+        Returns the latest window's model again when it cannot be judged now (no structure yet, no search
+        budget: it says so)."""
+        if self.last_update is None or self.job is not None or (
+                self.latest is not None and self.latest.block >= self.last_update.block):
+            return None
+        deferred = self._submit(self.last_snap, self.last_update.block, now)
+        return None if deferred is None else self._republished(deferred, now)
 
     def republish(self, now: float) -> ModelUpdate | None:
         """After a judgement beside the batches has finished: the latest window's model again, with the new
-        verdict; then the latest window is judged too if it was left waiting (``None``: nothing new yet)."""
+        verdict (``None``: nothing new)."""
         if self.job is None or not self.job.future.done() or self.last_update is None:
             return None
         self._collect(now)
-        snap, block = self.last_snap, self.last_update.block
-        if self.job is None and self.wanted and block > self.latest.block:
-            self.wanted = False
-            self._submit(snap, block, now)
+        block = self.last_update.block
         # the latest window's own judgement as it came; an older one as it fares on the latest window
-        model = self.latest.model if self.latest.block == block and self.job is None else self._last_verdict(snap)
+        own = self.latest.block == block and self.job is None
+        return self._republished(self.latest.model if own else self._last_verdict(self.last_snap, block), now)
+
+    def _republished(self, model: Model, now: float) -> ModelUpdate:
         self.counters.republished += 1  # not in ``models``: one per window
-        update = replace(self.last_update, model=model, host_time=now)
-        self.last_update = update
-        return update
+        self.last_update = replace(self.last_update, model=model, host_time=now)
+        return self.last_update
 
     def _between_judgements(self, snap: Snapshot) -> Model | None:
         """The judged model tracked, or a verdict carried; ``None`` when the window is to be judged."""
@@ -648,6 +681,7 @@ class _Stream:
             if model is not None:
                 return self._between(model, j.block, "tracked")
             self.counters.rejudged_on_change += 1
+            self.changed = True
             return None
         if snap.samples <= j.model.info.get("samples", 0):  # a full window: the verdict stands a while
             return self._between(j.model, j.block, "carried")
@@ -679,7 +713,7 @@ class _Stream:
         else:
             future = self.judge.submit(_identify, *args)
             key = (self.vehicle, self.actuator)
-            future.add_done_callback(lambda _: self.finished.append(key))
+            future.add_done_callback(lambda _: self.scheduler.finished.append(key))
         self.job = replace(job, future=future)
 
     def _collect(self, now: float) -> None:
@@ -733,12 +767,12 @@ class _Stream:
         self.latest = _Judged(job.block, model, structure, baseline, predictor)
         self.judged = self.latest if model.structure is not None and confirmed and not marginal else None
 
-    def _last_verdict(self, snap: Snapshot) -> Model:
-        """The last verdict for this window (while a judgement runs, or when one has finished): an ok model
-        only while it still predicts the window. While a judgement runs, ``info.judging_block`` names the
-        block it judges: a later model of this window will carry its verdict."""
+    def _last_verdict(self, snap: Snapshot, block: int) -> Model:
+        """The last verdict for the window ending with ``block`` while a judgement is queued or runs: an ok
+        model only while it still predicts the window. ``info.judging_block`` names the block judged (this
+        one while queued): the stream's latest window will be published again with the new verdict."""
         v = self.latest
-        judging = {} if self.job is None else {"judging_block": self.job.block}
+        judging = {"judging_block": block if self.job is None else self.job.block}
         if v is None:
             return Model.failed("uncertain", JUDGING, ts=snap.window.ts, n_u=self.shape[1], n_y=self.shape[2],
                                 method="corr", info={"samples": snap.samples, "segments": snap.segments, **judging})
@@ -791,7 +825,7 @@ class Pipeline:
         done). The caller owns the executor."""
         self.config = config
         self.judge = judge
-        self._finished: deque[tuple[str, str]] = deque()  # streams whose judgement has finished (the judge's thread)
+        self._scheduler = _Scheduler()
         self.search_budget = SearchBudget(config.searches_per_s, max(2.0 * (config.searches_per_s or 0.0), 4.0))
         self._streams: dict[tuple[str, str], _Stream] = {}
         self._budgets: dict[tuple[str, str], int] = {}
@@ -833,19 +867,30 @@ class Pipeline:
         """Models of the judgements a judge executor has finished since the last call: each such stream's
         latest window republished with the new verdict (``republished`` in its counters). Call it often
         (the service does between batches); with an inline judge there is never anything."""
-        out = []
-        while self._finished:
-            stream = self._streams.get(self._finished.popleft())
+        out, sched = [], self._scheduler
+        while sched.finished:
+            stream = self._streams.get(sched.finished.popleft())
             update = None if stream is None else stream.republish(now)
             if update is not None:
                 out.append(update)
+        running = self._streams.get(sched.running)
+        if running is None or running.job is None:
+            sched.running = None
+        while sched.running is None and sched.wanting:
+            key = sched.next()
+            stream = self._streams.get(key)
+            update = None if stream is None else stream.dispatch(now)
+            if update is not None:
+                out.append(update)
+            if stream is not None and stream.job is not None:
+                sched.running = key
         return tuple(out)
 
     def _admit(self, key: tuple[str, str], batch: SampleBatch) -> tuple[_Stream | None, str]:
         """A new stream within the limits, or ``None`` and why (one of :data:`STREAM_REFUSALS`)."""
         if len(self._streams) >= self.config.max_streams:
             return None, "too_many_streams"
-        stream = _Stream(batch, self.config, self.search_budget, self.judge, self._finished)
+        stream = _Stream(batch, self.config, self.search_budget, self.judge, self._scheduler)
         budget = self.budget(stream)
         if budget > self.config.limits.stream_bytes:
             return None, "stream_too_large"

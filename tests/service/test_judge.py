@@ -42,9 +42,11 @@ class HeldJudge(Executor):
 
 
 def feed(pipeline: Pipeline, batches, t0: float = 0.0):
+    """As the service does: each batch, then the models of finished judgements (and the next one started)."""
     updates = []
     for k, b in enumerate(batches):
         updates += pipeline.on_batch(b, now=t0 + k * 0.05).models
+        updates += pipeline.collect(now=t0 + k * 0.05)
     return updates
 
 
