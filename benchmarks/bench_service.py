@@ -29,9 +29,11 @@ first structure search behind it); loss is counted over the whole run. "No batch
 stream's final status reports all published batches, 0 lost batches, 0 queue drops, 0 decode errors,
 and every expected model arrived. "Judged in time" = windows after the warm-up whose last model rests on a
 judgement at most one window length old (its own, or the one it was tracked or carried from; not "the first
-judgement … is under way" nor "no structure yet"). A level passes with no loss, p99 ≤ 50 ms and ≥ 95 % judged in time. CPU and memory are
-the service's whole process tree (hub and shards); memory per stream = (RSS at the end − RSS before
-the first batch) / streams.
+judgement … is under way" nor "no structure yet"). A level passes with no loss, p99 ≤ 50 ms and ≥ 95 %
+judged in time. CPU and memory are the service's whole process tree (hub, shards, judge processes); the
+judge's CPU (at niceness 10, it takes what the worker leaves) is also shown apart, and CPU per stream is
+the rest (the worker, its zenoh threads, the hub); memory per stream = (RSS at the end − RSS before the
+first batch) / streams.
 
 ``--breakdown`` measures, in this process and without the bus, what one batch and one model cost
 the service (decode, window sums, tracked / judged / searched models, JSON) on the same fleet.
@@ -106,6 +108,8 @@ class LevelResult:
     in_service_max_ms: float
     service_cpu_pct: float
     steady_cpu_pct: float
+    judge_cpu_pct: float
+    worker_cpu_pct: float
     cpu_per_stream_pct: float
     cpu_per_batch_us: float
     worker_runqueue_wait_pct: float
@@ -154,15 +158,17 @@ def process_tree(pid: int) -> list[int]:
     return out
 
 
-def cpu_seconds(pid: int) -> float:
-    """User + system CPU of ``pid`` and its descendants [s]."""
+def cpu_seconds(pid: int, *, niced: bool | None = None) -> float:
+    """User + system CPU of ``pid`` and its descendants [s]; ``niced``: only those at a positive niceness
+    (the judge process) or only the others (the worker, its zenoh threads, the hub and shards)."""
     total = 0.0
     for p in process_tree(pid):
         try:
             fields = Path(f"/proc/{p}/stat").read_text().rsplit(")", 1)[1].split()
         except OSError:
             continue
-        total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+        if niced is None or (int(fields[16]) > 0) == niced:
+            total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
     return total
 
 
@@ -368,16 +374,19 @@ def run_level(layout: str, args, blocks) -> LevelResult:
             cpu0, wait0 = None, None
             while time.monotonic() < start:
                 time.sleep(0.001)
-            cpu0, wait0 = cpu_seconds(proc.pid), runqueue_wait_s(proc.pid)
+            cpu0, wait0, judge0 = cpu_seconds(proc.pid), runqueue_wait_s(proc.pid), cpu_seconds(proc.pid, niced=True)
             warm_at, warm_cpu = start + (args.warmup_s if args.warmup_s is not None else args.window_s + 10), None
             while any(child.is_alive() for child, _ in publishers):
                 if warm_cpu is None and time.monotonic() >= warm_at:
-                    warm_cpu = (cpu_seconds(proc.pid), time.monotonic())
+                    warm_cpu = (cpu_seconds(proc.pid), time.monotonic(), cpu_seconds(proc.pid, niced=False))
                 time.sleep(0.2)
             elapsed = time.monotonic() - start
             cpu, wait = cpu_seconds(proc.pid) - cpu0, runqueue_wait_s(proc.pid) - wait0
             steady = ((cpu_seconds(proc.pid) - warm_cpu[0]) / (time.monotonic() - warm_cpu[1]) if warm_cpu
                       else float("nan"))
+            steady_worker = ((cpu_seconds(proc.pid, niced=False) - warm_cpu[2]) / (time.monotonic() - warm_cpu[1])
+                             if warm_cpu else float("nan"))
+            judge_cpu = cpu_seconds(proc.pid, niced=True) - judge0
             time.sleep(max(2.5, 2 * args.update_s))  # last models and the periodic statuses
             rss1 = rss_kib(proc.pid)
         finally:
@@ -396,8 +405,9 @@ def run_level(layout: str, args, blocks) -> LevelResult:
     put_ns = {(i, e): t for pub in pubs for i, e, t in pub["put_ns"]}
     lag_max = max(pub["lag_max"] for pub in pubs)
     pub_cpu = sum(pub["cpu_s"] for pub in pubs)
-    return summarise(layout, names, offset_us, ticks, batch, update_us, put_ns, received, elapsed, cpu, steady,
-                     wait, lag_max, pub_cpu, (rss0, rss1), getattr(args, "workers", 0),
+    return summarise(layout, names, offset_us, ticks, batch, update_us, put_ns, received, elapsed, cpu,
+                     (steady, steady_worker, judge_cpu), wait, lag_max, pub_cpu, (rss0, rss1),
+                     getattr(args, "workers", 0),
                      int(1e6 * (args.warmup_s if args.warmup_s is not None else args.window_s + 10)), step_us,
                      args.window_s)
 
@@ -446,8 +456,9 @@ def summarise(layout, names, offset_us, ticks, batch, update_us, put_ns, receive
         verdict_delay_p50_ms=round(float(np.percentile(delay, 50)), 1),
         verdict_delay_p99_ms=round(float(np.percentile(delay, 99)), 1),
         in_service_max_ms=round(max((s.get("latency_max_ms") or 0.0) for s in statuses), 2),
-        service_cpu_pct=round(100 * cpu / elapsed, 1), steady_cpu_pct=round(100 * steady, 1),
-        cpu_per_stream_pct=round(100 * steady / n, 3),
+        service_cpu_pct=round(100 * cpu / elapsed, 1), steady_cpu_pct=round(100 * steady[0], 1),
+        judge_cpu_pct=round(100 * steady[2] / elapsed, 1), worker_cpu_pct=round(100 * steady[1], 1),
+        cpu_per_stream_pct=round(100 * steady[1] / n, 3),
         cpu_per_batch_us=round(1e6 * cpu / (n * ticks), 1),
         worker_runqueue_wait_pct=round(100 * wait / elapsed, 1),
         publisher_cpu_pct=round(100 * pub_cpu / elapsed, 1), publisher_lag_max_ms=round(1e3 * lag_max, 2),
@@ -597,7 +608,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"# before the run, a busy loop on CPU {probe_cpu} saw {stalls} scheduler stalls > 10 ms in 3 s "
           f"(longest {worst:.0f} ms): latency tails below include such stalls", flush=True)
     cols = ["layout", "streams", "models (ok %)", "lost", "drops", "p50 ms", "p95 ms", "p99 ms", "max ms",
-            "service CPU % (after warm-up)", "CPU/stream %", "CPU/batch µs", "runq wait %", "pub CPU %", "pub lag ms",
+            "service CPU % (after warm-up)", "worker CPU % (judge)", "worker CPU/stream %", "CPU/batch µs",
+            "runq wait %", "pub CPU %", "pub lag ms",
             "RSS MiB", "KiB/stream", "judged/tracked/rejudged/searched", "republished (verdict delay p50/p99 ms)",
             "judged in time % (final ok %)",
             "result"]
@@ -613,7 +625,8 @@ def main(argv: list[str] | None = None) -> int:
         print(" | ".join(str(x) for x in [
             res.layout, res.streams, f"{res.models_received}/{res.models_expected} ({res.models_ok_pct})",
             res.lost_batches, res.queue_drops, res.latency_p50_ms, res.latency_p95_ms, res.latency_p99_ms,
-            res.latency_max_ms, f"{res.service_cpu_pct} ({res.steady_cpu_pct})", res.cpu_per_stream_pct,
+            res.latency_max_ms, f"{res.service_cpu_pct} ({res.steady_cpu_pct})",
+            f"{res.worker_cpu_pct} ({res.judge_cpu_pct})", res.cpu_per_stream_pct,
             res.cpu_per_batch_us,
             res.worker_runqueue_wait_pct, res.publisher_cpu_pct, res.publisher_lag_max_ms,
             f"{res.rss_start_mib}→{res.rss_end_mib}", res.rss_per_stream_kib,

@@ -81,7 +81,8 @@ class WindowSums:
     tau1: int
     layout: Layout
     ts: float
-    _prefix: tuple | None = field(default=None, repr=False)  # see _inner_sums
+    _total: tuple | None = field(default=None, repr=False)  # Σ internal + cross over the pieces, if known
+    _prefix: tuple | None = field(default=None, init=False, repr=False)  # see _inner_sums
     _whole: list = field(default_factory=list, init=False, repr=False)  # the whole window's correlations, once
 
     @property
@@ -143,9 +144,8 @@ class WindowSums:
 
     def _inner_sums(self) -> tuple[np.ndarray, np.ndarray]:
         """Running sums over the pieces of ``internal + cross`` (``pairs``, ``sq``; index ``k``: pieces up to
-        ``k``, plus any constant): any run's sums are then one difference, so that the 30-odd subsets a
-        judgement needs (replicates, folds) cost what one does. :class:`SlidingCorrelations` passes its
-        own, kept as pieces close; otherwise they are made here, once."""
+        ``k``), made once per window: any run's sums are then one difference, so that the 30-odd subsets a
+        judgement needs (replicates, folds) cost what one does."""
         if self._prefix is None:
             pairs = np.cumsum([p.internal.pairs + p.cross.pairs for p in self.pieces], axis=0)
             sq = np.cumsum([p.internal.sq + p.cross.sq for p in self.pieces], axis=0)
@@ -157,8 +157,13 @@ class WindowSums:
         first = self.pieces[a]
         if b - a == 1:
             return first.internal
-        pairs, sq = self._inner_sums()
-        total = RawSums(first.internal.pairs + pairs[b - 1] - pairs[a], first.internal.sq + sq[b - 1] - sq[a])
+        if a == 0 and b == len(self.pieces) and self._total is not None:  # the whole window (a tracked update)
+            joined = (self._total[0] - first.internal.pairs - first.cross.pairs,
+                      self._total[1] - first.internal.sq - first.cross.sq)
+        else:
+            pairs, sq = self._inner_sums()
+            joined = (pairs[b - 1] - pairs[a], sq[b - 1] - sq[a])
+        total = RawSums(first.internal.pairs + joined[0], first.internal.sq + joined[1])
         if len(first.pre) == 0 or len(first.head) >= self.reach:
             return total  # no pair of a later piece reaches back past the run's start
         head = np.vstack([p.head for p in self.pieces[a:b]])[:self.reach]
@@ -296,7 +301,9 @@ class SlidingCorrelations:
     def reset(self) -> None:
         """Forget everything (e.g. after a clock reset)."""
         self._pieces: list[Piece] = []
-        self._running: list[tuple[np.ndarray, np.ndarray]] = []  # WindowSums._inner_sums, per piece
+        lags = self._hi - self._lo + 1
+        self._zero_total = (np.zeros((lags, self.layout.n_s + 1, self.layout.n_q + 1)), np.zeros(self.layout.n_s))
+        self._total = self._zero_total  # Σ internal + cross over the pieces (WindowSums._run_sums)
         self._since_rebase = 0
         self._open: _OpenPiece | None = None
         self._tail_segment: int | None = None
@@ -371,15 +378,16 @@ class SlidingCorrelations:
             cross = crossing(piece.pre, piece.head, self._lo, self._hi, self.layout)
         self._pieces.append(Piece(piece.block, piece.segment, piece.samples, internal, cross, piece.pre, piece.head,
                                   piece.shift))
-        joined = (internal.pairs + cross.pairs, internal.sq + cross.sq)
-        if self._running and self._since_rebase < self.blocks:
-            last = self._running[-1]
-            self._running.append((last[0] + joined[0], last[1] + joined[1]))
+        if self._since_rebase < self.blocks:
+            self._total = (self._total[0] + internal.pairs + cross.pairs, self._total[1] + internal.sq + cross.sq)
             self._since_rebase += 1
-        else:  # restart the running sums now and then, so that they never grow far beyond a window's
-            self._running = list(zip(np.cumsum([p.internal.pairs + p.cross.pairs for p in self._pieces], axis=0),
-                                     np.cumsum([p.internal.sq + p.cross.sq for p in self._pieces], axis=0)))
-            self._since_rebase = 0
+        else:  # summed afresh now and then, so that rounding never builds up over the pieces added and dropped
+            self._rebase()
+
+    def _rebase(self) -> None:
+        self._total = (sum((p.internal.pairs + p.cross.pairs for p in self._pieces), self._zero_total[0]),
+                       sum((p.internal.sq + p.cross.sq for p in self._pieces), self._zero_total[1]))
+        self._since_rebase = 0
 
     def evict(self, block: int) -> None:
         """Close the open piece and drop the blocks older than the window ending at ``block``."""
@@ -387,7 +395,9 @@ class SlidingCorrelations:
         first_block = block - self.blocks + 1
         drop = next((k for k, p in enumerate(self._pieces) if p.block >= first_block), len(self._pieces))
         if drop:
-            del self._pieces[:drop], self._running[:drop]
+            for p in self._pieces[:drop]:
+                self._total = (self._total[0] - p.internal.pairs - p.cross.pairs, self._total[1] - p.internal.sq)
+            del self._pieces[:drop]
 
     def window(self, block: int) -> WindowSums | None:
         """Close the open piece, evict blocks older than the window ending at ``block``, and freeze
@@ -396,9 +406,8 @@ class SlidingCorrelations:
         count = next((k for k, p in enumerate(self._pieces) if p.block > block), len(self._pieces))
         if not count:
             return None
-        running = self._running[:count]
-        prefix = (np.stack([r[0] for r in running]), np.stack([r[1] for r in running]))
-        return WindowSums(tuple(self._pieces[:count]), self.tau0, self.tau1, self.layout, self.ts, prefix)
+        total = self._total if count == len(self._pieces) else None
+        return WindowSums(tuple(self._pieces[:count]), self.tau0, self.tau1, self.layout, self.ts, total)
 
     def correlations(self, block: int) -> Correlations | None:
         """The correlations of the window ending at ``block`` (``None`` when it holds no samples)."""

@@ -48,6 +48,7 @@ Rules
 
 from __future__ import annotations
 
+import heapq
 import math
 from collections import deque
 from concurrent.futures import Executor, Future
@@ -326,16 +327,21 @@ class SearchBudget:
         self.rate, self.burst = rate, burst
         self.tokens, self.last = burst, None
 
-    def take(self, now: float) -> bool:
+    def available(self, now: float) -> bool:
+        """A search could start now (nothing taken)."""
         if self.rate is None:
             return True
         if self.last is not None:
             self.tokens = min(self.burst, self.tokens + max(now - self.last, 0.0) * self.rate)
         self.last = now
-        if self.tokens >= 1.0:
+        return self.tokens >= 1.0
+
+    def take(self, now: float) -> bool:
+        if not self.available(now):
+            return False
+        if self.rate is not None:
             self.tokens -= 1.0
-            return True
-        return False
+        return True
 
     def refund(self) -> None:
         """Give back the token of a search that did not happen (the data were refused before any fit)."""
@@ -385,23 +391,36 @@ class _Scheduler:
     time for the whole pipeline, on the chosen stream's latest window; the most urgent kind first — a
     tracked model that stopped predicting (0), a stream's first or scheduled judgement (1), then the
     every-update ones of growing windows and marginal models (2) — and among equals the longest waiting.
-    Under load the judge is never given more than it can do and the early judgements go first."""
+    Streams without a structure yet wait apart while the search budget is spent (they cannot be judged
+    without a search). Under load the judge is never given more than it can do and the urgent go first."""
 
     def __init__(self) -> None:
         self.wanting: dict[tuple[str, str], tuple[int, int]] = {}  # key → (priority, order of arrival)
+        self._queues: tuple[list, list] = ([], [])  # heaps of (priority, arrival, key): with / without structure
         self.arrivals = 0
         self.running: tuple[str, str] | None = None
         self.finished: deque[tuple[str, str]] = deque()  # appended by the executor's thread
 
-    def want(self, key: tuple[str, str], priority: int) -> None:
+    def want(self, key: tuple[str, str], priority: int, searched: bool) -> None:
         old = self.wanting.get(key)
+        if old is not None and old[0] <= priority:
+            return
         self.arrivals += 1
-        self.wanting[key] = (priority, self.arrivals) if old is None else (min(priority, old[0]), old[1])
+        entry = (priority, self.arrivals if old is None else old[1])
+        self.wanting[key] = entry
+        heapq.heappush(self._queues[0 if searched else 1], (*entry, key))
 
-    def next(self) -> tuple[str, str]:
-        key = min(self.wanting, key=self.wanting.__getitem__)
-        del self.wanting[key]
-        return key
+    def next(self, searches: bool) -> tuple[str, str] | None:
+        """The next stream to judge (``searches``: one without a structure may be taken), or ``None``."""
+        queues = [q for q in (self._queues if searches else self._queues[:1]) if q]
+        while queues:
+            queue = min(queues, key=lambda q: q[0][:2])
+            priority, arrival, key = heapq.heappop(queue)
+            if self.wanting.get(key) == (priority, arrival):  # else: a stale entry, superseded or taken
+                del self.wanting[key]
+                return key
+            queues = [q for q in queues if q]
+        return None
 
 
 class _Stream:
@@ -641,18 +660,22 @@ class _Stream:
             return self.latest.model
         self.counters.awaiting += 1
         first = self.latest is None or self.judged is None and self.latest.model.structure is None
-        self.scheduler.want((self.vehicle, self.actuator), 0 if self.changed else 1 if first or self.judged else 2)
+        self.scheduler.want((self.vehicle, self.actuator), 0 if self.changed else 1 if first or self.judged else 2,
+                            self.structure is not None)
+        if self.latest is None and self.structure is None and not self.budget.available(now):
+            self.counters.searches_deferred += 1
+            return Model.failed("uncertain", DEFERRED, ts=snap.window.ts, n_u=self.shape[1], n_y=self.shape[2],
+                                method="corr", info={"samples": snap.samples, "segments": snap.segments,
+                                                     "judging_block": block})
         return self._last_verdict(snap, block)
 
-    def dispatch(self, now: float) -> ModelUpdate | None:
-        """The scheduler's turn for this stream: judge its latest window, unless it has a verdict already.
-        Returns the latest window's model again when it cannot be judged now (no structure yet, no search
-        budget: it says so)."""
+    def dispatch(self, now: float) -> None:
+        """The scheduler's turn for this stream: judge its latest window, unless it has a verdict already
+        (the scheduler offers a stream without a structure only when a search can start)."""
         if self.last_update is None or self.job is not None or (
                 self.latest is not None and self.latest.block >= self.last_update.block):
-            return None
-        deferred = self._submit(self.last_snap, self.last_update.block, now)
-        return None if deferred is None else self._republished(deferred, now)
+            return
+        self._submit(self.last_snap, self.last_update.block, now)
 
     def republish(self, now: float) -> ModelUpdate | None:
         """After a judgement beside the batches has finished: the latest window's model again, with the new
@@ -876,14 +899,15 @@ class Pipeline:
         running = self._streams.get(sched.running)
         if running is None or running.job is None:
             sched.running = None
-        while sched.running is None and sched.wanting:
-            key = sched.next()
+        while sched.running is None:
+            key = sched.next(searches=self.search_budget.available(now))
+            if key is None:
+                break
             stream = self._streams.get(key)
-            update = None if stream is None else stream.dispatch(now)
-            if update is not None:
-                out.append(update)
-            if stream is not None and stream.job is not None:
-                sched.running = key
+            if stream is not None:
+                stream.dispatch(now)
+                if stream.job is not None:
+                    sched.running = key
         return tuple(out)
 
     def _admit(self, key: tuple[str, str], batch: SampleBatch) -> tuple[_Stream | None, str]:
