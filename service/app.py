@@ -235,6 +235,8 @@ class Service:
         self._say(f"samples from {cfg.keys}{shard} (…/samples); models on servoid/<vehicle>/<actuator>/model "
                   f"(put + get), health on …/status; liveliness {liveliness_key('service', cfg.service_id)}")
         self._say(_describe_pipeline(cfg))
+        if self.judge is not None:
+            self.judge.start()
 
     def _abandon(self) -> None:
         """Undo a half-done ``__enter__`` (declarations go with the session)."""

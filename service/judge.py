@@ -29,7 +29,7 @@ def _start_judge() -> None:
 
 
 class JudgeProcess(Executor):
-    """One judge process, started at the first judgement, started again when it died."""
+    """One judge process (:meth:`start`, or at the first judgement), started again when it died."""
 
     def __init__(self) -> None:
         self._pool: ProcessPoolExecutor | None = None
@@ -39,6 +39,10 @@ class JudgeProcess(Executor):
         # spawn, not fork: the service process runs zenoh's threads
         return ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"),
                                    initializer=_start_judge)
+
+    def start(self) -> None:
+        """Start the process now rather than at the first judgement (it takes a second to import)."""
+        self.submit(os.getpid)
 
     def submit(self, fn, /, *args, **kwargs):
         if self._pool is None:
