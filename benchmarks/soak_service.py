@@ -232,10 +232,14 @@ def summarise(args, names, offset_us, seq, batch, step_us, update_us, put_ns, re
     expected = [e // update_us - o // update_us for o, e in zip(offset_us, span_end)]
     got = [0] * n
     latencies, flood_lat = [], []
-    for received_ns, key, end in received["models"]:
+    seen: set[tuple[int, int]] = set()
+    for received_ns, key, end in sorted(received["models"]):
         i = index[key]
-        got[i] += 1
         end_us = int(round(end * 1e6))
+        if (i, end_us) in seen:  # the window republished with a later judgement: counted apart
+            continue
+        seen.add((i, end_us))
+        got[i] += 1
         if end_us >= first_end[i] + 2 * update_us and (i, end_us) in put_ns:
             (flood_lat if (args.flood and i == 0) else latencies).append((received_ns - put_ns[(i, end_us)]) / 1e6)
     statuses = [received["statuses"].get(status_key(v, a), {}) for v, a in names]
@@ -260,6 +264,7 @@ def summarise(args, names, offset_us, seq, batch, step_us, update_us, put_ns, re
         "queue_drops": sum(p["queue_drops"] for p in per_stream),
         "decode_errors": sum(p["decode_errors"] for p in per_stream),
         "models_received": sum(got), "models_expected": sum(expected),
+        "models_republished": len(received["models"]) - sum(got),
         "latency_ms": pct(latencies), "flood_latency_ms": pct(flood_lat) if args.flood else None,
         "rss_start_mib": round(after[0][1] / 1024, 2) if after else None, "rss_start_t": after[0][0] if after else None,
         "rss_end_mib": round(after[-1][1] / 1024, 2) if after else None, "rss_end_t": after[-1][0] if after else None,
@@ -285,7 +290,8 @@ def report(res: dict) -> None:
           f"growth {res['rss_growth_mib_per_h']} MiB/h (linear fit after warm-up)")
     print(f"batches: published {res['batches_published']}, counted by the service {res['batches_reported']}; "
           f"lost {res['lost_batches']}, queue drops {res['queue_drops']}, decode errors {res['decode_errors']}")
-    print(f"models: {res['models_received']} received / {res['models_expected']} expected")
+    print(f"models: {res['models_received']} windows received / {res['models_expected']} expected, "
+          f"{res['models_republished']} republished with a later judgement")
     lat = res["latency_ms"]
     print(f"latency (last sample -> model arrival, warm-up excluded{', flood stream excluded' if res['flood'] else ''}): "
           f"p50 {lat['p50']} / p95 {lat['p95']} / p99 {lat['p99']} / max {lat['max']} ms")

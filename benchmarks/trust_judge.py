@@ -1,0 +1,125 @@
+"""What the judge process changes in trust (not a test): the same streams through the service's pipeline
+with judgements inline, with a judge that keeps up (each judgement done before the next update) and with
+one that lags (done only every ``--lag`` updates), the windows' final models against the truth.
+
+Deterministic: the judge here is this process, finishing its judgements when the schedule says (the
+pipeline cannot tell it from the real judge process, which finishes them when the CPU allows). Streams:
+the held-out loops of ``bench_physical.py`` (never tuned on) and the three fleet loops of
+``servoid.sim.plants.fleet``, ``--seconds`` each, 20 s windows, 1 s updates, 50 ms batches.
+
+    python benchmarks/trust_judge.py                 # ≈ 4 min
+    python benchmarks/trust_judge.py --lag 8 --json trust-judge.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from concurrent.futures import Executor, Future
+from pathlib import Path
+
+import numpy as np
+
+from servoid.core import frequency_response_error
+from servoid.core.wire import SampleBatch
+from servoid.service.pipeline import Pipeline, PipelineConfig
+from servoid.sim.plants.closed_loop import simulate_closed_loop
+from servoid.sim.plants.fleet import fleet_plants
+
+sys.path.insert(0, str(Path(__file__).parent))
+from bench_physical import HELD_OUT  # noqa: E402
+
+#: An ok model farther than this from the truth (relative frequency-response error) counts as wrong.
+WRONG = 0.3
+
+
+class ScheduledJudge(Executor):
+    """Runs a submitted judgement when :meth:`finish` is called (by the schedule of :func:`fly`)."""
+
+    def __init__(self):
+        self.held: list = []
+
+    def submit(self, fn, /, *args, **kwargs):
+        future = Future()
+        self.held.append((future, fn, args))
+        return future
+
+    def finish(self) -> None:
+        done, self.held = self.held, []
+        for future, fn, args in done:
+            future.set_result(fn(*args))
+
+
+def batches(spec, seconds: float, seed: int) -> list[SampleBatch]:
+    data = simulate_closed_loop(spec, int(round(seconds / spec.truth.ts)), np.random.default_rng(seed)).signals
+    rate, size = 1.0 / data.ts, max(int(round(0.05 / data.ts)), 1)
+    ts_us = int(round(data.ts * 1e6))
+    out = []
+    for k, i in enumerate(range(0, data.n_samples - size + 1, size)):
+        t = ts_us * np.arange(i, i + size, dtype=np.int64)
+        out.append(SampleBatch.of("uav1", "a0", 0, k, rate, t, data.r[i:i + size], data.u[i:i + size],
+                                  data.y[i:i + size]))
+    return out
+
+
+def fly(spec, stream: list[SampleBatch], mode: str, lag: int) -> dict:
+    """The final model of every window (the last one published for it) under one judging mode."""
+    judge = None if mode == "inline" else ScheduledJudge()
+    pipeline = Pipeline(PipelineConfig(window_s=20.0, update_s=1.0), judge=judge)
+    final: dict[int, object] = {}
+    updates_seen = 0
+    for k, batch in enumerate(stream):
+        updates = list(pipeline.on_batch(batch, now=k * 0.05).models)
+        updates_seen += len(updates)
+        if judge is not None and updates and (mode == "keeps-up" or updates_seen % lag == 0):
+            judge.finish()
+        if judge is not None:
+            updates += pipeline.collect(now=k * 0.05)
+        for u in updates:
+            final[u.block] = u.model
+    if judge is not None:  # the stream ends: what is under way finishes and is published
+        for _ in range(3):
+            judge.finish()
+            for u in pipeline.collect(now=len(stream) * 0.05):
+                final[u.block] = u.model
+    ok = [m for b, m in final.items() if m.ok and b >= 20]  # after the first window
+    errors = [frequency_response_error(m, spec.truth) for m in ok]
+    judged = pipeline.status("uav1", "a0").counters["judged"]
+    return {"windows": len([b for b in final if b >= 20]), "ok": len(ok), "judged": judged,
+            "median_error": float(np.median(errors)) if errors else None,
+            "max_error": float(max(errors)) if errors else None, "wrong_ok": sum(e > WRONG for e in errors)}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--seconds", type=float, default=70.0)
+    p.add_argument("--seed", type=int, default=31)
+    p.add_argument("--lag", type=int, default=4, help="the lagging judge finishes every LAG updates [4]")
+    p.add_argument("--json", type=Path)
+    args = p.parse_args(argv)
+    cases = {name: case.spec() for name, case in HELD_OUT.items()}
+    cases.update({f"fleet-{spec.name}": spec for spec in fleet_plants()})
+    modes = ("inline", "keeps-up", f"lags-{args.lag}")
+    print(f"# {args.seconds:g} s per stream, seed {args.seed}, windows after the first 20 s; wrong = ok with FR "
+          f"error > {WRONG}")
+    print("stream | " + " | ".join(f"{m}: ok/windows, judged, median/max error, wrong" for m in modes))
+    rows = {}
+    for name, spec in cases.items():
+        stream = batches(spec, args.seconds, args.seed)
+        rows[name] = {m: fly(spec, stream, "lags" if m.startswith("lags") else m, args.lag) for m in modes}
+        cells = []
+        for m in modes:
+            r = rows[name][m]
+            err = "—" if r["ok"] == 0 else f"{r['median_error']:.3f}/{r['max_error']:.3f}"
+            cells.append(f"{r['ok']}/{r['windows']}, {r['judged']}, {err}, {r['wrong_ok']}")
+        print(f"{name} | " + " | ".join(cells), flush=True)
+    wrong = {m: sum(rows[n][m]["wrong_ok"] for n in rows) for m in modes}
+    print("# wrong ok windows: " + ", ".join(f"{m} {w}" for m, w in wrong.items()))
+    if args.json:
+        args.json.write_text(json.dumps({"args": vars(args) | {"json": str(args.json)}, "rows": rows}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
