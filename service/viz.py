@@ -406,6 +406,17 @@ def log_truth(rec: rr.RecordingStream, vehicle: str, actuator: str, truth: Model
             rr.Points2D(pole_points(truth.poles()), radii=0.03, colors=[TRUTH_COLOUR]), static=True)
 
 
+def _basis(info: dict) -> str:
+    """What a model between judgements rests on (docs/contracts.md): the judgement it was tracked or
+    carried from, and the one under way that will replace it."""
+    out = ""
+    if "judged_at_block" in info:
+        out += f", judged at block {info['judged_at_block']}"
+    if "judging_block" in info:
+        out += f", judgement of block {info['judging_block']} under way"
+    return out
+
+
 def log_model(rec: rr.RecordingStream, update: ModelUpdate, *, detail: bool = True,
               clock: StreamClock = StreamClock()) -> None:
     """Status, poles, fit, bandwidth and phase delay, the physical template's parameters and the dominant
@@ -414,7 +425,7 @@ def log_model(rec: rr.RecordingStream, update: ModelUpdate, *, detail: bool = Tr
     v, a, model = update.vehicle, update.actuator, update.model
     clock.set_time(rec, update.window.end)
     level = "INFO" if model.ok else "WARN"
-    text = f"{model.status}: order {model.order}, {update.window.samples} samples"
+    text = f"{model.status}: order {model.order}, {update.window.samples} samples" + _basis(model.info)
     rec.log(model_path(v, a, "status"), rr.TextLog(text + (f" — {model.message}" if model.message else ""),
                                                    level=level))
     if detail and len(model.singular_values):
