@@ -24,7 +24,6 @@ import functools
 from dataclasses import dataclass, field
 
 import numpy as np
-
 import scipy.fft as sfft
 
 from servoid.core.correlation import (CorrelationAccumulator, Correlations, Layout, RawSums, Totals, as_block,
@@ -205,14 +204,14 @@ def piece_sums(pre: np.ndarray, rows: np.ndarray, lo: int, hi: int, layout: Layo
     i, j = layout.needed
     s_rows, q_rows = _with_ones(layout)
 
-    def lagged(signals: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    def lagged(signals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Spectra of ``s`` and ``q`` of channel-first ``signals (…, width + 1, n)``."""
         return sfft.rfft(signals[..., s_rows, :], axis=-1), sfft.rfft(signals[..., q_rows, :], axis=-1)
 
     n = sfft.next_fast_len(m + reach, real=True)
     own = np.zeros((layout.width + 1, n))
     own[:-1, :m], own[-1, :m] = rows.T, 1.0
-    spec_s, spec_q = lagged(own, n)
+    spec_s, spec_q = lagged(own)
     internal = np.zeros((len(lags), layout.n_s + 1, layout.n_q + 1))
     internal[:, i, j] = sfft.irfft(spec_s[i] * np.conj(spec_q[j]), n, axis=-1)[:, lags % n].T
     cross = np.zeros_like(internal)
@@ -221,7 +220,7 @@ def piece_sums(pre: np.ndarray, rows: np.ndarray, lo: int, hi: int, layout: Layo
         parts = np.zeros((2, layout.width + 1, n))  # pre, and the head where it follows pre
         parts[0, :-1, :nb], parts[0, -1, :nb] = pre.T, 1.0
         parts[1, :-1, nb:nb + na], parts[1, -1, nb:nb + na] = head.T, 1.0
-        spec_s, spec_q = lagged(parts, n)
+        spec_s, spec_q = lagged(parts)
         both = spec_s[0, i] * np.conj(spec_q[1, j]) + spec_s[1, i] * np.conj(spec_q[0, j])
         cross[:, i, j] = sfft.irfft(both, n, axis=-1)[:, lags % n].T
     gap = np.abs(lags)  # the pair counts are known exactly (the FFT would leave them rounded)

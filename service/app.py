@@ -347,17 +347,11 @@ class Service:
                 try:
                     self._handle(*item)
                 except Exception as exc:  # one bad batch or a bug must not stop the service
-                    self.internal_errors += 1
-                    if self.internal_errors == 1:  # the first with its traceback, the rest counted
-                        log.exception("internal error on a batch from %s", item[0])
-                    self._kind_log.add(f"internal error ({type(exc).__name__})", item[0])
+                    self._internal_error(exc, item[0])
             try:
                 self._publish_judged()
-            except Exception as exc:  # as for a batch: counted, never the end of the service
-                self.internal_errors += 1
-                if self.internal_errors == 1:
-                    log.exception("internal error publishing a judged model")
-                self._kind_log.add(f"internal error ({type(exc).__name__})", "judge")
+            except Exception as exc:  # as for a batch
+                self._internal_error(exc, "the judge's models")
             if now >= next_status:
                 self._publish_dirty_statuses()
                 self._kind_log.flush(now)
@@ -366,6 +360,13 @@ class Service:
             self.drops.add(key)
             self.unprocessed += 1
         self._kind_log.flush(time.monotonic(), force=True)
+
+    def _internal_error(self, exc: Exception, where: str) -> None:
+        """Counted, never the end of the service: the first with its traceback, the rest by kind."""
+        self.internal_errors += 1
+        if self.internal_errors == 1:
+            log.exception("internal error (%s)", where)
+        self._kind_log.add(f"internal error ({type(exc).__name__})", where)
 
     def _handle(self, key: str, payload: bytes, received: float) -> None:
         try:
@@ -385,6 +386,7 @@ class Service:
         if not result.accepted:
             return
         self._dirty.add((vehicle, actuator))
+        self.models += len(result.models)
         self._publish_updates(result.models, lambda: self._record(lambda rec: rec.on_batch(batch)))
 
     def _publish_judged(self) -> None:
@@ -392,8 +394,7 @@ class Service:
         if self.judge is None:
             return
         for update in self.pipeline.collect(now=time.time()):
-            self._publish_updates((update,))
-            self.models -= 1  # ``models`` is one per window; the streams' statuses count ``republished``
+            self._publish_updates((update,))  # not in ``models`` (one per window): the statuses count them
 
     def _publish_updates(self, updates, record_batch=None) -> None:
         """Put each model and the stream's status, then record and persist them (the batch first, if any)."""
@@ -434,7 +435,6 @@ class Service:
         if update.model.ok:
             self.latest_ok.set(key, body)
         self._publisher(key, reliable=True).put(body)
-        self.models += 1
         latency = 1e3 * (time.time() - update.host_time)
         stream = (update.vehicle, update.actuator)
         self._latency_ms[stream] = (latency, max(latency, self._latency_ms.get(stream, (0.0, 0.0))[1]))

@@ -5,10 +5,10 @@ A judgement costs tens of milliseconds and a structure search over a hundred (do
 in the worker, every other stream's batches and models would queue behind it. In one child process at
 a lower priority (niceness :data:`NICENESS`) the worker preempts it whenever batches arrive, and the
 judge has the CPU the batches leave. The worker hands it a window's frozen sums and gets the model back
-(:class:`concurrent.futures.ProcessPoolExecutor`, one process: judgements of one service run one after
-another, oldest first); meanwhile each stream publishes its last verdict
-(:mod:`servoid.service.pipeline`, "Judgements"). A judge that dies is replaced at the next judgement; the
-judgement it was running is reported as an ``error`` model and counted (``judge_errors``).
+(:class:`concurrent.futures.ProcessPoolExecutor`, one process); which stream it judges next, and what the
+streams publish meanwhile, the pipeline decides (:mod:`servoid.service.pipeline`; docs/architecture.md,
+"Judgements"). A judge that dies is replaced at the next judgement; the judgement it was running is
+reported as an ``error`` model and counted (``judge_errors``).
 """
 
 from __future__ import annotations
@@ -33,7 +33,6 @@ class JudgeProcess(Executor):
 
     def __init__(self) -> None:
         self._pool: ProcessPoolExecutor | None = None
-        self.restarts = 0
 
     def _new(self) -> ProcessPoolExecutor:
         # spawn, not fork: the service process runs zenoh's threads
@@ -52,7 +51,6 @@ class JudgeProcess(Executor):
         except RuntimeError:  # BrokenProcessPool: the judge died (killed, out of memory); start another
             self._pool.shutdown(wait=False, cancel_futures=True)
             self._pool = self._new()
-            self.restarts += 1
             return self._pool.submit(fn, *args, **kwargs)
 
     def shutdown(self, wait: bool = True, *, cancel_futures: bool = True) -> None:

@@ -34,12 +34,12 @@ Rules
   and judged again ``judge_every`` updates later; while the window grows, and when the data were
   refused before any fit (``insufficient_data``, …), every update is judged. Costs and the
   measurements behind the defaults: docs/resources.md, "Time"; the trust they keep: docs/trust.md §7.
-* **Judgements beside the batches** (a judge executor, docs/architecture.md "Judgements"): a stream has
-  one judgement under way at a time; a window due one meanwhile gets the last verdict (``ok`` only while
-  it predicts the window, as tracking; ``info.judging_block``, counter ``awaiting``), and when it ends
-  :meth:`Pipeline.collect` republishes the latest window with the new verdict (``republished``) and
-  submits that window's own judgement if it was left waiting. Without an executor, judgements run
-  inline and every rule above holds update by update.
+* **Judgements beside the batches** (a judge executor, docs/architecture.md "Judgements"): a window due
+  a judgement asks the :class:`_Scheduler` for one and gets the last verdict meanwhile (``ok`` only while
+  it predicts the window, as tracking; ``info.judging_block``, counter ``awaiting``). :meth:`Pipeline.collect`
+  hands the judge one stream's latest window at a time, the most urgent first, and when a judgement ends
+  republishes that stream's latest window with the new verdict (``republished``). Without an executor,
+  judgements run inline and every rule above holds update by update.
 * **Segments.** No correlation pair spans missing data. A new segment starts when the driver's
   ``segment_id`` changes, when batches are lost (a ``seq`` jump), when the samples' clock jumps,
   at NaN rows (missing values), and after a clock reset (which also empties the window).
@@ -659,8 +659,9 @@ class _Stream:
             self._collect(now)  # an inline judge is done at once
             return self.latest.model
         self.counters.awaiting += 1
-        first = self.latest is None or self.judged is None and self.latest.model.structure is None
-        self.scheduler.want((self.vehicle, self.actuator), 0 if self.changed else 1 if first or self.judged else 2,
+        # the _Scheduler's urgency: a model that stopped predicting; a first or scheduled judgement; the rest
+        scheduled = self.latest is None or self.judged is not None or self.latest.model.structure is None
+        self.scheduler.want((self.vehicle, self.actuator), 0 if self.changed else 1 if scheduled else 2,
                             self.structure is not None)
         if self.latest is None and self.structure is None and not self.budget.available(now):
             self.counters.searches_deferred += 1

@@ -64,8 +64,6 @@ def child_argv(argv: list[str], config: ServeConfig, shard: int, hub: str) -> li
     return [sys.executable, "-m", "servoid.cli", "serve", *out]
 
 
-
-
 @dataclass
 class _Child:
     shard: int

@@ -4,6 +4,7 @@ judgement runs, the republication when it ends, a judge that fails, and the real
 from __future__ import annotations
 
 import os
+import time
 from concurrent.futures import Executor, Future
 
 import numpy as np
@@ -139,11 +140,14 @@ def test_the_judge_process_judges_at_a_lower_priority_and_its_models_come_back()
         pipeline = Pipeline(PipelineConfig(window_s=20.0, update_s=1.0), judge=judge)
         batches = esc_batches(30, seed=6)
         updates = feed(pipeline, batches)
-        for stream in pipeline._streams.values():  # wait for the judgement under way, then the one left waiting
-            for _ in range(2):
-                if stream.job is not None:
-                    stream.job.future.result(timeout=120)
-                updates += pipeline.collect(now=100.0)
+
+        def final_in() -> bool:  # the last window's own verdict, as a consumer waits for it
+            return updates[-1].window.end == pytest.approx(30.0) and "judging_block" not in updates[-1].model.info
+
+        deadline = time.monotonic() + 120
+        while not final_in() and time.monotonic() < deadline:
+            time.sleep(0.05)
+            updates += pipeline.collect(now=100.0)
         final = updates[-1]
         assert final.window.end == pytest.approx(30.0) and "judging_block" not in final.model.info
         assert final.model.status == "ok", final.model.message
