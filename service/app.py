@@ -21,8 +21,10 @@ SIGINT/SIGTERM flush the recording and exit 0.
 
 from __future__ import annotations
 
+import faulthandler
 import json
 import logging
+import signal
 import sys
 import threading
 import time
@@ -300,7 +302,7 @@ class Service:
         if self.session is not None:
             self.session.close()
         if self.judge is not None:
-            self.judge.shutdown()  # the judgement under way, if any, finishes first (at most a search)
+            self.judge.shutdown()  # the judgement under way is abandoned, not awaited (service/judge.py)
         by_kind = Counter()
         for key, n in self.rejections.items():
             by_kind[key[0] if isinstance(key, tuple) else key] += n  # "other": past the counted keys
@@ -525,6 +527,7 @@ def main(argv: list[str] | None = None) -> int:
         config = from_args(argv)
     except UsageError as exc:
         return usage_failure(PROG, exc)
+    faulthandler.register(signal.SIGUSR1, all_threads=True)  # ``kill -USR1 <pid>``: every thread's stack, on stderr
     stop = threading.Event()
     with stop_on_signals(stop):
         if config.workers:

@@ -8,13 +8,16 @@ judge has the CPU the batches leave. The worker hands it a window's frozen sums 
 (:class:`concurrent.futures.ProcessPoolExecutor`, one process); which stream it judges next, and what the
 streams publish meanwhile, the pipeline decides (:mod:`servoid.service.pipeline`; docs/architecture.md,
 "Judgements"). A judge that dies is replaced at the next judgement; the judgement it was running is
-reported as an ``error`` model and counted (``judge_errors``).
+reported as an ``error`` model and counted (``judge_errors``). At a stop the judgement under way is
+abandoned, not awaited: its model could not be published any more, and a judgement can take seconds on a
+loaded machine (or the judge may still be importing, right after the start).
 """
 
 from __future__ import annotations
 
 import multiprocessing
 import os
+import signal
 from concurrent.futures import Executor, ProcessPoolExecutor
 
 from servoid.edge.process import die_with_parent
@@ -23,8 +26,13 @@ from servoid.edge.process import die_with_parent
 NICENESS = 10
 
 
+#: Seconds a stopping service waits for its terminated judge to end.
+STOP_TIMEOUT_S = 5.0
+
+
 def _start_judge() -> None:
     die_with_parent()
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole process group: the service stops it
     os.nice(NICENESS)
 
 
@@ -54,7 +62,17 @@ class JudgeProcess(Executor):
             return self._pool.submit(fn, *args, **kwargs)
 
     def shutdown(self, wait: bool = True, *, cancel_futures: bool = True) -> None:
-        if self._pool is not None:
-            self._pool.shutdown(wait=wait, cancel_futures=cancel_futures)
-            self._pool = None
+        """Stop the judge now: queued judgements are cancelled and the one under way is abandoned (its
+        future fails with ``BrokenProcessPool``). ``wait``: until the process has ended (at most
+        :data:`STOP_TIMEOUT_S`)."""
+        pool, self._pool = self._pool, None
+        if pool is None:
+            return
+        processes = list((getattr(pool, "_processes", None) or {}).values())  # no public handle on them
+        pool.shutdown(wait=False, cancel_futures=True)
+        for process in processes:
+            process.terminate()
+        if wait:
+            for process in processes:
+                process.join(STOP_TIMEOUT_S)
 

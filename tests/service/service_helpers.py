@@ -87,7 +87,14 @@ class ServeProcess:
 
     def stop(self, sig: int = signal.SIGINT) -> int:
         self.proc.send_signal(sig)
-        return self.proc.wait(timeout=TIMEOUT_S)
+        try:
+            return self.proc.wait(timeout=TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            self.proc.send_signal(signal.SIGUSR1)  # the service prints every thread's stack (faulthandler)
+            time.sleep(1.0)
+            self.kill()
+            raise AssertionError(f"serve did not stop within {TIMEOUT_S} s of signal {sig}; its output ends "
+                                 f"{self.stdout[-2000:]!r}; its threads:\n{self.stderr[-8000:]}") from None
 
     def kill(self) -> None:
         if self.proc.poll() is None:

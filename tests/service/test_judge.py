@@ -5,13 +5,13 @@ from __future__ import annotations
 
 import os
 import time
-from concurrent.futures import Executor, Future
+from concurrent.futures import BrokenExecutor, Executor, Future
 
 import numpy as np
 import pytest
 
 from servoid.core import Signals
-from servoid.service.judge import NICENESS, JudgeProcess
+from servoid.service.judge import NICENESS, STOP_TIMEOUT_S, JudgeProcess
 from servoid.service.pipeline import JUDGING, NO_LONGER_PREDICTS, Pipeline, PipelineConfig
 from servoid.sim import simulate_closed_loop
 from servoid.sim.plants.fleet import fleet_plants
@@ -154,3 +154,20 @@ def test_the_judge_process_judges_at_a_lower_priority_and_its_models_come_back()
         assert pipeline.status("uav1", "roll").counters["judge_errors"] == 0
     finally:
         judge.shutdown()
+
+
+def test_a_stop_abandons_the_judgement_under_way_and_ends_the_judge_process():
+    judge = JudgeProcess()
+    pid = judge.submit(os.getpid).result(timeout=60)
+    running = judge.submit(time.sleep, 60)
+    deadline = time.monotonic() + 10
+    while not running.running() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert running.running()
+    started = time.monotonic()
+    judge.shutdown()
+    assert time.monotonic() - started < STOP_TIMEOUT_S
+    with pytest.raises(BrokenExecutor):
+        running.result(timeout=10)
+    with pytest.raises(ProcessLookupError):
+        os.kill(pid, 0)
