@@ -215,6 +215,7 @@ def start_service(args, endpoint: str, workdir: Path) -> subprocess.Popen:
            "--window-s", str(args.window_s), "--update-s", str(args.update_s)]
     cmd += ["--workers", str(workers)] if workers else []
     cmd += ["--judge", args.judge] if getattr(args, "judge", None) else []
+    cmd += ["--structure-every", str(args.structure_every)] if getattr(args, "structure_every", None) else []
     if args.rrd:
         cmd += ["--rrd", str(workdir / "bench.rrd")]
     if args.state_dir:
@@ -570,6 +571,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--layouts", help="fleets to run as VEHICLESxACTUATORS, e.g. 25x8,50x8 [4x8,6x8,8x8]")
     p.add_argument("--duration", type=float, default=60.0, help="seconds of load per level [60]")
     p.add_argument("--judge", choices=("process", "inline"), help="the service's --judge [its default: process]")
+    p.add_argument("--structure-every", type=int, metavar="N", help="the service's --structure-every [its default]")
     p.add_argument("--warmup-s", type=float, help="latency counts windows ending after this [window + 10 s]")
     p.add_argument("--rate", type=float, default=1000.0, help="samples per second per stream [1000]")
     p.add_argument("--batch-ms", type=float, default=50.0, help="batch period of a driver [50]")

@@ -23,7 +23,7 @@ import numpy as np
 
 from servoid.core import frequency_response_error
 from servoid.core.wire import SampleBatch
-from servoid.service.pipeline import Pipeline, PipelineConfig
+from servoid.service.pipeline import STRUCTURE_EVERY, Pipeline, PipelineConfig
 from servoid.sim.plants.closed_loop import simulate_closed_loop
 from servoid.sim.plants.fleet import fleet_plants
 
@@ -63,10 +63,10 @@ def batches(spec, seconds: float, seed: int) -> list[SampleBatch]:
     return out
 
 
-def fly(spec, stream: list[SampleBatch], mode: str, lag: int) -> dict:
+def fly(spec, stream: list[SampleBatch], mode: str, lag: int, structure_every: int) -> dict:
     """The final model of every window (the last one published for it) under one judging mode."""
     judge = None if mode == "inline" else ScheduledJudge()
-    pipeline = Pipeline(PipelineConfig(window_s=20.0, update_s=1.0), judge=judge)
+    pipeline = Pipeline(PipelineConfig(window_s=20.0, update_s=1.0, structure_every=structure_every), judge=judge)
     final: dict[int, object] = {}
     updates_seen = 0
     for k, batch in enumerate(stream):
@@ -85,8 +85,9 @@ def fly(spec, stream: list[SampleBatch], mode: str, lag: int) -> dict:
                 final[u.block] = u.model
     ok = [m for b, m in final.items() if m.ok and b >= 20]  # after the first window
     errors = [frequency_response_error(m, spec.truth) for m in ok]
-    judged = pipeline.status("uav1", "a0").counters["judged"]
-    return {"windows": len([b for b in final if b >= 20]), "ok": len(ok), "judged": judged,
+    counters = pipeline.status("uav1", "a0").counters
+    judged, searches = counters["judged"], counters["structure_searches"]
+    return {"windows": len([b for b in final if b >= 20]), "ok": len(ok), "judged": judged, "searches": searches,
             "median_error": float(np.median(errors)) if errors else None,
             "max_error": float(max(errors)) if errors else None, "wrong_ok": sum(e > WRONG for e in errors)}
 
@@ -96,26 +97,37 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seconds", type=float, default=70.0)
     p.add_argument("--seed", type=int, default=31)
     p.add_argument("--lag", type=int, default=4, help="the lagging judge finishes every LAG updates [4]")
+    p.add_argument("--structure-every", type=int, default=STRUCTURE_EVERY,
+                   help=f"updates between scheduled structure searches [{STRUCTURE_EVERY}]")
+    p.add_argument("--modes", default="inline,keeps-up,lags", help="judging modes, comma separated [all three]")
+    p.add_argument("--cases", default="", help="only the streams whose name contains one of these (comma separated)")
     p.add_argument("--json", type=Path)
     args = p.parse_args(argv)
     cases = {name: case.spec() for name, case in HELD_OUT.items()}
     cases.update({f"fleet-{spec.name}": spec for spec in fleet_plants()})
-    modes = ("inline", "keeps-up", f"lags-{args.lag}")
-    print(f"# {args.seconds:g} s per stream, seed {args.seed}, windows after the first 20 s; wrong = ok with FR "
-          f"error > {WRONG}")
-    print("stream | " + " | ".join(f"{m}: ok/windows, judged, median/max error, wrong" for m in modes))
+    if args.cases:
+        cases = {n: c for n, c in cases.items() if any(part in n for part in args.cases.split(","))}
+    modes = tuple(f"lags-{args.lag}" if m == "lags" else m for m in args.modes.split(","))
+    print(f"# {args.seconds:g} s per stream, seed {args.seed}, structure searched every {args.structure_every} "
+          f"updates at least; windows after the first 20 s; wrong = ok with FR error > {WRONG}")
+    print("stream | " + " | ".join(f"{m}: ok/windows, judged (searched), median/max error, wrong" for m in modes))
     rows = {}
     for name, spec in cases.items():
         stream = batches(spec, args.seconds, args.seed)
-        rows[name] = {m: fly(spec, stream, "lags" if m.startswith("lags") else m, args.lag) for m in modes}
+        rows[name] = {m: fly(spec, stream, "lags" if m.startswith("lags") else m, args.lag, args.structure_every)
+                      for m in modes}
         cells = []
         for m in modes:
             r = rows[name][m]
             err = "—" if r["ok"] == 0 else f"{r['median_error']:.3f}/{r['max_error']:.3f}"
-            cells.append(f"{r['ok']}/{r['windows']}, {r['judged']}, {err}, {r['wrong_ok']}")
+            cells.append(f"{r['ok']}/{r['windows']}, {r['judged']} ({r['searches']}), {err}, {r['wrong_ok']}")
         print(f"{name} | " + " | ".join(cells), flush=True)
     wrong = {m: sum(rows[n][m]["wrong_ok"] for n in rows) for m in modes}
-    print("# wrong ok windows: " + ", ".join(f"{m} {w}" for m, w in wrong.items()))
+    ok = {m: sum(rows[n][m]["ok"] for n in rows) for m in modes}
+    searched = {m: sum(rows[n][m]["searches"] for n in rows) for m in modes}
+    worst = {m: max((rows[n][m]["max_error"] or 0.0) for n in rows) for m in modes}
+    print("# " + "; ".join(f"{m}: ok {ok[m]}, wrong {wrong[m]}, worst {worst[m]:.3f}, searches {searched[m]}"
+                           for m in modes))
     if args.json:
         args.json.write_text(json.dumps({"args": vars(args) | {"json": str(args.json)}, "rows": rows}, indent=1))
     return 0

@@ -17,10 +17,11 @@ Rules
   delay and, with a template, the physical parameters), every ``judge_every`` updates and at least
   once per window length. The horizon and order are *searched* (held-out prediction over the
   window's blocks) on the first judgement, on the first full window, after a model stops being
-  ``ok``, and every ``structure_every`` updates; in between the structure is reused (``structure.selection``
-  ``reused``). Searches take a token of the service's :class:`SearchBudget` (``searches_per_s``): a
-  search due beyond it waits, and a stream that has no structure yet says so (``uncertain``,
-  :data:`DEFERRED`).
+  ``ok`` (a tracked model that stops predicting is judged at once: the data changed enough to matter
+  when that judgement is not ``ok`` either), and at the latest every ``structure_every`` updates; in
+  between the structure is reused (``structure.selection`` ``reused``). Searches take a token of the
+  service's :class:`SearchBudget` (``searches_per_s``): a search due beyond it waits, and a stream
+  that has no structure yet says so (``uncertain``, :data:`DEFERRED`).
 * **Marginal models**: an ``ok`` judgement whose band is wider than half the usable width is ``ok``
   only on a structure searched on its own window: at a reused structure the window is searched at
   once, budget permitting (else ``uncertain``, :data:`MARGINAL`); it is never tracked, so the stream
@@ -66,7 +67,7 @@ from servoid.core.windows import ForgettingWindow, LagWindow, SlidingWindow, Sna
 
 #: Updates between two scheduled structure searches and between two judgements of a stream, and structure
 #: searches per second for all streams (module docstring); docs/resources.md, "Time", has the measurements.
-STRUCTURE_EVERY = 20
+STRUCTURE_EVERY = 100
 JUDGE_EVERY = 20
 SEARCHES_PER_S = 2.0
 

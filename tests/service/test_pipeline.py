@@ -324,6 +324,23 @@ def test_a_sensor_that_dies_is_not_carried_as_ok():
     assert not any(u.model.ok for u in updates if u.window.start >= 60)
 
 
+def test_a_stationary_stream_searches_its_structure_again_only_on_schedule():
+    esc = fleet_plants()[0]  # 1 kHz ESC loop, stationary: ok throughout, so only the schedule searches
+    data = simulate_closed_loop(esc, 140_000, np.random.default_rng(11)).signals
+    config = PipelineConfig(window_s=20.0, update_s=1.0, structure_every=40, searches_per_s=None)
+    updates, status = run(Pipeline(config), to_batches(data, "uav1", "esc1", 250))
+    full = [u for u in updates if u.window.end - u.window.start >= 20.0 - 1e-9]
+    assert len(full) >= 115 and all(u.model.ok for u in full)
+    searched = [u.block for u in full if u.model.structure.selection == "holdout"]
+    reused = [u.block for u in full if u.model.structure.selection == "reused"]
+    print(f"searched at blocks {searched}, judged at the searched structure at {reused}")
+    assert searched[0] < full[0].block + 20  # the first judgement of a full window searches again
+    # due 40 updates after the last search, done at the next judgement (every 20 updates), never earlier
+    assert len(searched) >= 3 and all(40 <= b - a <= 40 + 20 for a, b in zip(searched, searched[1:]))
+    assert reused  # judged in between at the searched structure
+    assert status.counters["structure_searches"] <= len(searched) + 8  # + the searches while the window grew
+
+
 def test_structure_searches_keep_to_the_service_budget_and_waiting_streams_say_so():
     data = servo_data(8000, seed=11)  # 40 s of the servo at 200 Hz, the same loop on 8 streams at once
     pipeline = Pipeline(PipelineConfig(window_s=20.0, update_s=1.0, searches_per_s=0.5))
