@@ -30,8 +30,10 @@ NICENESS = 10
 STOP_TIMEOUT_S = 5.0
 
 
-def _start_judge() -> None:
+def _start_judge(service: int) -> None:
     die_with_parent()
+    if os.getppid() != service:  # the service died while this process was starting: nobody would stop it
+        os._exit(0)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole process group: the service stops it
     os.nice(NICENESS)
 
@@ -45,7 +47,7 @@ class JudgeProcess(Executor):
     def _new(self) -> ProcessPoolExecutor:
         # spawn, not fork: the service process runs zenoh's threads
         return ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"),
-                                   initializer=_start_judge)
+                                   initializer=_start_judge, initargs=(os.getpid(),))
 
     def start(self) -> None:
         """Start the process now rather than at the first judgement (it takes a second to import)."""

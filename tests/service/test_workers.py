@@ -8,6 +8,7 @@ import re
 import signal
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -159,7 +160,15 @@ def test_shards_do_not_outlive_a_killed_hub(workers):
     assert len(shard_pids) == SHARDS
     hub.proc.kill()  # no SIGTERM to forward: the kernel tells the shards (PR_SET_PDEATHSIG)
     hub.proc.wait(timeout=TIMEOUT_S)
-    wait_for(lambda: not [pid for pid in shard_pids if alive(pid)], what="the shards to stop after their hub died")
+    try:
+        wait_for(lambda: not [pid for pid in shard_pids if alive(pid)], what="the shards to stop after their hub died")
+    except AssertionError:
+        for pid in shard_pids:  # their stacks (faulthandler) go to the hub's stderr, which they share
+            if alive(pid):
+                os.kill(pid, signal.SIGUSR1)
+        time.sleep(1.0)
+        raise AssertionError(f"shards {[pid for pid in shard_pids if alive(pid)]} outlived their hub; their "
+                             f"threads:\n{hub.stderr[-12000:]}") from None
 
 
 def test_abbreviated_options_are_refused_not_passed_to_the_shards(tmp_path):
