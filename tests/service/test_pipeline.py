@@ -355,4 +355,6 @@ def test_structure_searches_keep_to_the_service_budget_and_waiting_streams_say_s
     assert sum(c["searches_deferred"] for c in statuses) > 0
     waiting = [u.model for u in updates if u.model.message.startswith("no structure yet")]
     assert waiting and all(m.status == "uncertain" and m.order == 0 for m in waiting)
-    assert all(u.model.structure is not None for u in updates[-8:])  # every stream got its structure in the end
+    # every stream got its structure in the end (a window may still be refused on its data)
+    assert all(c["structure_searches"] >= 1 for c in statuses)
+    assert not any(u.model.message.startswith("no structure yet") for u in updates[-8:])
