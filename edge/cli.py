@@ -60,19 +60,34 @@ def parse_command(parser: argparse.ArgumentParser, argv: list[str] | None) -> ar
 def stop_on_signals(stop: threading.Event | Callable[[], None]) -> Iterator[None]:
     """Within the block SIGINT and SIGTERM request a stop; the previous handlers come back after.
 
-    ``stop`` is an Event to set or a function to call. Signals can only be handled on the main
+    ``stop`` is an Event to set or a function to call, once, by a thread of its own: a handler that set
+    the Event itself would take the Event's lock, which the interrupted main thread may hold (in
+    ``stop.wait``, or in the handler of a signal before — a killed hub's shards get SIGTERM twice), and
+    wait for it forever. The handler only writes a byte to a pipe. Signals can only be handled on the main
     thread: elsewhere (a command run from a test's worker thread) this does nothing.
     """
     request = stop.set if isinstance(stop, threading.Event) else stop
-    previous = {}
-    if threading.current_thread() is threading.main_thread():
-        for signum in (signal.SIGINT, signal.SIGTERM):
-            previous[signum] = signal.signal(signum, lambda *_: request())
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    wake_r, wake_w = os.pipe()
+
+    def relay() -> None:
+        if os.read(wake_r, 1):  # b"": the block ended without a signal
+            request()
+
+    relay_thread = threading.Thread(target=relay, name="stop-on-signal", daemon=True)
+    relay_thread.start()
+    previous = {signum: signal.signal(signum, lambda *_: os.write(wake_w, b"\0"))
+                for signum in (signal.SIGINT, signal.SIGTERM)}
     try:
         yield
     finally:
         for signum, handler in previous.items():
             signal.signal(signum, handler)
+        os.close(wake_w)
+        relay_thread.join(timeout=5.0)
+        os.close(wake_r)
 
 
 def silence_broken_stdout() -> None:

@@ -399,15 +399,15 @@ class Service:
             self._publish_updates((update,))  # not in ``models`` (one per window): the statuses count them
 
     def _publish_updates(self, updates, record_batch=None) -> None:
-        """Put each model and the stream's status, then record and persist them (the batch first, if any)."""
-        bodies = [self._publish_model(update) for update in updates]
+        """Persist and put each model, put the stream's status, then record them (the batch first, if any)."""
+        for update in updates:
+            self._publish_model(update)
         for vehicle, actuator in dict.fromkeys((u.vehicle, u.actuator) for u in updates):
             self._publish_status(self.pipeline.status(vehicle, actuator))
         if record_batch is not None:
             record_batch()
-        for update, body in zip(updates, bodies):
+        for update in updates:
             self._record(lambda rec, u=update: rec.on_model(u))
-            self._persist(update, body)
 
     def _count_decode_error(self, key: str, exc: DecodeError) -> None:
         try:
@@ -430,17 +430,17 @@ class Service:
                 key, encoding=zenoh.Encoding.APPLICATION_JSON, congestion_control=congestion)
         return pub
 
-    def _publish_model(self, update: ModelUpdate) -> str:
+    def _publish_model(self, update: ModelUpdate) -> None:
         key = model_key(update.vehicle, update.actuator)
         body = update.to_json(identified_at=time.time(), service=self.config.service_id)
         self.latest.set(key, body)
         if update.model.ok:
             self.latest_ok.set(key, body)
+        self._persist(update, body)  # before the put: a model a client saw survives a SIGKILL right after
         self._publisher(key, reliable=True).put(body)
         latency = 1e3 * (time.time() - update.host_time)
         stream = (update.vehicle, update.actuator)
         self._latency_ms[stream] = (latency, max(latency, self._latency_ms.get(stream, (0.0, 0.0))[1]))
-        return body
 
     def _publish_status(self, status: StreamStatus) -> None:
         stream = (status.vehicle, status.actuator)

@@ -77,4 +77,6 @@ class JudgeProcess(Executor):
         if wait:
             for process in processes:
                 process.join(STOP_TIMEOUT_S)
+            if not any(process.is_alive() for process in processes):
+                pool.shutdown(wait=True)  # its manager thread, done once the process is: not racing the exit
 

@@ -163,10 +163,10 @@ def test_shards_do_not_outlive_a_killed_hub(workers):
     try:
         wait_for(lambda: not [pid for pid in shard_pids if alive(pid)], what="the shards to stop after their hub died")
     except AssertionError:
-        for pid in shard_pids:  # their stacks (faulthandler) go to the hub's stderr, which they share
+        for pid in shard_pids:  # their stacks (faulthandler) go to the hub's stderr, which they share: in turn
             if alive(pid):
                 os.kill(pid, signal.SIGUSR1)
-        time.sleep(1.0)
+                time.sleep(1.0)
         raise AssertionError(f"shards {[pid for pid in shard_pids if alive(pid)]} outlived their hub; their "
                              f"threads:\n{hub.stderr[-12000:]}") from None
 
