@@ -62,9 +62,9 @@ def stop_on_signals(stop: threading.Event | Callable[[], None]) -> Iterator[None
 
     ``stop`` is an Event to set or a function to call, once, by a thread of its own: a handler that set
     the Event itself would take the Event's lock, which the interrupted main thread may hold (in
-    ``stop.wait``, or in the handler of a signal before — a killed hub's shards get SIGTERM twice), and
-    wait for it forever. The handler only writes a byte to a pipe. Signals can only be handled on the main
-    thread: elsewhere (a command run from a test's worker thread) this does nothing.
+    ``stop.wait``, or in the handler of an earlier signal: a killed hub's shards hung so, in nested
+    handlers), and wait for it forever. The handler only writes a byte to a pipe. Signals can only be
+    handled on the main thread: elsewhere (a command run from a test's worker thread) this does nothing.
     """
     request = stop.set if isinstance(stop, threading.Event) else stop
     if threading.current_thread() is not threading.main_thread():

@@ -152,7 +152,7 @@ def parser() -> argparse.ArgumentParser:
                    help="judge a stream every N updates (at least once per window), track or carry its model "
                    "in between [20]")
     p.add_argument("--structure-every", type=int, metavar="N", help="search horizon and order at least every N "
-                   f"updates (and when a model stops being ok or stops predicting) [{STRUCTURE_EVERY}]")
+                   f"updates (and when a model stops being ok) [{STRUCTURE_EVERY}]")
     p.add_argument("--searches-per-s", type=float, metavar="R",
                    help="structure searches per second for all streams together [2]")
     p.add_argument("--workers", type=int, metavar="N", help="run N shards as processes behind a hub listening "

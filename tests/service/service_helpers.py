@@ -56,6 +56,30 @@ def wait_for(predicate, timeout_s: float = TIMEOUT_S, interval_s: float = 0.05, 
     raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
 
+def children_of(pid: int) -> list[int]:
+    """The processes whose parent is ``pid`` (from /proc)."""
+    out = []
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/stat") as f:
+                stat = f.read()
+        except OSError:  # gone meanwhile
+            continue
+        if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
+            out.append(int(entry))
+    return out
+
+
+def alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
 class ServeProcess:
     """``python -m servoid.cli serve …`` with its output in files (no pipe can fill up)."""
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import os
 import time
-from pathlib import Path
 from concurrent.futures import BrokenExecutor, Executor, Future
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,7 +17,7 @@ from servoid.service.pipeline import JUDGING, NO_LONGER_PREDICTS, Pipeline, Pipe
 from servoid.sim import simulate_closed_loop
 from servoid.sim.plants.fleet import fleet_plants
 
-from service_helpers import TIMEOUT_S, to_batches, wait_for
+from service_helpers import TIMEOUT_S, alive, children_of, to_batches, wait_for
 
 
 class HeldJudge(Executor):
@@ -175,8 +175,6 @@ def test_a_stop_abandons_the_judgement_under_way_and_ends_the_judge_process():
 
 
 def test_a_service_killed_while_its_judge_starts_leaves_no_judge_behind(serve):
-    from test_workers import alive, children_of
-
     svc = serve([])  # ready: the judge process exists and is most likely still importing
     judges = [pid for pid in children_of(svc.proc.pid) if b"spawn_main" in Path(f"/proc/{pid}/cmdline").read_bytes()]
     assert len(judges) == 1

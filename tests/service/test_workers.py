@@ -15,7 +15,7 @@ import pytest
 
 from servoid.core.wire import shard_of
 from servoid.sim import plant, simulate_closed_loop
-from service_helpers import TIMEOUT_S, ServeProcess, get_models, publish, to_batches, wait_for
+from service_helpers import TIMEOUT_S, ServeProcess, alive, children_of, get_models, publish, to_batches, wait_for
 
 pytestmark = pytest.mark.bus
 
@@ -23,30 +23,6 @@ VEHICLES = ("v000", "v001", "v002", "v003")  # two per shard
 SHARDS = 2
 SECONDS, RATE_HZ, BATCH = 12.0, 200.0, 100  # 12 s of the servo at 200 Hz, 24 batches per vehicle
 SERVICE_ID = "wk"
-
-
-def children_of(pid: int) -> list[int]:
-    """The processes whose parent is ``pid`` (from /proc)."""
-    out = []
-    for entry in os.listdir("/proc"):
-        if not entry.isdigit():
-            continue
-        try:
-            with open(f"/proc/{entry}/stat") as f:
-                stat = f.read()
-        except OSError:  # gone meanwhile
-            continue
-        if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
-            out.append(int(entry))
-    return out
-
-
-def alive(pid: int) -> bool:
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
-    except OSError:
-        return False
 
 
 @pytest.fixture
