@@ -495,6 +495,10 @@ def header(args) -> str:
 def breakdown(args, data: list[np.ndarray]) -> dict:
     """What the service's worker spends per batch and per model, measured stage by stage in this process."""
     from servoid.service.pipeline import Pipeline, PipelineConfig
+    try:
+        from servoid.core.wire import peek
+    except ImportError:
+        peek = None
 
     pipeline = Pipeline(PipelineConfig(window_s=args.window_s, update_s=args.update_s))
     names = fleet_names(str(args.breakdown_streams))
@@ -511,18 +515,24 @@ def breakdown(args, data: list[np.ndarray]) -> dict:
             lo = (k * batch) % (len(rows) - batch)
             t = (i % phases) * batch * step_us + step_us * np.arange(k * batch, (k + 1) * batch, dtype=np.int64)
             body = payload(v.encode(), a.encode(), k, rate, t, rows[lo:lo + batch].astype("<f8").tobytes())
+            now = k * args.batch_ms / 1000  # host time runs with the data
             t0 = time.perf_counter()
-            b = SampleBatch.decode(body)
-            t1 = time.perf_counter()
-            result = pipeline.on_batch(b, now=k * args.batch_ms / 1000)  # host time runs with the data
+            if peek is None:  # an older servoid (--breakdown of a baseline commit): every batch decoded and fed
+                b = SampleBatch.decode(body)
+                t1 = time.perf_counter()
+                models = pipeline.on_batch(b, now=now).models
+            else:  # as the service takes them: the header read, the batch held or fed with the held ones
+                header = peek(body)
+                t1 = time.perf_counter()
+                models = tuple(u for _, result in pipeline.offer(header, body, now=now) for u in result.models)
             t2 = time.perf_counter()
             if k < warm:
                 continue
             times["decode"].append(t1 - t0)
-            if not result.models:
+            if not models:
                 times["batch"].append(t2 - t1)
                 continue
-            u = result.models[0]
+            u = models[0]
             s = u.model.structure
             times["none" if s is None else s.selection].append(t2 - t1)
             t3 = time.perf_counter()

@@ -30,12 +30,13 @@ Sample batch encoding ``application/x-servoid-samplebatch;v=1`` — little-endia
 
 from __future__ import annotations
 
+import functools
 import json
 import re
 import struct
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -140,6 +141,8 @@ class SampleBatch:
     t_us : (n,) uint64 — vehicle clock [µs]; values : (n, n_r + n_u + n_y) float64, rows ``[r | u | y]``
     (the layout of the aligner, the wire and the correlation sums), NaN = missing; n_r, n_u : channel
     counts of ``r`` and ``u`` (``y`` takes the rest). ``r``, ``u``, ``y`` are views of ``values``.
+    batches : consecutive wire batches this one joins (:meth:`join`), numbered ``seq … seq + batches − 1``;
+    the wire carries one at a time.
     """
 
     vehicle: str
@@ -151,6 +154,7 @@ class SampleBatch:
     values: np.ndarray
     n_r: int
     n_u: int
+    batches: int = 1
 
     @classmethod
     def of(cls, vehicle: str, actuator: str, segment_id: int, seq: int, rate_hz: float, t_us, r, u, y) -> "SampleBatch":
@@ -180,6 +184,8 @@ class SampleBatch:
             raise DataShapeError(f"rate_hz must be in [{MIN_RATE_HZ:g}, {MAX_RATE_HZ:g}], got {self.rate_hz}")
         if not (0 <= int(self.segment_id) < 2**64 and 0 <= int(self.seq) < 2**64):
             raise DataShapeError("segment_id and seq must fit in uint64")
+        if not (isinstance(self.batches, int) and 1 <= self.batches <= 2**64 - int(self.seq)):
+            raise DataShapeError(f"batches must be a positive count of sequence numbers, got {self.batches!r}")
         for name, value in (("t_us", t), ("values", values), ("n_r", n_r), ("n_u", n_u),
                             ("rate_hz", float(self.rate_hz)), ("segment_id", int(self.segment_id)),
                             ("seq", int(self.seq))):
@@ -206,10 +212,16 @@ class SampleBatch:
     def y(self) -> np.ndarray:
         return self.values[:, self.n_r + self.n_u:]
 
+    @property
+    def last_seq(self) -> int:
+        return self.seq + self.batches - 1
+
     def __len__(self) -> int:
         return len(self.t_us)
 
     def encode(self) -> bytes:
+        if self.batches != 1:
+            raise DataShapeError(f"a batch joining {self.batches} wire batches has no wire form: encode its parts")
         v, a = self.vehicle.encode(), self.actuator.encode()
         head = HEADER.pack(MAGIC, VERSION, 0, len(self), self.n_r, self.n_u, self.n_y,
                             len(v), len(a), self.segment_id, self.seq, self.rate_hz)
@@ -219,32 +231,93 @@ class SampleBatch:
     @classmethod
     def decode(cls, data: bytes | bytearray | memoryview) -> "SampleBatch":
         """Parse and validate; any malformation raises :class:`DecodeError`."""
-        buf = bytes(data)
-        if len(buf) < HEADER.size:
-            raise DecodeError(f"sample batch truncated: {len(buf)} bytes < header {HEADER.size}")
-        magic, version, _flags, n, n_r, n_u, n_y, lv, la, seg, seq, rate = HEADER.unpack_from(buf)
-        if magic != MAGIC:
-            raise DecodeError(f"not a sample batch (magic {magic!r})")
-        if version != VERSION:
-            raise DecodeError(f"unsupported sample batch version {version} (this build reads {VERSION})")
-        if n > MAX_SAMPLES or not all(1 <= c <= MAX_CHANNELS for c in (n_r, n_u, n_y)):
-            raise DecodeError(f"sample batch too large or empty: n={n}, channels=({n_r}, {n_u}, {n_y})")
-        width = n_r + n_u + n_y
-        expected = HEADER.size + lv + la + 8 * n + 8 * n * width
-        if len(buf) != expected:
-            raise DecodeError(f"sample batch length {len(buf)} != {expected} from its header")
-        pos = HEADER.size
+        buf = data if isinstance(data, bytes) else bytes(data)
+        return cls.join(((peek(buf), buf),))
+
+    @classmethod
+    def join(cls, parts) -> "SampleBatch":
+        """One batch of the wire batches ``parts`` (``(header, payload)`` pairs, :func:`peek`), which must
+        follow each other: one stream and segment, consecutive ``seq``. Their rows are concatenated as they
+        are: whether the clock runs on evenly across them is the reader's to check."""
+        first = parts[0][0]
+        width = sum(first.channels)
+        for k, (h, _) in enumerate(parts[1:], 1):
+            if ((h.vehicle, h.actuator, h.segment_id, h.channels, h.rate_hz) != (first.vehicle, first.actuator,
+                                                                                  first.segment_id, first.channels,
+                                                                                  first.rate_hz)
+                    or h.seq != first.seq + k):
+                raise DataShapeError(f"batch {h.seq} does not follow batch {first.seq + k - 1} of its stream")
+        t_us = [np.frombuffer(buf, dtype="<u8", count=h.n, offset=h.offset) for h, buf in parts]
+        values = [np.frombuffer(buf, dtype="<f8", count=h.n * width, offset=h.offset + 8 * h.n) for h, buf in parts]
+        if len(parts) > 1:  # read-only, as a single payload's views are: the batch keeps them without a copy
+            t_us, values = [np.concatenate(t_us)], [np.concatenate(values)]
+            t_us[0].setflags(write=False)
+            values[0].setflags(write=False)
         try:
-            vehicle, actuator = buf[pos:pos + lv].decode(), buf[pos + lv:pos + lv + la].decode()
-        except UnicodeDecodeError:
-            raise DecodeError("sample batch names are not UTF-8") from None
-        pos += lv + la
-        t_us = np.frombuffer(buf, dtype="<u8", count=n, offset=pos)
-        values = np.frombuffer(buf, dtype="<f8", count=n * width, offset=pos + 8 * n).reshape(n, width)
-        try:
-            return cls(vehicle, actuator, seg, seq, rate, t_us, values, n_r, n_u)
+            return cls(first.vehicle, first.actuator, first.segment_id, first.seq, first.rate_hz, t_us[0],
+                       values[0].reshape(-1, width), first.channels[0], first.channels[1], len(parts))
         except DataShapeError as exc:
             raise DecodeError(f"invalid sample batch: {exc}") from None
+
+
+class BatchHeader(NamedTuple):
+    """What :func:`peek` reads of an encoded sample batch, without building its arrays.
+
+    channels : ``(n_r, n_u, n_y)``; first_us, last_us : the first and last sample's time (``None`` when
+    it has none); offset : where its times start in the payload.
+    """
+
+    vehicle: str
+    actuator: str
+    segment_id: int
+    seq: int
+    rate_hz: float
+    n: int
+    channels: tuple[int, int, int]
+    first_us: int | None
+    last_us: int | None
+    offset: int
+
+
+_U64 = struct.Struct("<Q")
+
+
+@functools.lru_cache(maxsize=4096)
+def _names(raw: bytes, split: int) -> tuple[str, str]:
+    """A batch's vehicle and actuator from their bytes, validated once per pair of names seen."""
+    try:
+        vehicle, actuator = raw[:split].decode(), raw[split:].decode()
+    except UnicodeDecodeError:
+        raise DecodeError("sample batch names are not UTF-8") from None
+    try:
+        return check_name(vehicle, "vehicle"), check_name(actuator, "actuator")
+    except DataShapeError as exc:
+        raise DecodeError(f"invalid sample batch: {exc}") from None
+
+
+def peek(data: bytes) -> BatchHeader:
+    """The header of an encoded sample batch, checked as :meth:`SampleBatch.decode` checks it (the values
+    are not read: NaN is a valid value). Any malformation raises :class:`DecodeError`."""
+    buf = data
+    if len(buf) < HEADER.size:
+        raise DecodeError(f"sample batch truncated: {len(buf)} bytes < header {HEADER.size}")
+    magic, version, _flags, n, n_r, n_u, n_y, lv, la, seg, seq, rate = HEADER.unpack_from(buf)
+    if magic != MAGIC:
+        raise DecodeError(f"not a sample batch (magic {magic!r})")
+    if version != VERSION:
+        raise DecodeError(f"unsupported sample batch version {version} (this build reads {VERSION})")
+    if n > MAX_SAMPLES or not all(1 <= c <= MAX_CHANNELS for c in (n_r, n_u, n_y)):
+        raise DecodeError(f"sample batch too large or empty: n={n}, channels=({n_r}, {n_u}, {n_y})")
+    pos = HEADER.size + lv + la
+    expected = pos + 8 * n + 8 * n * (n_r + n_u + n_y)
+    if len(buf) != expected:
+        raise DecodeError(f"sample batch length {len(buf)} != {expected} from its header")
+    vehicle, actuator = _names(buf[HEADER.size:pos], lv)
+    if not (MIN_RATE_HZ <= rate <= MAX_RATE_HZ):  # also false for NaN
+        raise DecodeError(f"invalid sample batch: rate_hz must be in [{MIN_RATE_HZ:g}, {MAX_RATE_HZ:g}], got {rate}")
+    first = _U64.unpack_from(buf, pos)[0] if n else None
+    last = _U64.unpack_from(buf, pos + 8 * (n - 1))[0] if n else None
+    return BatchHeader(vehicle, actuator, seg, seq, rate, n, (n_r, n_u, n_y), first, last, pos)
 
 
 # --- status payloads ---------------------------------------------------------------------------------

@@ -34,8 +34,8 @@ from typing import TextIO
 import zenoh
 
 from servoid.core.errors import DataShapeError, UsageError
-from servoid.core.wire import (MODEL_KEYS, SAMPLES_KEYS, DecodeError, SampleBatch, StreamStatus, liveliness_key,
-                               model_key, parse_stream_key, samples_key, status_key)
+from servoid.core.wire import (MODEL_KEYS, SAMPLES_KEYS, DecodeError, StreamStatus, liveliness_key,
+                               model_key, parse_stream_key, peek, samples_key, status_key)
 from servoid.edge.bus import endpoints, make_config
 from servoid.edge.cli import silence_broken_stdout, stop_on_signals, usage_failure
 
@@ -358,6 +358,7 @@ class Service:
                 self._publish_dirty_statuses()
                 self._kind_log.flush(now)
                 next_status = now + period
+        self._publish_dirty_statuses()  # what streams hold is fed, and their last counts said, at a stop
         for key, _, _ in self._queue.drain():  # arrived but never taken: counted as drops
             self.drops.add(key)
             self.unprocessed += 1
@@ -372,24 +373,28 @@ class Service:
 
     def _handle(self, key: str, payload: bytes, received: float) -> None:
         try:
-            batch = SampleBatch.decode(payload)
-            if key != samples_key(batch.vehicle, batch.actuator):
-                raise DecodeError(f"batch names {batch.vehicle}/{batch.actuator} but arrived on {key}")
+            header = peek(payload)
+            if key != f"servoid/{header.vehicle}/{header.actuator}/samples":  # names checked by peek
+                raise DecodeError(f"batch names {header.vehicle}/{header.actuator} but arrived on {key}")
         except DecodeError as exc:
             self._count_decode_error(key, exc)
             return
-        vehicle, actuator = batch.vehicle, batch.actuator
         self.batches += 1
-        result = self.pipeline.on_batch(batch, now=received)
-        if not result.accepted or result.rejected:
-            kind = result.refused or result.rejected
-            self.rejections.add((kind, key))
-            self._kind_log.add(kind, f"{vehicle}/{actuator}")
-        if not result.accepted:
-            return
-        self._dirty.add((vehicle, actuator))
-        self.models += len(result.models)
-        self._publish_updates(result.models, lambda: self._record(lambda rec: rec.on_batch(batch)))
+        self._took(key, self.pipeline.offer(header, payload, now=received))
+
+    def _took(self, key: str, fed) -> None:
+        """Count and publish what the pipeline made of the batches it fed (:meth:`Pipeline.offer`)."""
+        for batch, result in fed:
+            vehicle, actuator = batch.vehicle, batch.actuator
+            if not result.accepted or result.rejected:
+                kind = result.refused or result.rejected
+                self.rejections.add((kind, key), result.batches)
+                self._kind_log.add(kind, f"{vehicle}/{actuator}")
+            if not result.accepted:
+                continue
+            self._dirty.add((vehicle, actuator))
+            self.models += len(result.models)
+            self._publish_updates(result.models, lambda b=batch: self._record(lambda rec: rec.on_batch(b)))
 
     def _publish_judged(self) -> None:
         """The models of judgements the judge process has finished (:meth:`Pipeline.collect`)."""
@@ -454,6 +459,9 @@ class Service:
         self._dirty.discard(stream)
 
     def _publish_dirty_statuses(self) -> None:
+        """Statuses of the streams that changed, after feeding what they hold (a status counts every batch)."""
+        for stream in self.pipeline.holding():
+            self._took(samples_key(*stream), self.pipeline.flush(*stream))
         dirty, self._dirty = sorted(self._dirty), set()
         for stream in dirty:
             status = self.pipeline.status(*stream)

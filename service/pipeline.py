@@ -41,6 +41,11 @@ Rules
   hands the judge one stream's latest window at a time, the most urgent first, and when a judgement ends
   republishes that stream's latest window with the new verdict (``republished``). Without an executor,
   judgements run inline and every rule above holds update by update.
+* **Held batches** (:meth:`Pipeline.offer`, the service's intake): a batch that only continues its stream's
+  open block (the next ``seq`` of the segment, the clock running on, inside the block) is held, its header
+  read but not its rows, and fed with the others when the block's last batch arrives, or before a status
+  is made (:meth:`Pipeline.flush`). The counts, sums and models are those of feeding batch by batch (a test
+  compares them to the byte on a messy link); the worker decodes and feeds once per block, not per batch.
 * **Segments.** No correlation pair spans missing data. A new segment starts when the driver's
   ``segment_id`` changes, when batches are lost (a ``seq`` jump), when the samples' clock jumps,
   at NaN rows (missing values), and after a clock reset (which also empties the window).
@@ -61,7 +66,7 @@ import numpy as np
 from servoid.core.errors import DataShapeError, ServoIdError
 from servoid.core.model import Model, Structure
 from servoid.core.trust import DEFAULT_TRUST, IdentifyOptions, Predictor, TrustConfig, identify_window, track
-from servoid.core.wire import SampleBatch, StreamStatus
+from servoid.core.wire import BatchHeader, SampleBatch, StreamStatus
 
 from servoid.core.windows import ForgettingWindow, LagWindow, SlidingWindow, Snapshot, sub_blocks
 
@@ -73,6 +78,10 @@ SEARCHES_PER_S = 2.0
 
 #: Samples whose spacing differs from ``1/rate_hz`` by more than this fraction of it are a gap.
 GAP_TOLERANCE = 0.5
+
+#: Payload bytes a stream may hold back to feed them together (:meth:`Pipeline.offer`): one block of a
+#: 1 kHz stream of three channels is 32 KiB.
+HOLD_BYTES = 64 << 10
 
 
 @dataclass(frozen=True, slots=True)
@@ -289,13 +298,14 @@ class Runs:
 class BatchResult:
     """What one batch produced: zero or more model updates; ``accepted`` is false when its stream was
     refused (``refused`` says why, one of :data:`STREAM_REFUSALS`); ``rejected`` names the limit a
-    batch of a known stream broke (one of :data:`BATCH_REJECTIONS`), or is empty. The stream's
-    status is :meth:`Pipeline.status`."""
+    batch of a known stream broke (one of :data:`BATCH_REJECTIONS`), or is empty; ``batches``: the wire
+    batches it took (refused or rejected with it). The stream's status is :meth:`Pipeline.status`."""
 
     models: tuple[ModelUpdate, ...]
     accepted: bool = True
     refused: str = ""
     rejected: str = ""
+    batches: int = 1
 
 
 JUDGING = "the first judgement of this stream is under way"
@@ -468,28 +478,77 @@ class _Stream:
         self.last_update: ModelUpdate | None = None
         self._batch_models = 0
         self._deferred: int | None = None  # the last block this batch closed without a model
+        self.held: list[tuple[BatchHeader, bytes, float]] = []  # wire batches continuing the block, not yet fed
+        self._held_rows = self._held_bytes = 0
 
     def accepts(self, batch: SampleBatch) -> bool:
         return batch.channels == self.shape and batch.rate_hz == self.rate_hz
+
+    # --- held batches (Pipeline.offer) ---------------------------------------------------------
+    def continues(self, header: BatchHeader, size: int) -> bool:
+        """Whether the batch only continues the open block: the next ``seq`` of the same segment, its first
+        sample one period after the last one taken or held, all of it inside the block. Such a batch can wait
+        and be fed with the ones after it: :meth:`feed` then counts and sums exactly what it would have
+        batch by batch."""
+        if self.block is None or self.closed or not header.n or header.channels != self.shape \
+                or header.rate_hz != self.rate_hz:
+            return False
+        if self.held:
+            tail = self.held[-1][0]
+            seq, segment, last_t = tail.seq, tail.segment_id, tail.last_us
+        else:
+            seq, segment, last_t = self.last_seq, self.last_segment_id, self.last_t
+        return (seq is not None and last_t is not None and header.seq == seq + 1 and header.segment_id == segment
+                and abs(header.first_us - last_t - self.ts_us) <= GAP_TOLERANCE * self.ts_us
+                and header.first_us // self.update_us == self.block == header.last_us // self.update_us
+                and self._held_rows + header.n <= self.config.limits.batch_rows
+                and self._held_bytes + size <= HOLD_BYTES)
+
+    def hold(self, header: BatchHeader, payload: bytes, now: float) -> bool:
+        """Keep a batch that :meth:`continues` the block; ``True`` when it completes the block (feed now)."""
+        self.held.append((header, payload, now))
+        self._held_rows += header.n
+        self._held_bytes += len(payload)
+        return header.last_us + self.ts_us >= (self.block + 1) * self.update_us - 1.0
+
+    def feed_held(self) -> list[tuple[SampleBatch, list[ModelUpdate], str]]:
+        """Feed the held batches as one (each on its own when their rows do not run evenly: a clock step or
+        a missing value inside one of them is then cut and counted as it would have been)."""
+        parts, self.held, self._held_rows, self._held_bytes = self.held, [], 0, 0
+        if not parts:
+            return []
+        batch = SampleBatch.join([(h, p) for h, p, _ in parts])
+        if len(parts) == 1 or self._clean_rows(batch):
+            return [(batch, *self.feed(batch, parts[-1][2]))]
+        out = []
+        for header, payload, received in parts:
+            one = SampleBatch.join(((header, payload),))
+            out.append((one, *self.feed(one, received)))
+        return out
+
+    def _clean_rows(self, batch: SampleBatch) -> bool:
+        t = batch.t_us.astype(np.int64)
+        steps = t[1:] - t[:-1]
+        return bool(steps.min() > 0) and self._clean(batch.values, t, steps, int(t[0]) // self.update_us)
 
     # --- batch intake ------------------------------------------------------------------------
     def feed(self, batch: SampleBatch, now: float) -> tuple[list[ModelUpdate], str]:
         """Take one batch: the model updates it completed, and the limit it broke (``""``: none)."""
         c, limits = self.counters, self.config.limits
-        c.batches += 1
+        c.batches += batch.batches
         self.last_batch_host = now
         if len(batch) > limits.batch_rows:
             return [], self._reject(batch, "too_many_rows")
         t = batch.t_us.astype(np.int64)
         steps = t[1:] - t[:-1]
         if len(steps) and steps.min() <= 0:
-            c.bad_batches += 1
+            c.bad_batches += batch.batches
             self.pending_break = True
-            self.last_seq = batch.seq
+            self.last_seq = batch.last_seq
             return [], ""
         if not self._check_continuity(batch, t):
             return [], ""
-        self.last_seq, self.last_segment_id = batch.seq, batch.segment_id
+        self.last_seq, self.last_segment_id = batch.last_seq, batch.segment_id
         if len(t) == 0:
             return [], ""
         first_block = int(t[0]) // self.update_us
@@ -519,9 +578,9 @@ class _Stream:
 
     def _reject(self, batch: SampleBatch, kind: str) -> str:
         """Count a batch that broke a limit; its samples are lost, so the next ones start a segment."""
-        setattr(self.counters, f"rejected_{kind}", getattr(self.counters, f"rejected_{kind}") + 1)
+        setattr(self.counters, f"rejected_{kind}", getattr(self.counters, f"rejected_{kind}") + batch.batches)
         self.pending_break = True
-        self.last_seq, self.last_segment_id = batch.seq, batch.segment_id
+        self.last_seq, self.last_segment_id = batch.last_seq, batch.segment_id
         return kind
 
     def _check_continuity(self, batch: SampleBatch, t: np.ndarray) -> bool:
@@ -537,7 +596,7 @@ class _Stream:
                 stale = (batch.segment_id == self.last_segment_id and self.last_t is not None and len(t)
                          and t[0] <= self.last_t)
                 if stale:
-                    c.stale_batches += 1
+                    c.stale_batches += batch.batches
                     return False
                 c.restarts += 1
                 self.pending_break = True
@@ -871,10 +930,13 @@ class Pipeline:
     def on_batch(self, batch: SampleBatch, now: float) -> BatchResult:
         """Take one batch; returns the model updates it completed.
 
-        ``now`` is the host time [s] the batch arrived (any clock; reported back as is).
+        ``now`` is the host time [s] the batch arrived (any clock; reported back as is). A stream fed
+        through :meth:`offer` takes its batches there (this one would overtake the held ones).
         """
         key = (batch.vehicle, batch.actuator)
         stream = self._streams.get(key)
+        if stream is not None and stream.held:
+            raise ServoIdError(f"{key[0]}/{key[1]} holds batches from offer(): flush() it first")
         if stream is not None and not stream.accepts(batch):
             self.stream_resets += 1  # channels or rate changed: a different stream under the same name
             del self._streams[key], self._budgets[key]
@@ -884,9 +946,38 @@ class Pipeline:
             if stream is None:
                 self.rejected_batches += 1
                 self.refusals[refused] += 1
-                return BatchResult((), accepted=False, refused=refused)
+                return BatchResult((), accepted=False, refused=refused, batches=batch.batches)
         models, rejected = stream.feed(batch, now)
-        return BatchResult(tuple(models), rejected=rejected)
+        return BatchResult(tuple(models), rejected=rejected, batches=batch.batches)
+
+    def offer(self, header: BatchHeader, payload: bytes, now: float) -> list[tuple[SampleBatch, BatchResult]]:
+        """Take one encoded batch (``header``: :func:`servoid.core.wire.peek` of ``payload``, which it must
+        be); returns the batches fed and what each produced, in order.
+
+        A batch that only continues its stream's open block is held and fed with the ones after it when
+        the block completes (:meth:`_Stream.continues`): the same counts, sums and models as batch by batch,
+        at one feed per block instead of one per batch, and the model as soon as the block's last batch
+        arrives. Until then the stream's status lags by the held batches: :meth:`flush` feeds them."""
+        stream = self._streams.get((header.vehicle, header.actuator))
+        if stream is not None and stream.continues(header, len(payload)):
+            return self._fed(stream.feed_held()) if stream.hold(header, payload, now) else []
+        out = self.flush(header.vehicle, header.actuator)
+        batch = SampleBatch.join(((header, payload),))
+        return [*out, (batch, self.on_batch(batch, now))]
+
+    def flush(self, vehicle: str, actuator: str) -> list[tuple[SampleBatch, BatchResult]]:
+        """Feed the batches a stream holds (:meth:`offer`), as :meth:`offer` returns them."""
+        stream = self._streams.get((vehicle, actuator))
+        return [] if stream is None else self._fed(stream.feed_held())
+
+    def holding(self) -> list[tuple[str, str]]:
+        """The streams that hold batches (:meth:`offer`)."""
+        return [key for key, stream in self._streams.items() if stream.held]
+
+    @staticmethod
+    def _fed(fed) -> list[tuple[SampleBatch, BatchResult]]:
+        return [(batch, BatchResult(tuple(models), rejected=rejected, batches=batch.batches))
+                for batch, models, rejected in fed]
 
     def collect(self, now: float) -> tuple[ModelUpdate, ...]:
         """Models of the judgements a judge executor has finished since the last call: each such stream's

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from itertools import zip_longest
+
 import numpy as np
 import pytest
 
@@ -358,3 +360,74 @@ def test_structure_searches_keep_to_the_service_budget_and_waiting_streams_say_s
     # every stream got its structure in the end (a window may still be refused on its data)
     assert all(c["structure_searches"] >= 1 for c in statuses)
     assert not any(u.model.message.startswith("no structure yet") for u in updates[-8:])
+
+
+def messy_batches(seed: int, vehicle: str, seconds: float = 40.0) -> list[SampleBatch]:
+    """A 200 Hz stream cut as a driver on a bad link would send it: batches of varying size (some crossing
+    block edges), and now and then a lost or repeated batch, missing values, a clock step or jump inside a
+    batch, times out of order, a new segment id, a clock reset."""
+    rng = np.random.default_rng(seed)
+    data = servo_data(int(seconds * 200), seed=seed)
+    sizes = rng.choice([20, 20, 25, 37, 50, 64, 200], size=data.n_samples // 10)
+    clean = to_batches(data, vehicle, "a", sizes.tolist())
+    out, segment, shift = [], 0, 0
+    for b in clean:
+        t, values, seq = b.t_us.astype(np.int64) + shift, b.values.copy(), b.seq
+        event = rng.random()
+        if event < 0.03:
+            continue  # lost
+        if event < 0.06:
+            values[rng.integers(len(values)), -1] = np.nan
+        elif event < 0.09:
+            t[len(t) // 2:] += 3_000  # a clock step inside the batch (more than half a period: a gap)
+        elif event < 0.11:
+            shift += 40_000  # a clock jump before the batch: a gap
+            t += 40_000
+        elif event < 0.13 and len(t) > 4:
+            t[[2, 3]] = t[[3, 2]]
+        elif event < 0.15:
+            segment += 1
+        elif event < 0.17:
+            shift -= int(t[0])  # the vehicle's clock restarts
+            t -= int(t[0])
+        batch = SampleBatch(vehicle, "a", segment, seq, b.rate_hz, t.astype(np.uint64), values, b.n_r, b.n_u)
+        out.append(batch)
+        if rng.random() < 0.03:
+            out.append(batch)  # sent twice
+    return out
+
+
+@pytest.mark.parametrize("seed", [3, 4])
+def test_held_batches_give_exactly_what_batch_by_batch_gives(seed):
+    """The service holds the batches that only continue a block and feeds them together (Pipeline.offer):
+    every count, model (to the byte of its JSON) and status must equal feeding each batch on its own,
+    on a messy link with two streams interleaved."""
+    from servoid.core.wire import peek
+
+    streams = zip_longest(messy_batches(seed, "v1"), messy_batches(seed + 10, "v2"))
+    batches = [b for pair in streams for b in pair if b is not None]
+    config = PipelineConfig(window_s=5.0, update_s=1.0)
+    one_by_one, held = Pipeline(config), Pipeline(config)
+    expected, got, joined = [], [], 0
+    for k, b in enumerate(batches):
+        expected += [u.to_json(identified_at=0.0) for u in one_by_one.on_batch(b, now=float(k)).models]
+        payload = b.encode()
+        for fed, result in held.offer(peek(payload), payload, now=float(k)):
+            got += [u.to_json(identified_at=0.0) for u in result.models]
+            joined += fed.batches > 1
+        if k % 97 == 0:  # a status is published now and then: what streams hold is fed first
+            for v in ("v1", "v2"):
+                for _, result in held.flush(v, "a"):
+                    got += [u.to_json(identified_at=0.0) for u in result.models]
+    for v in ("v1", "v2"):
+        for _, result in held.flush(v, "a"):
+            got += [u.to_json(identified_at=0.0) for u in result.models]
+    assert joined > 15 and len(expected) > 30, (joined, len(expected))
+    assert got == expected
+    seen = dict.fromkeys(("lost_batches", "bad_batches", "stale_batches", "time_gaps", "time_resets",
+                          "missing_samples", "segment_changes"), 0)
+    for v in ("v1", "v2"):
+        a, b = one_by_one.status(v, "a"), held.status(v, "a")
+        assert b.counters == a.counters and b.last_batch_host == a.last_batch_host
+        seen = {name: n + a.counters[name] for name, n in seen.items()}
+    assert all(seen.values()), seen  # the link was as messy as meant
