@@ -407,8 +407,9 @@ class Service:
         """Persist and put each model, put the stream's status, then record them (the batch first, if any)."""
         for update in updates:
             self._publish_model(update)
-        for vehicle, actuator in dict.fromkeys((u.vehicle, u.actuator) for u in updates):
-            self._publish_status(self.pipeline.status(vehicle, actuator))
+        for stream in dict.fromkeys((u.vehicle, u.actuator) for u in updates):
+            self._feed_held(stream)  # a republished model may come while batches are held: the status counts them
+            self._publish_status(self.pipeline.status(*stream))
         if record_batch is not None:
             record_batch()
         for update in updates:
@@ -458,10 +459,13 @@ class Service:
         self._publisher(status_key(*stream), reliable=False).put(json.dumps(body))
         self._dirty.discard(stream)
 
+    def _feed_held(self, stream: tuple[str, str]) -> None:
+        self._took(samples_key(*stream), self.pipeline.flush(*stream))
+
     def _publish_dirty_statuses(self) -> None:
         """Statuses of the streams that changed, after feeding what they hold (a status counts every batch)."""
         for stream in self.pipeline.holding():
-            self._took(samples_key(*stream), self.pipeline.flush(*stream))
+            self._feed_held(stream)
         dirty, self._dirty = sorted(self._dirty), set()
         for stream in dirty:
             status = self.pipeline.status(*stream)

@@ -196,3 +196,20 @@ def test_get_serves_the_latest_model_or_the_latest_ok_one(client):
         stop.set()
         thread.join(TIMEOUT_S)
     assert codes == [0]
+
+
+def test_a_status_counts_the_held_batches_of_a_block_not_yet_complete(serve, client):
+    """Batches that only continue a block wait to be fed with its last one (docs/architecture.md, "Intake"):
+    the stream's status must still count every batch and sample, and the stop every batch."""
+    svc = serve(["--window-s", "20", "--update-s", "20"])
+    session = client(svc.endpoint)
+    statuses: dict[str, dict] = {}
+    sub = session.declare_subscriber("servoid/uav1/roll/status",
+                                     lambda s: statuses.__setitem__("last", json.loads(s.payload.to_string())))
+    publish(session, servo_batches("uav1", "roll", 1_700, seed=3))  # 4 batches, 8.5 s of a 20 s block: 3 held
+    status = wait_for(lambda: (s := statuses.get("last")) and s["batches"] == 4 and s,
+                      what="a status counting all four batches")
+    assert status["samples"] == 1_700 and status["models"] == 0 and status["lost_batches"] == 0
+    sub.undeclare()
+    assert svc.stop(signal.SIGINT) == 0
+    assert "stopped: 4 batches, 0 models, 0 decode errors, 0 queue drops" in svc.stdout
