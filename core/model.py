@@ -247,6 +247,7 @@ class Characteristics:
     at_hz: float
     integrators: int
     channel: tuple[int, int] = (0, 0)
+    _json: str | None = field(default=None, init=False, repr=False, compare=False)  # Model.to_json's cache
 
     def to_dict(self) -> dict[str, Any]:
         return {"bandwidth_hz": self.bandwidth_hz.to_dict(), "phase_delay_s": self.phase_delay_s.to_dict(),
@@ -421,8 +422,8 @@ class Model:
         differs)."""
         text = model_json(self._small_dict(context))
         parts = [f"{json.dumps(name)}: " + (_cached_json(getattr(self, name)) if name != "characteristics" else
-                                            json.dumps(build(), allow_nan=False))
-                 for name, build in self._large_parts()]
+                                            f"[{', '.join(_cached_json(c) for c in self.characteristics)}]")
+                 for name, _ in self._large_parts()]
         return f"{text[:-1]}, {', '.join(parts)}}}" if parts else text
 
     @classmethod
@@ -460,7 +461,7 @@ class Model:
         return cls.from_dict(obj)
 
 
-def _cached_json(part: "Structure | Band | Physical") -> str:
+def _cached_json(part: "Structure | Band | Physical | Characteristics") -> str:
     """The JSON text of an immutable part, made once and kept on it."""
     text = part._json
     if text is None:

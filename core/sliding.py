@@ -187,8 +187,10 @@ def crossing(before: np.ndarray, after: np.ndarray, lo: int, hi: int, layout: La
 
 @functools.lru_cache(maxsize=64)
 def _with_ones(layout: Layout) -> tuple[np.ndarray, np.ndarray]:
-    """Rows of ``s`` and ``q`` in channel-first ``[r | u | y | 1]``."""
-    return np.r_[layout.s_rows, layout.width], np.r_[layout.q_rows, layout.width]
+    """Rows of ``s`` in channel-first ``[r | u | y | 1]``, and where each row of ``q`` is among them (``q``'s
+    channels ``[r, y, 1]`` are all in ``s = [u, y, r, 1]``: one transform of ``s`` gives both spectra)."""
+    s_rows, q_rows = np.r_[layout.s_rows, layout.width], np.r_[layout.q_rows, layout.width]
+    return s_rows, np.array([int(np.flatnonzero(s_rows == q)[0]) for q in q_rows])
 
 
 def piece_sums(pre: np.ndarray, rows: np.ndarray, lo: int, hi: int, layout: Layout) -> tuple[RawSums, RawSums]:
@@ -202,26 +204,23 @@ def piece_sums(pre: np.ndarray, rows: np.ndarray, lo: int, hi: int, layout: Layo
     m, nb, na = len(rows), len(pre), len(head)
     lags = np.arange(lo, hi + 1, dtype=np.int64)
     i, j = layout.needed
-    s_rows, q_rows = _with_ones(layout)
-
-    def lagged(signals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Spectra of ``s`` and ``q`` of channel-first ``signals (…, width + 1, n)``."""
-        return sfft.rfft(signals[..., s_rows, :], axis=-1), sfft.rfft(signals[..., q_rows, :], axis=-1)
-
+    s_rows, q_in_s = _with_ones(layout)
+    ones = layout.n_s  # the constant channel's row in s order
     n = sfft.next_fast_len(m + reach, real=True)
-    own = np.zeros((layout.width + 1, n))
-    own[:-1, :m], own[-1, :m] = rows.T, 1.0
-    spec_s, spec_q = lagged(own)
+    own = np.zeros((layout.n_s + 1, n))  # the piece's channels in s order, then the constant
+    own[:-1, :m], own[ones, :m] = rows[:, s_rows[:-1]].T, 1.0
+    spec = sfft.rfft(own, axis=-1)
     internal = np.zeros((len(lags), layout.n_s + 1, layout.n_q + 1))
-    internal[:, i, j] = sfft.irfft(spec_s[i] * np.conj(spec_q[j]), n, axis=-1)[:, lags % n].T
+    internal[:, i, j] = sfft.irfft(spec[i] * np.conj(spec[q_in_s[j]]), n, axis=-1)[:, lags % n].T
     cross = np.zeros_like(internal)
     if nb:
         n = sfft.next_fast_len(nb + na + reach, real=True)
-        parts = np.zeros((2, layout.width + 1, n))  # pre, and the head where it follows pre
-        parts[0, :-1, :nb], parts[0, -1, :nb] = pre.T, 1.0
-        parts[1, :-1, nb:nb + na], parts[1, -1, nb:nb + na] = head.T, 1.0
-        spec_s, spec_q = lagged(parts)
-        both = spec_s[0, i] * np.conj(spec_q[1, j]) + spec_s[1, i] * np.conj(spec_q[0, j])
+        parts = np.zeros((2, layout.n_s + 1, n))  # pre, and the head where it follows pre
+        parts[0, :-1, :nb], parts[0, ones, :nb] = pre[:, s_rows[:-1]].T, 1.0
+        parts[1, :-1, nb:nb + na], parts[1, ones, nb:nb + na] = head[:, s_rows[:-1]].T, 1.0
+        spec = sfft.rfft(parts, axis=-1)
+        qj = q_in_s[j]
+        both = spec[0, i] * np.conj(spec[1, qj]) + spec[1, i] * np.conj(spec[0, qj])
         cross[:, i, j] = sfft.irfft(both, n, axis=-1)[:, lags % n].T
     gap = np.abs(lags)  # the pair counts are known exactly (the FFT would leave them rounded)
     internal[:, -1, -1] = np.maximum(m - gap, 0)

@@ -24,6 +24,7 @@ from __future__ import annotations
 import faulthandler
 import json
 import logging
+import math
 import signal
 import sys
 import threading
@@ -194,7 +195,8 @@ class Service:
         self.session: zenoh.Session | None = None
         self._declared: list = []
         self._publishers: dict[str, zenoh.Publisher] = {}
-        self._dirty: set[tuple[str, str]] = set()
+        self._dirty: set[tuple[str, str]] = set()  # streams whose status changed since they last put one
+        self._status_at: dict[tuple[str, str], float] = {}  # when each stream last put its status (monotonic)
         self._latency_ms: dict[tuple[str, str], tuple[float, float]] = {}
         self.batches = 0
         self.models = 0
@@ -358,7 +360,7 @@ class Service:
                 self._publish_dirty_statuses()
                 self._kind_log.flush(now)
                 next_status = now + period
-        self._publish_dirty_statuses()  # what streams hold is fed, and their last counts said, at a stop
+        self._publish_dirty_statuses(every=True)  # what streams hold is fed, and their last counts said, at a stop
         for key, _, _ in self._queue.drain():  # arrived but never taken: counted as drops
             self.drops.add(key)
             self.unprocessed += 1
@@ -380,7 +382,11 @@ class Service:
             self._count_decode_error(key, exc)
             return
         self.batches += 1
-        self._took(key, self.pipeline.offer(header, payload, now=received))
+        fed = self.pipeline.offer(header, payload, now=received)
+        if fed:
+            self._took(key, fed)
+        else:  # held: the stream's status has changed all the same
+            self._dirty.add((header.vehicle, header.actuator))
 
     def _took(self, key: str, fed) -> None:
         """Count and publish what the pipeline made of the batches it fed (:meth:`Pipeline.offer`)."""
@@ -458,16 +464,22 @@ class Service:
                               time=time.time())
         self._publisher(status_key(*stream), reliable=False).put(json.dumps(body))
         self._dirty.discard(stream)
+        self._status_at[stream] = time.monotonic()
 
     def _feed_held(self, stream: tuple[str, str]) -> None:
         self._took(samples_key(*stream), self.pipeline.flush(*stream))
 
-    def _publish_dirty_statuses(self) -> None:
-        """Statuses of the streams that changed, after feeding what they hold (a status counts every batch)."""
-        for stream in self.pipeline.holding():
+    def _publish_dirty_statuses(self, *, every: bool = False) -> None:
+        """Statuses of the streams that changed and have not put one for a status period (a stream that makes
+        models puts its status with each), or of all that changed (``every``), after feeding what they hold:
+        a status counts every batch."""
+        now, period = time.monotonic(), self.config.status_period_s
+        for stream in sorted(self._dirty):
+            if not every and now - self._status_at.get(stream, -math.inf) < period:
+                continue
             self._feed_held(stream)
-        dirty, self._dirty = sorted(self._dirty), set()
-        for stream in dirty:
+            if stream not in self._dirty:  # what it held made a model, which put the status
+                continue
             status = self.pipeline.status(*stream)
             if status is not None:
                 self._publish_status(status)
