@@ -567,10 +567,12 @@ def print_breakdown(out: dict, args) -> None:
     print(f"# in-process cost per stage ({args.breakdown_streams} streams, {args.breakdown_s:g} s after a "
           f"{args.window_s + 5:g} s warm-up, window {args.window_s:g} s, update {args.update_s:g} s)")
     print("stage | count | median µs | mean µs")
+    labels = {"decode": "decode (the header, where the service holds batches)",
+              "batch": "take a batch (held, or fed with the held ones when it opens a block)"}
     for name in ("decode", "batch", "tracked", "reused", "holdout", "fixed", "none", "model_json", "status_json"):
         row = out[name]
         if row["count"]:
-            print(f"{name} | {row['count']} | {row['median_us']} | {row['mean_us']}")
+            print(f"{labels.get(name, name)} | {row['count']} | {row['median_us']} | {row['mean_us']}")
     print(f"# per stream and update: {out['per_stream_update_us']} µs ({out['per_batch_us']} µs per batch): at most "
           f"{out['streams_per_core_at_100pct']} streams on one core at 100 % (before zenoh, queue and puts)")
 
