@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from servoid.core import frequency_response_error
-from servoid.core.wire import SampleBatch
+from servoid.core.wire import SampleBatch, peek
 from servoid.service.pipeline import STRUCTURE_EVERY, Pipeline, PipelineConfig
 from servoid.sim.plants.closed_loop import simulate_closed_loop
 from servoid.sim.plants.fleet import fleet_plants
@@ -70,7 +70,8 @@ def fly(spec, stream: list[SampleBatch], mode: str, lag: int, structure_every: i
     final: dict[int, object] = {}
     updates_seen = 0
     for k, batch in enumerate(stream):
-        updates = list(pipeline.on_batch(batch, now=k * 0.05).models)
+        payload = batch.encode()  # as the service takes it: header read, held or fed (Pipeline.offer)
+        updates = [u for _, result in pipeline.offer(peek(payload), payload, now=k * 0.05) for u in result.models]
         updates_seen += len(updates)
         if judge is not None and updates and (mode == "keeps-up" or updates_seen % lag == 0):
             judge.finish()

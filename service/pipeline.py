@@ -970,10 +970,6 @@ class Pipeline:
         stream = self._streams.get((vehicle, actuator))
         return [] if stream is None else self._fed(stream.feed_held())
 
-    def holding(self) -> list[tuple[str, str]]:
-        """The streams that hold batches (:meth:`offer`)."""
-        return [key for key, stream in self._streams.items() if stream.held]
-
     @staticmethod
     def _fed(fed) -> list[tuple[SampleBatch, BatchResult]]:
         return [(batch, BatchResult(tuple(models), rejected=rejected, batches=batch.batches))
