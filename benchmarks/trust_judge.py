@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from servoid.core import frequency_response_error
+from servoid.core.trust import band_coverage
 from servoid.core.wire import SampleBatch, peek
 from servoid.service.pipeline import STRUCTURE_EVERY, Pipeline, PipelineConfig
 from servoid.sim.plants.closed_loop import simulate_closed_loop
@@ -32,6 +33,9 @@ from bench_physical import HELD_OUT  # noqa: E402
 
 #: An ok model farther than this from the truth (relative frequency-response error) counts as wrong.
 WRONG = 0.3
+#: An ok model whose band holds the truth at fewer of its judged frequencies than this *misses* it: its band
+#: says the truth is somewhere it is not (docs/trust.md §4: an honest band holds it at >= 0.8 on 97-100 % of seeds).
+MISS = 0.8
 
 
 class ScheduledJudge(Executor):
@@ -86,11 +90,14 @@ def fly(spec, stream: list[SampleBatch], mode: str, lag: int, structure_every: i
                 final[u.block] = u.model
     ok = [m for b, m in final.items() if m.ok and b >= 20]  # after the first window
     errors = [frequency_response_error(m, spec.truth) for m in ok]
+    coverage = [band_coverage(m.uncertainty, spec.truth) for m in ok if m.uncertainty is not None]
     counters = pipeline.status("uav1", "a0").counters
     judged, searches = counters["judged"], counters["structure_searches"]
     return {"windows": len([b for b in final if b >= 20]), "ok": len(ok), "judged": judged, "searches": searches,
             "median_error": float(np.median(errors)) if errors else None,
-            "max_error": float(max(errors)) if errors else None, "wrong_ok": sum(e > WRONG for e in errors)}
+            "max_error": float(max(errors)) if errors else None, "wrong_ok": sum(e > WRONG for e in errors),
+            "band_misses": sum(c < MISS for c in coverage) + len(ok) - len(coverage),
+            "worst_coverage": float(min(coverage)) if coverage else None}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -110,8 +117,10 @@ def main(argv: list[str] | None = None) -> int:
         cases = {n: c for n, c in cases.items() if any(part in n for part in args.cases.split(","))}
     modes = tuple(f"lags-{args.lag}" if m == "lags" else m for m in args.modes.split(","))
     print(f"# {args.seconds:g} s per stream, seed {args.seed}, structure searched every {args.structure_every} "
-          f"updates at least; windows after the first 20 s; wrong = ok with FR error > {WRONG}")
-    print("stream | " + " | ".join(f"{m}: ok/windows, judged (searched), median/max error, wrong" for m in modes))
+          f"updates at least; windows after the first 20 s; wrong = ok with FR error > {WRONG}; misses = ok whose "
+          f"band holds the truth at < {MISS:.0%} of its frequencies")
+    print("stream | " + " | ".join(f"{m}: ok/windows, judged (searched), median/max error, wrong, misses"
+                                   for m in modes))
     rows = {}
     for name, spec in cases.items():
         stream = batches(spec, args.seconds, args.seed)
@@ -121,14 +130,18 @@ def main(argv: list[str] | None = None) -> int:
         for m in modes:
             r = rows[name][m]
             err = "—" if r["ok"] == 0 else f"{r['median_error']:.3f}/{r['max_error']:.3f}"
-            cells.append(f"{r['ok']}/{r['windows']}, {r['judged']} ({r['searches']}), {err}, {r['wrong_ok']}")
+            cells.append(f"{r['ok']}/{r['windows']}, {r['judged']} ({r['searches']}), {err}, {r['wrong_ok']}, "
+                         f"{r['band_misses']}")
         print(f"{name} | " + " | ".join(cells), flush=True)
     wrong = {m: sum(rows[n][m]["wrong_ok"] for n in rows) for m in modes}
     ok = {m: sum(rows[n][m]["ok"] for n in rows) for m in modes}
     searched = {m: sum(rows[n][m]["searches"] for n in rows) for m in modes}
     worst = {m: max((rows[n][m]["max_error"] or 0.0) for n in rows) for m in modes}
-    print("# " + "; ".join(f"{m}: ok {ok[m]}, wrong {wrong[m]}, worst {worst[m]:.3f}, searches {searched[m]}"
-                           for m in modes))
+    misses = {m: sum(rows[n][m]["band_misses"] for n in rows) for m in modes}
+    cover = {m: min((rows[n][m]["worst_coverage"] for n in rows if rows[n][m]["worst_coverage"] is not None),
+                    default=float("nan")) for m in modes}
+    print("# " + "; ".join(f"{m}: ok {ok[m]}, wrong {wrong[m]}, worst {worst[m]:.3f}, band misses {misses[m]} "
+                           f"(lowest coverage {cover[m]:.2f}), searches {searched[m]}" for m in modes))
     if args.json:
         args.json.write_text(json.dumps({"args": vars(args) | {"json": str(args.json)}, "rows": rows}, indent=1))
     return 0

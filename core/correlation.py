@@ -259,36 +259,67 @@ class RawSums:
         return RawSums(self.pairs - other.pairs, self.sq - other.sq)
 
 
-class Totals:
-    """Centred sums of several runs (segments), each centred with its own mean; → :class:`Correlations`."""
+def _centred(pairs: np.ndarray, sq: np.ndarray, zero: int) -> tuple[np.ndarray, ...]:
+    """Runs' raw sums (stacked: ``pairs (R, L, n_s + 1, n_q + 1)``, ``sq (R, n_s)``), each centred with its own
+    mean: ``(c (R, L, n_s, n_q), pair weights (R, L), Σ w s² (R, n_s), Σ w s (R, n_s), weight (R,))``; a run
+    without weight adds nothing."""
+    weight = pairs[:, zero, -1, -1]
+    if not (weight > 0).all():
+        pairs, sq, weight = pairs * (weight > 0)[:, None, None, None], sq * (weight > 0)[:, None], weight.clip(0)
+    safe = np.where(weight > 0, weight, 1.0)[:, None]
+    sum_s, sum_q = pairs[:, zero, :-1, -1], pairs[:, zero, -1, :-1]
+    m_s, m_q = sum_s / safe, sum_q / safe
+    a_s, a_q, n_tau = pairs[:, :, :-1, -1], pairs[:, :, -1, :-1], pairs[:, :, -1, -1]
+    # Σ (s − m_s)(q − m_q)ᵀ over the pairs = Σ s qᵀ − (a_s − n m_s) m_qᵀ − m_s a_qᵀ
+    c = pairs[:, :, :-1, :-1] - (a_s - n_tau[:, :, None] * m_s[:, None, :])[:, :, :, None] * m_q[:, None, None, :]
+    c -= m_s[:, None, :, None] * a_q[:, :, None, :]
+    return c, n_tau, sq - sum_s * m_s, sum_s, weight
 
-    def __init__(self, n_lags: int, layout: Layout, zero: int):
+
+class Totals:
+    """Centred sums of several runs (segments), each centred with its own mean; → :class:`Correlations`.
+    The arrays carry a leading axis: one entry per set of runs (one, or a stack: :meth:`of_runs`)."""
+
+    def __init__(self, n_lags: int, layout: Layout, zero: int, count: int = 1):
         self.layout, self.zero = layout, zero
-        self.c = np.zeros((n_lags, layout.n_s, layout.n_q))
-        self.n = np.zeros(n_lags)
-        self.sq = np.zeros(layout.n_s)
-        self.sums = np.zeros(layout.n_s)
-        self.weight = 0.0
-        self.samples = 0
-        self.segments = 0
+        self.c = np.zeros((count, n_lags, layout.n_s, layout.n_q))
+        self.n = np.zeros((count, n_lags))
+        self.sq = np.zeros((count, layout.n_s))
+        self.sums = np.zeros((count, layout.n_s))
+        self.weight = np.zeros(count)
+        self.samples = np.zeros(count, dtype=np.int64)
+        self.segments = np.zeros(count, dtype=np.int64)
 
     def add_run(self, raw: RawSums, shift_s: np.ndarray, samples: int) -> None:
         """Add one run's raw sums (samples minus ``shift_s``, the ``[u, y, r]`` shift)."""
-        p = raw.pairs
-        weight = p[self.zero, -1, -1]
-        if weight <= 0:
+        if raw.pairs[self.zero, -1, -1] <= 0:
             return
-        sum_s, sum_q = p[self.zero, :-1, -1], p[self.zero, -1, :-1]
-        m_s, m_q = sum_s / weight, sum_q / weight
-        a_s, a_q, n_tau = p[:, :-1, -1], p[:, -1, :-1], p[:, -1, -1]
-        self.c += (p[:, :-1, :-1] - a_s[:, :, None] * m_q[None, None, :] - m_s[None, :, None] * a_q[:, None, :]
-                   + n_tau[:, None, None] * np.outer(m_s, m_q)[None])
-        self.n += n_tau
-        self.sq += raw.sq - sum_s * m_s
-        self.sums += sum_s + weight * shift_s
-        self.weight += float(weight)
+        c, n, sq, sum_s, weight = _centred(raw.pairs[None], raw.sq[None], self.zero)
+        self.c += c
+        self.n += n
+        self.sq += sq
+        self.sums += sum_s + weight[:, None] * shift_s
+        self.weight += weight
         self.samples += int(samples)
         self.segments += 1
+
+    @classmethod
+    def of_runs(cls, raw: RawSums, shift_s: np.ndarray, samples: np.ndarray, zero: int, counts: list[int],
+                layout: Layout) -> "Totals":
+        """A stack of totals, entry ``k`` summing the next ``counts[k]`` of the stacked runs ``raw`` (pairs
+        ``(R, L, …)``, shifts ``(R, n_s)``, samples ``(R,)``): the numbers :meth:`add_run` gives, run by run."""
+        c, n, sq, sum_s, weight = _centred(raw.pairs, raw.sq, zero)
+        out = cls(raw.pairs.shape[1], layout, zero, len(counts))
+        has = weight > 0
+        counts = np.asarray(counts)
+        starts = np.r_[0, np.cumsum(counts)[:-1]]  # the runs are in entry order: each entry sums a contiguous slice
+        parts = ((out.c, c), (out.n, n), (out.sq, sq), (out.sums, sum_s + weight[:, None] * shift_s),
+                 (out.weight, weight), (out.samples, np.where(has, samples, 0)), (out.segments, has.astype(np.int64)))
+        for j in range(int(counts.max(initial=0))):  # run by run, in order: the sums add_run makes, to the last bit
+            entries = np.flatnonzero(counts > j)
+            for total, part in parts:
+                total[entries] += part[starts[entries] + j]
+        return out
 
     def add(self, other: "Totals") -> None:
         self.c += other.c
@@ -307,24 +338,31 @@ class Totals:
         self.weight *= factor
 
     def result(self, lags: np.ndarray, out: slice, ts: float) -> Correlations:
-        """Normalise per lag; ``out`` selects ``lags`` among the internal lags."""
+        """Normalise per lag; ``out`` selects ``lags`` among the internal lags (a single entry)."""
+        return self.results(lags, out, ts, empty=True)[0]
+
+    def results(self, lags: np.ndarray, out: slice, ts: float, empty: bool = False) -> list[Correlations | None]:
+        """:meth:`result` of every entry; an entry without samples gives ``None`` unless ``empty``."""
         layout = self.layout
-        n = self.n[out]
+        n = self.n[:, out]
         scale = np.divide(1.0, n, out=np.zeros_like(n), where=n > 0)
-        rr = self.c[out] * scale[:, None, None]
-        w = self.weight
-        var = self.sq / w if w > 0 else np.zeros_like(self.sq)
-        mean = self.sums / w if w > 0 else np.zeros_like(self.sums)
+        rr = self.c[:, out] * scale[:, :, None, None]
+        w = self.weight[:, None]
+        var = np.divide(self.sq, w, out=np.zeros_like(self.sq), where=w > 0)
+        mean = np.divide(self.sums, w, out=np.zeros_like(self.sums), where=w > 0)
         n_u, n_y, n_r = layout.n_u, layout.n_y, layout.n_r
         su, sy, sr = slice(0, n_u), slice(n_u, n_u + n_y), slice(n_u + n_y, n_u + n_y + n_r)
         qr, qy = slice(0, n_r), slice(n_r, n_r + n_y)
-        arrays = [lags.copy(), rr[:, su, qr], rr[:, sy, qr], rr[:, sr, qr], rr[:, sy, qy], n.copy(),
-                  var[sr], var[su], var[sy], mean[sr], mean[su], mean[sy]]
-        arrays = [np.ascontiguousarray(a) for a in arrays]
-        for a in arrays:
+        lags = lags.copy()
+        lags.setflags(write=False)
+        parts = [rr[:, :, su, qr], rr[:, :, sy, qr], rr[:, :, sr, qr], rr[:, :, sy, qy], n,
+                 var[:, sr], var[:, su], var[:, sy], mean[:, sr], mean[:, su], mean[:, sy]]
+        parts = [np.ascontiguousarray(a) for a in parts]
+        for a in parts:
             a.setflags(write=False)
-        return Correlations(*arrays, weight=float(w), samples=int(self.samples), segments=int(self.segments),
-                            ts=float(ts))
+        return [Correlations(lags, *(a[k] for a in parts), weight=float(self.weight[k]),
+                             samples=int(self.samples[k]), segments=int(self.segments[k]), ts=float(ts))
+                if empty or self.samples[k] else None for k in range(len(self.weight))]
 
 
 def correlations(signals: Signals, tau0: int, tau1: int, *, forgetting: float | None = None,
@@ -356,7 +394,7 @@ def correlations(signals: Signals, tau0: int, tau1: int, *, forgetting: float | 
         pairs[:, -1, -1] = _pair_weights(stop - start, lags, w)
         sq = np.einsum("ik,ik->i", s[:-1], s[:-1]) if w is None else np.einsum("k,ik,ik->i", w, s[:-1], s[:-1])
         totals.add_run(RawSums(pairs, sq), shift[layout.s_rows], stop - start)
-    totals.segments = len(bounds)
+    totals.segments[:] = len(bounds)
     return totals.result(out_lags, slice(int(tau0) - lo, int(tau1) - lo + 1), signals.ts)
 
 
@@ -590,5 +628,5 @@ class CorrelationAccumulator:
         seg = self._current
         if seg.samples:
             totals.add_run(RawSums(seg.pairs, seg.sq), self._shift_s(seg), seg.samples)
-        totals.samples, totals.segments = self.samples, self.segments
+        totals.samples[:], totals.segments[:] = self.samples, self.segments
         return totals.result(self._lags_out, self._out, self.ts)

@@ -36,15 +36,17 @@ def _floats(value) -> np.ndarray:
 @dataclass(frozen=True, slots=True)
 class Candidate:
     """One structure tried by the automatic selection: held-out score (relative squared error, lower
-    is better; ``inf`` when the fit failed)."""
+    is better; ``inf`` when the fit failed); ``close``: within one standard error of the best, so that the
+    data cannot tell it from the chosen one (the band spans it, also where the structure is reused)."""
 
     horizon: int
     order: int
     score: float
+    close: bool = False
 
     def to_dict(self) -> dict[str, Any]:
         return {"horizon": self.horizon, "order": self.order,
-                "score": self.score if np.isfinite(self.score) else None}
+                "score": self.score if np.isfinite(self.score) else None, "close": self.close}
 
 
 @dataclass(frozen=True, slots=True)
@@ -65,7 +67,7 @@ class Structure:
     @classmethod
     def from_dict(cls, obj: dict[str, Any]) -> "Structure":
         cands = tuple(Candidate(int(c["horizon"]), int(c["order"]),
-                                float("inf") if c.get("score") is None else float(c["score"]))
+                                float("inf") if c.get("score") is None else float(c["score"]), bool(c.get("close")))
                       for c in obj.get("candidates") or ())
         return cls(int(obj["horizon"]), int(obj["order"]), str(obj.get("selection", "")), cands,
                    str(obj.get("reason", "")))

@@ -64,19 +64,19 @@ class Resampling:
         return len(self.groups)
 
     def replicate(self, i: int) -> Correlations | None:
-        """The window without group ``i``."""
-        key = ("replicate", i)
-        if key not in self._cache:
-            self._cache[key] = self.window.correlations(exclude=self.groups[i])
-        return self._cache[key]
+        """The window without group ``i`` (all replicates are made at the first call, in one stacked pass)."""
+        if "replicates" not in self._cache:
+            self._cache["replicates"] = self.window.correlations_of([(None, g) for g in self.groups])
+        return self._cache["replicates"][i]
 
     def fold(self, k: int) -> tuple[Correlations | None, Correlations | None]:
-        """``(training, held-out)`` correlations of fold ``k`` (a run of adjacent groups held out)."""
-        key = ("fold", k)
-        if key not in self._cache:
-            held = frozenset().union(*(self.groups[g] for g in self.fold_groups(k)))
-            self._cache[key] = (self.window.correlations(exclude=held), self.window.correlations(include=held))
-        return self._cache[key]
+        """``(training, held-out)`` correlations of fold ``k`` (a run of adjacent groups held out; all folds are
+        made at the first call)."""
+        if "folds" not in self._cache:
+            held = [frozenset().union(*(self.groups[g] for g in self.fold_groups(f))) for f in range(self.folds)]
+            both = self.window.correlations_of([s for h in held for s in ((None, h), (h, None))])
+            self._cache["folds"] = list(zip(both[::2], both[1::2]))
+        return self._cache["folds"][k]
 
     def fold_groups(self, k: int) -> range:
         edges = np.linspace(0, self.size, self.folds + 1).round().astype(int)

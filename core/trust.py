@@ -42,7 +42,7 @@ from servoid.core.physical import AUTO_TEMPLATES, characteristics, check_templat
 from servoid.core.resample import Resampling, group_blocks, jackknife, simultaneous_multiplier
 from servoid.core.sliding import WindowSums
 from servoid.core.subspace import (NO_DYNAMICS, Fit, causal_matmul, check_excitation, default_columns, fit_order,
-                                   lstsq_stack, no_dynamics, observability_powers, project)
+                                   Projection, lstsq_stack, no_dynamics, observability_powers, project)
 
 #: Horizons tried by the automatic structure selection (about ×1.4 apart).
 HORIZONS: tuple[int, ...] = (4, 6, 8, 11, 16, 22, 32, 45)
@@ -402,8 +402,11 @@ def band(res: Resampling, fit: Fit, horizon: int, estimate_d: bool, ts: float,
     dev = np.where(np.isfinite(dev), dev, 0.0)
     c = simultaneous_multiplier(dev, config.level)
     lo_m, hi_m, lo_p, hi_p = mag0 - c * sd_mag, mag0 + c * sd_mag, -c * sd_ph, c * sd_ph
+    projections: dict[int, Projection] = {}  # one projection per horizon: alternatives share them
     for f_alt, n_alt in alternatives:
-        alt = fit_order(project(res.full, f_alt), n_alt, estimate_d)
+        if f_alt not in projections:
+            projections[f_alt] = project(res.full, f_alt, hu_singular_values=False)
+        alt = fit_order(projections[f_alt], n_alt, estimate_d)
         if alt is None or not alt.valid[0]:
             continue
         m_alt, p_alt = _mag_phase(_response(alt, ts, freqs)[0])
@@ -459,6 +462,10 @@ def identify_window(window: WindowSums, *, order: int | str = "auto", horizon: i
     return model
 
 
+def _covers(window: WindowSums, lags: tuple[int, int]) -> bool:
+    return window.tau0 <= lags[0] and lags[1] <= window.tau1
+
+
 def _identify_window(window: WindowSums, *, order: int | str = "auto", horizon: int | None = None,
                     estimate_d: bool = False, config: TrustConfig = DEFAULT_TRUST,
                     structure: Structure | None = None, point: Correlations | None = None,
@@ -472,8 +479,9 @@ def _identify_window(window: WindowSums, *, order: int | str = "auto", horizon: 
     if order != "auto":
         horizons = tuple(f for f in horizons if f > order) or (int(order) + 1,)
     lo, hi = lag_window(n_r, n_u, n_y, None if horizon is None else int(horizon), config)
-    if window.tau0 > lo or window.tau1 < hi:
-        raise DataShapeError(f"window sums cover lags [{window.tau0}, {window.tau1}], identification needs [{lo}, {hi}]")
+    if not _covers(window, (lo, hi)):
+        raise DataShapeError(f"window sums cover lags [{window.tau0}, {window.tau1}], identification needs "
+                             f"[{lo}, {hi}]")
     ts = window.ts
     verdict = judge(window, horizons, config)
     info = dict(verdict.stats)
@@ -489,17 +497,20 @@ def _identify_window(window: WindowSums, *, order: int | str = "auto", horizon: 
         return Model.failed("ill_conditioned", f"order {order} does not fit horizon {horizon}", ts=ts, n_u=n_u,
                             n_y=n_y, method="corr", info=info)
     selection = cross_validate(res, candidates, estimate_d)
-    alternatives: list = []
+    close: list = []
     if horizon is None or order == "auto":
         (f, n), reason, close = choose(selection)
-        alternatives = [k for k in close if k != (f, n)]
         how = "holdout"
     else:
         f, n = int(horizon), int(order)
         reason, how = fixed_reason, fixed_how
+    if structure is not None:  # the band spans what the search could not tell apart, on this window too
+        close = [(c.horizon, c.order) for c in structure.candidates if c.close and c.order < c.horizon
+                 and _covers(window, lag_window(n_r, n_u, n_y, c.horizon, config))]
+    alternatives = [k for k in close if k != (f, n)]
     chosen = (Structure(f, n, how, structure.candidates, reason) if structure is not None else
-              Structure(f, n, how, tuple(Candidate(k[0], k[1], selection.score(k)) for k in sorted(selection.errors)),
-                        reason))
+              Structure(f, n, how, tuple(Candidate(k[0], k[1], selection.score(k), k in close)
+                                         for k in sorted(selection.errors)), reason))
     full = res.full if point is None else point
     proj = project(full, f)
     fit = fit_order(proj, n, estimate_d)

@@ -22,10 +22,10 @@ Rules
   between the structure is reused (``structure.selection`` ``reused``). Searches take a token of the
   service's :class:`SearchBudget` (``searches_per_s``): a search due beyond it waits, and a stream
   that has no structure yet says so (``uncertain``, :data:`DEFERRED`).
-* **Marginal models**: an ``ok`` judgement whose band is wider than half the usable width is ``ok``
-  only on a structure searched on its own window: at a reused structure the window is searched at
-  once, budget permitting (else ``uncertain``, :data:`MARGINAL`); it is never tracked, so the stream
-  is judged at every update.
+* **Marginal models**: a judgement whose band is wider than half the usable width is never ``ok`` in
+  the service (``uncertain``, :data:`MARGINAL`): at a reused structure the window is searched at once,
+  budget permitting, and the searched verdict stands. It is never tracked, so the stream is judged at
+  every update.
 * **Between judgements** an ``ok`` model is *tracked* (:func:`servoid.core.trust.track`): republished
   while it still predicts the new window's correlations (its prediction error at most
   ``TrustConfig.track_ratio`` times the one on its own window; ``structure.selection`` ``tracked``,
@@ -316,15 +316,17 @@ DEFERRED = ("no structure yet: this stream's horizon and order search waits for 
 
 
 #: An ok model whose band is wider than this fraction of the usable width (TrustConfig.max_width_db, …_deg)
-#: is *marginal*: ok only on a structure searched on its own window, never tracked or carried (module
-#: docstring; docs/trust.md §7 has the measurements).
+#: is *marginal*: the service never publishes it as ok, and at a reused structure searches the window at once
+#: (module docstring; docs/trust.md §7 has the measurements).
 MARGINAL_FRACTION = 0.5
-MARGINAL = ("the 95 % band is ±{db:.1f} dB / ±{deg:.0f}°, close to the usable limit: a model this uncertain is "
-            "ok only on a horizon and order searched on its own window, and the service's search budget is spent "
-            "for now (--searches-per-s)")
+MARGINAL = ("the 95 % band is ±{db:.1f} dB / ±{deg:.0f}°: wider than the service calls ok unattended (half the "
+            "usable width of a one-off identification, ±{max_db:g} dB / ±{max_deg:g}°); a longer window "
+            "(--window-s) or more excitation narrows it")
+MARGINAL_UNSEARCHED = MARGINAL + (" — a search of this window's horizon and order waits for the service's search "
+                                  "budget (--searches-per-s)")
 
 
-def _marginal(model: Model, trust: TrustConfig) -> bool:
+def is_marginal(model: Model, trust: TrustConfig) -> bool:
     u = model.uncertainty
     return u is None or (u.width_db > MARGINAL_FRACTION * trust.max_width_db
                          or u.width_deg > MARGINAL_FRACTION * trust.max_width_deg)
@@ -810,7 +812,7 @@ class _Stream:
                 self.counters.judge_errors += 1
                 model = Model.failed("error", f"the judgement failed: {type(exc).__name__}: {exc}",
                                      ts=job.snap.window.ts, n_u=self.shape[1], n_y=self.shape[2], method="corr")
-            if not job.searching and model.ok and _marginal(model, self.config.trust) and self.budget.take(now):
+            if not job.searching and model.ok and is_marginal(model, self.config.trust) and self.budget.take(now):
                 self._start(replace(job, searching=True))  # marginal at a reused structure: search this window
                 continue
             self._apply(job, model)
@@ -836,10 +838,12 @@ class _Stream:
             if job.last_status == "ok" and not model.ok:
                 self.search_due = True  # no longer ok: the structure may be stale, search at the next judgement
         self.since_judged = 0
-        marginal = model.ok and _marginal(model, cfg.trust)  # never tracked: judged at every update
-        if marginal and not searching:
-            u = model.uncertainty
-            model = model.rejected("uncertain", MARGINAL.format(db=u.width_db, deg=u.width_deg))
+        marginal = model.ok and is_marginal(model, cfg.trust)  # never tracked: judged at every update
+        if marginal:
+            u, t = model.uncertainty, cfg.trust
+            model = model.rejected("uncertain", (MARGINAL if searching else MARGINAL_UNSEARCHED).format(
+                db=u.width_db, deg=u.width_deg, max_db=MARGINAL_FRACTION * t.max_width_db,
+                max_deg=MARGINAL_FRACTION * t.max_width_deg))
         # An ok model is tracked once a second judgement in a row confirms it (one lucky window is not carried)
         # and only when its band is well inside the limits.
         confirmed = not model.ok or (self.last_judged_ok and not marginal)

@@ -195,3 +195,33 @@ def test_the_trackers_predictor_gives_the_prediction_error_of_its_definition(see
         got = Predictor.of(model, 1).error(corr)
         assert 0 < want < 1
         assert got == pytest.approx(want, rel=1e-6)
+
+
+def test_a_reused_structure_keeps_the_band_over_the_structures_its_search_could_not_tell_apart():
+    """The band spans the candidates the held-out data could not tell from the chosen one (docs/trust.md §4) —
+    also where the service reuses a structure searched on an earlier window: a bias a reused structure picks up
+    on new data then widens the band instead of hiding in it (docs/trust.md §7)."""
+    from servoid.core.model import Model
+    from servoid.core.sliding import window_sums
+    from servoid.core.trust import identify_window, lag_window
+    from servoid.sim.plants.fleet import fleet_plants
+
+    spec = fleet_plants()[1]  # the rate axis: a search finds several equally good structures
+    lo, hi = lag_window(1, 1, 1)
+    first, later = (window_sums(simulate_closed_loop(spec, 20_000, np.random.default_rng(seed)).signals, lo, hi,
+                                blocks=20) for seed in (1, 2))
+    searched = identify_window(first)
+    chosen = (searched.structure.horizon, searched.structure.order)
+    close = [(c.horizon, c.order) for c in searched.structure.candidates if c.close and (c.horizon, c.order) != chosen]
+    assert len(close) >= 3, close  # measured: 13
+    reused = identify_window(later, structure=searched.structure)
+    assert reused.structure.selection == "reused"
+    assert reused.uncertainty.method.endswith(f"spanning {len(close)} equally good structure(s)")
+    u = reused.uncertainty
+    for f, n in close:  # each of them, fitted on the later window, lies inside the band there
+        alt = identify_window(later, horizon=f, order=n).uncertainty.mag_db
+        assert np.all((alt >= u.mag_db_lo - 1e-9) & (alt <= u.mag_db_hi + 1e-9)), (f, n)
+    alone = identify_window(later, horizon=chosen[0], order=chosen[1])  # the same fit, its own jackknife only
+    assert u.width_db > alone.uncertainty.width_db
+    back = Model.from_json(reused.to_json())
+    assert [c.close for c in back.structure.candidates] == [c.close for c in reused.structure.candidates]

@@ -11,9 +11,9 @@ from servoid.core import DataShapeError, Signals, frequency_response_error
 from servoid.core.correlation import correlations
 from servoid.core.lti import from_continuous, pole_summary
 from servoid.core.sliding import window_sums
-from servoid.core.trust import IdentifyOptions, identify_window
+from servoid.core.trust import DEFAULT_TRUST, IdentifyOptions, identify_window
 from servoid.core.wire import SampleBatch
-from servoid.service.pipeline import Pipeline, PipelineConfig
+from servoid.service.pipeline import Pipeline, PipelineConfig, is_marginal
 from servoid.core.windows import sub_block_of, sub_blocks
 from servoid.sim import Controller, PlantSpec, plant, simulate_closed_loop
 from servoid.sim.plants.fleet import fleet_plants
@@ -70,8 +70,10 @@ def batch_identify(window: tuple[Signals, np.ndarray], config: PipelineConfig, o
 
 
 def assert_same_model(streamed, batch_model, status: str | None = "ok"):
-    """Same verdict, structure and (when there is one) model, band and fit, to rounding."""
-    assert streamed.status == batch_model.status and (status is None or streamed.status == status), \
+    """Same verdict, structure and (when there is one) model, band and fit, to rounding — except that the service
+    never calls a marginal model (band wider than half the usable width) ok."""
+    expected = "uncertain" if batch_model.ok and is_marginal(batch_model, DEFAULT_TRUST) else batch_model.status
+    assert streamed.status == expected and (status is None or streamed.status == status), \
         (streamed.status, batch_model.status, streamed.message)
     assert streamed.order == batch_model.order
     if streamed.structure is not None:
@@ -292,9 +294,14 @@ def test_ok_models_are_tracked_between_judgements_and_a_plant_change_is_judged_a
     assert c["rejudged_on_change"] >= 3
     judged_by_block = {u.block: u.model for u in tracked_updates if u.model.structure
                        and u.model.structure.selection != "tracked"}
-    differences, only_tracking_ok, only_judging_ok = [], 0, 0
+    differences, only_tracking_ok, only_judging_ok, tracked_over_marginal = [], 0, 0, 0
     for t, j in zip(tracked_updates, judged_updates):
-        only_tracking_ok += t.model.ok and not j.model.ok
+        # a judgement of this window alone that is only marginal (its band wider than the service calls ok): the
+        # model judged on an earlier window, still predicting this one, stays ok
+        marginal = not j.model.ok and j.model.uncertainty is not None and is_marginal(j.model, DEFAULT_TRUST) \
+            and j.model.uncertainty.width_db <= DEFAULT_TRUST.max_width_db
+        tracked_over_marginal += t.model.ok and marginal
+        only_tracking_ok += t.model.ok and not j.model.ok and not marginal
         only_judging_ok += j.model.ok and not t.model.ok
         plant_of_window = slow if t.window.end <= 160 else fast if t.window.start >= 160 else None
         if t.model.ok and plant_of_window is not None:  # an ok model describes the plant its window holds
@@ -306,9 +313,11 @@ def test_ok_models_are_tracked_between_judgements_and_a_plant_change_is_judged_a
             if 164 < t.window.end <= 244:  # the window holds both plants: its judgement is at most 5 updates old
                 assert t.block - t.model.info["judged_at_block"] <= 5, (t.window.end, t.model.info)
     print(f"ok models against the truth: median {np.median(differences):.3f}, max {max(differences):.3f}; ok "
-          f"only when tracking {only_tracking_ok}, only when judging every window {only_judging_ok}")
+          f"only when tracking {only_tracking_ok} (+ {tracked_over_marginal} over a marginal judgement), only when "
+          f"judging every window {only_judging_ok}")
     assert np.median(differences) < 0.15 and max(differences) < 0.3
     assert only_tracking_ok == 0 and only_judging_ok <= 20  # never ok where a judgement is not; more cautious
+    assert tracked_over_marginal <= 5  # measured: 3
 
 
 def test_a_sensor_that_dies_is_not_carried_as_ok():
