@@ -157,13 +157,25 @@ class Estimate:
         """Half the interval's width (NaN when there is none)."""
         return (self.hi - self.lo) / 2
 
+    def undetermined(self) -> bool:
+        """The interval is too wide for any digit of the value to mean anything: a positive interval over more
+        than two decades, or else a half-width above 100 × |value| (the replicates disagree on what this is)."""
+        if not (math.isfinite(self.lo) and math.isfinite(self.hi)):
+            return False
+        if self.lo > 0:
+            return self.hi > 100 * self.lo
+        return self.plus_minus() > 100 * abs(self.value)
+
     def describe(self) -> str:
-        """``7.5 [6.2, 8.8] ms``: seconds under 1 s in ms, the interval when there is one."""
+        """``7.5 [6.2, 8.8] ms``: seconds under 1 s in ms, the interval when there is one (``(undetermined:
+        [lo, hi])`` after the unit when the interval says nothing, :meth:`undetermined`)."""
         scale, unit = (1e3, "ms") if self.unit == "s" and abs(self.value) < 1 else (1.0, self.unit)
         text = f"{self.value * scale:.3g}"
-        if math.isfinite(self.lo) and math.isfinite(self.hi):
-            text += f" [{self.lo * scale:.3g}, {self.hi * scale:.3g}]"
-        return text if unit in ("", "-") else f"{text} {unit}"
+        bounds = f"[{self.lo * scale:.3g}, {self.hi * scale:.3g}]"
+        if math.isfinite(self.lo) and math.isfinite(self.hi) and not self.undetermined():
+            text += f" {bounds}"
+        text = text if unit in ("", "-") else f"{text} {unit}"
+        return f"{text} (undetermined: {bounds})" if self.undetermined() else text
 
 
 #: Statuses of a physical fit; only ``ok`` means "use these parameters".

@@ -10,6 +10,7 @@ import scipy.signal
 
 from servoid.core import DataShapeError, Model, frequency_response, identify, pole_summary, simulate, to_continuous
 from servoid.core.lti import frequency_grid, from_continuous, pole_distance
+from servoid.core.model import Estimate
 from servoid.sim import plant, simulate_closed_loop
 
 WN, ZETA = 2 * np.pi * 8, 0.3
@@ -152,6 +153,19 @@ def test_pole_summary_mimo_and_real_poles():
     assert p.describe() == "real, tau=0.05 s"
     (p,) = pole_summary(Model([[1.0]], [[1.0]], [[1.0]], [[0.0]], 0.01))
     assert p.describe() == "integrator"
+
+
+def test_an_estimate_reads_with_its_interval_unless_the_interval_says_nothing():
+    assert Estimate(0.0075, 0.0062, 0.0088, "s").describe() == "7.5 [6.2, 8.8] ms"
+    assert Estimate(5.18, 3.1, 9.2, "Hz").describe() == "5.18 [3.1, 9.2] Hz"
+    assert Estimate(153.0, unit="1/s").describe() == "153 1/s"  # no interval
+    # the demo's roll bandwidth and phase delay when its replicates disagree on the slow poles
+    wide = Estimate(5.18, 5.68e-05, 4.71e+05, "Hz")
+    assert wide.undetermined() and wide.describe() == "5.18 Hz (undetermined: [5.68e-05, 4.71e+05])"
+    delay = Estimate(0.020, -6.37, 6.41, "s")
+    assert delay.undetermined() and delay.describe() == "20 ms (undetermined: [-6.37e+03, 6.41e+03])"
+    assert not Estimate(5.0, 0.06, 5.9, "Hz").undetermined()  # 1.99 decades
+    assert not Estimate(0.0, 0.0, 0.0, "s").undetermined()  # a fixed parameter
 
 
 # --- JSON ----------------------------------------------------------------------------------------
