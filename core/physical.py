@@ -873,23 +873,37 @@ def _integrating_poles(poles: np.ndarray, ts: float, f_low_hz: float) -> np.ndar
     return slow[:2]
 
 
-def _bandwidth_delay(g: np.ndarray, freqs: np.ndarray, integrators: np.ndarray, ts: float) -> tuple[float, float]:
-    """(−3 dB bandwidth [Hz], phase delay [s] there) of one SISO response with ``integrators`` removed."""
+def _bandwidth_delay(g: np.ndarray, freqs: np.ndarray, integrators: list[np.ndarray],
+                     ts: float) -> np.ndarray:
+    """``(M, 2)``: (−3 dB bandwidth [Hz], phase delay [s] there) of ``M`` SISO responses ``g (M, F)``, each with
+    its ``integrators`` removed; NaN where there is no −3 dB point."""
     z = np.exp(2j * np.pi * freqs * ts)
-    h = g * np.prod([(z - p) / ts for p in integrators], axis=0) if len(integrators) else g
+    h = np.array(g, dtype=complex)
+    for m, ints in enumerate(integrators):
+        for p in ints:
+            h[m] *= (z - p) / ts
+    out = np.full((len(h), 2), np.nan)
     mag = np.abs(h)
-    if not np.isfinite(mag).all() or mag[0] == 0:
-        return float("nan"), float("nan")
-    below = np.flatnonzero(mag < mag[0] * 10 ** (-3 / 20))
-    if not len(below) or below[0] == 0:
-        return float("nan"), float("nan")
-    i = below[0]
-    lf, lm = np.log(freqs[i - 1:i + 1]), np.log(mag[i - 1:i + 1])
-    target = math.log(mag[0]) - 3 / 20 * math.log(10)
-    f_bw = float(np.exp(lf[0] + (target - lm[0]) * (lf[1] - lf[0]) / (lm[1] - lm[0])))
-    phase = np.unwrap(np.angle(h * np.sign(h[0].real if h[0].real != 0 else 1.0)))
-    ph_bw = float(np.interp(math.log(f_bw), np.log(freqs), phase))
-    return f_bw, -ph_bw / (2 * np.pi * f_bw)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        usable = np.isfinite(mag).all(axis=1) & (mag[:, 0] != 0)
+        below = mag < mag[:, :1] * 10 ** (-3 / 20)
+    first = np.argmax(below, axis=1)  # the first frequency 3 dB down (0: none, or already at the first)
+    rows = np.flatnonzero(usable & below.any(axis=1) & (first > 0))
+    if not len(rows):
+        return out
+    i = first[rows]
+    log_f = np.log(freqs)
+    lm0, lm1 = np.log(mag[rows, i - 1]), np.log(mag[rows, i])
+    target = np.log(mag[rows, 0]) - 3 / 20 * math.log(10)
+    log_bw = log_f[i - 1] + (target - lm0) * (log_f[i] - log_f[i - 1]) / (lm1 - lm0)
+    sign = np.sign(h[rows, 0].real)
+    phase = np.unwrap(np.angle(h[rows] * np.where(sign != 0, sign, 1.0)[:, None]), axis=1)
+    step = (log_bw - log_f[i - 1]) / (log_f[i] - log_f[i - 1])
+    each = np.arange(len(rows))
+    ph_bw = phase[each, i - 1] + step * (phase[each, i] - phase[each, i - 1])  # np.interp's line, per row
+    f_bw = np.exp(log_bw)
+    out[rows, 0], out[rows, 1] = f_bw, -ph_bw / (2 * np.pi * f_bw)
+    return out
 
 
 def characteristics(model: Model, replicates: Sequence[Model], *, f_low_hz: float,
@@ -917,9 +931,9 @@ def characteristics(model: Model, replicates: Sequence[Model], *, f_low_hz: floa
     out = []
     for ch in range(min(model.n_y, model.n_u)):
         with np.errstate(all="ignore"):
-            both = [_bandwidth_delay(g[:, ch, ch], freqs, ints, model.ts) for g, ints in zip(responses, integrators)]
-        bw, delay = both[0]
-        reps = np.array(both[1:]).reshape(-1, 2)
+            both = _bandwidth_delay(np.stack([g[:, ch, ch] for g in responses]), freqs, integrators, model.ts)
+        bw, delay = (float(x) for x in both[0])
+        reps = both[1:]
         bw_lo, bw_hi = _interval(bw, reps[:, 0], True, level)
         d_lo, d_hi = _interval(delay, reps[:, 1], False, level)
         out.append(Characteristics(Estimate(bw, bw_lo, bw_hi, "Hz", "-3 dB bandwidth" + (
