@@ -327,6 +327,7 @@ MARGINAL_UNSEARCHED = MARGINAL + (" — a search of this window's horizon and or
 
 
 def is_marginal(model: Model, trust: TrustConfig) -> bool:
+    """Whether ``model``'s band is wider than :data:`MARGINAL_FRACTION` of the usable width (or it has none)."""
     u = model.uncertainty
     return u is None or (u.width_db > MARGINAL_FRACTION * trust.max_width_db
                          or u.width_deg > MARGINAL_FRACTION * trust.max_width_deg)

@@ -145,7 +145,9 @@ def test_truncated_candump_log_is_read_up_to_the_cut(servo_log, tmp_path):
     truncated.write_bytes(data[:cut])
     batches, counters = read_can_log(truncated, MAPPING)
     arrays = stream_arrays(batches[("bench", "servo3")])
-    complete_ticks = data[:cut].count(b" T\n") // 2             # each Status is two frames the servo sent
+    status = ACTUATOR.Status.default_dtid  # the servo also sends a NodeStatus each second of wall time: not a tick
+    sent = [line.split()[2].split(b"#")[0] for line in data[:cut].split(b"\n")[:-1] if line.endswith(b" T")]
+    complete_ticks = sum((int(frame, 16) >> 8) & 0xFFFF == status for frame in sent) // 2  # a Status is two frames
     assert counters["log_errors"] == 1
     assert len(arrays["t_us"]) == complete_ticks
     assert_loop_samples(arrays, complete_ticks)
