@@ -159,12 +159,13 @@ class Estimate:
 
     def undetermined(self) -> bool:
         """The interval is too wide for any digit of the value to mean anything: a positive interval over more
-        than two decades, or else a half-width above 100 × |value| (the replicates disagree on what this is)."""
+        than two decades, or else both bounds over 100 × |value| away from zero (the replicates disagree on what
+        this is). A value of exactly 0 (a delay at its bound) has no scale to be undetermined against."""
         if not (math.isfinite(self.lo) and math.isfinite(self.hi)):
             return False
         if self.lo > 0:
             return self.hi > 100 * self.lo
-        return self.plus_minus() > 100 * abs(self.value)
+        return self.value != 0 and min(abs(self.lo), abs(self.hi)) > 100 * abs(self.value)
 
     def describe(self) -> str:
         """``7.5 [6.2, 8.8] ms``: seconds under 1 s in ms, the interval when there is one (``(undetermined:

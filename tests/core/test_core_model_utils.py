@@ -166,6 +166,8 @@ def test_an_estimate_reads_with_its_interval_unless_the_interval_says_nothing():
     assert delay.undetermined() and delay.describe() == "20 ms (undetermined: [-6.37e+03, 6.41e+03])"
     assert not Estimate(5.0, 0.06, 5.9, "Hz").undetermined()  # 1.99 decades
     assert not Estimate(0.0, 0.0, 0.0, "s").undetermined()  # a fixed parameter
+    assert Estimate(0.0, 0.0, 6.88e-06, "s").describe() == "0 [0, 0.00688] ms"  # the demo's delay, at its bound
+    assert Estimate(0.004, -0.001, 0.009, "s").describe() == "4 [-1, 9] ms"
 
 
 # --- JSON ----------------------------------------------------------------------------------------
