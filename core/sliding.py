@@ -82,7 +82,6 @@ class WindowSums:
     ts: float
     _total: tuple | None = field(default=None, repr=False)  # Σ internal + cross over the pieces, if known
     _prefix: tuple | None = field(default=None, init=False, repr=False)  # see _inner_sums
-    _stack: tuple | None = field(default=None, init=False, repr=False)  # see _stacked
     _whole: list = field(default_factory=list, init=False, repr=False)  # the whole window's correlations, once
 
     @property
@@ -119,9 +118,10 @@ class WindowSums:
         if whole and self._whole:
             return self._whole[0]
         n_lags = self.hi - self.lo + 1
-        totals = Totals(n_lags, self.layout, -self.lo)
+        totals = Totals(n_lags, self.layout, -self.lo)  # one subset: cheaper than the stacked pass (a tracked update)
         for a, b in self._runs(include, exclude):
-            self._add_run(totals, a, b)
+            run = self.pieces[a:b]
+            totals.add_run(self._run_sums(a, b), run[0].shift[self.layout.s_rows], sum(p.samples for p in run))
         out = None
         if totals.samples:
             lags = check_lags(self.tau0, self.tau1)
@@ -131,26 +131,18 @@ class WindowSums:
         return out
 
     def correlations_of(self, subsets) -> list[Correlations | None]:
-        """:meth:`correlations` of many subsets ``[(include, exclude), …]`` at once: the same numbers, each run
-        of pieces centred and every subset normalised in a few stacked operations instead of a dozen small ones
-        per run (a judgement asks for 30-odd subsets: its replicates and folds)."""
+        """:meth:`correlations` of many subsets ``[(include, exclude), …]`` at once: the same numbers (each run's
+        raw sums from :meth:`_run_sums`), every run centred and every subset normalised in a few stacked
+        operations instead of a dozen small ones per run (a judgement asks for 30-odd: its replicates and folds)."""
         runs = [self._runs(include, exclude) for include, exclude in subsets]
         flat = [ab for r in runs for ab in r]
         if not flat:
             return [None] * len(runs)
-        a, b = np.array(flat).T
-        internal, internal_sq, samples = self._stacked()
-        pairs, sq = self._inner_sums()
-        raw, raw_sq = internal[a] + (pairs[b - 1] - pairs[a]), internal_sq[a] + (sq[b - 1] - sq[a])
-        whole = (0, len(self.pieces)) if self._total is not None else None
-        for k, (ak, bk) in enumerate(flat):  # a short first piece (rare: pairs reach past it) or the whole window
-            first = self.pieces[ak]
-            if (bk - ak > 1 and len(first.pre) and len(first.head) < self.reach) or (ak, bk) == whole:
-                one = self._run_sums(ak, bk)
-                raw[k], raw_sq[k] = one.pairs, one.sq
-        shift = np.array([self.pieces[k].shift[self.layout.s_rows] for k in a])
-        totals = Totals.of_runs(RawSums(raw, raw_sq), shift, samples[b] - samples[a], -self.lo,
-                                [len(r) for r in runs], self.layout)
+        sums = [self._run_sums(a, b) for a, b in flat]
+        raw = RawSums(np.stack([s.pairs for s in sums]), np.stack([s.sq for s in sums]))
+        shift = np.array([self.pieces[a].shift[self.layout.s_rows] for a, _ in flat])
+        samples = np.array([sum(p.samples for p in self.pieces[a:b]) for a, b in flat])
+        totals = Totals.of_runs(raw, shift, samples, -self.lo, [len(r) for r in runs], self.layout)
         lags = check_lags(self.tau0, self.tau1)
         return totals.results(lags, slice(self.tau0 - self.lo, self.tau1 - self.lo + 1), self.ts)
 
@@ -168,10 +160,6 @@ class WindowSums:
             runs.append((start, len(self.pieces)))
         return runs
 
-    def _add_run(self, totals: Totals, a: int, b: int) -> None:
-        run = self.pieces[a:b]
-        totals.add_run(self._run_sums(a, b), run[0].shift[self.layout.s_rows], sum(p.samples for p in run))
-
     def _inner_sums(self) -> tuple[np.ndarray, np.ndarray]:
         """Running sums over the pieces of ``internal + cross`` (``pairs``, ``sq``; index ``k``: pieces up to
         ``k``), made once per window: any run's sums are then one difference, so that the 30-odd subsets a
@@ -181,15 +169,6 @@ class WindowSums:
             sq = np.cumsum([p.internal.sq + p.cross.sq for p in self.pieces], axis=0)
             object.__setattr__(self, "_prefix", (pairs, sq))
         return self._prefix
-
-    def _stacked(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The pieces' ``internal`` sums stacked (``pairs``, ``sq``) and the running count of their samples
-        (index ``k``: pieces before ``k``), made once per window for :meth:`correlations_of`."""
-        if self._stack is None:
-            counts = np.concatenate([[0], np.cumsum([p.samples for p in self.pieces])])
-            object.__setattr__(self, "_stack", (np.stack([p.internal.pairs for p in self.pieces]),
-                                                np.stack([p.internal.sq for p in self.pieces]), counts))
-        return self._stack
 
     def _run_sums(self, a: int, b: int) -> RawSums:
         """Raw sums of the pairs with both samples inside the run of adjacent pieces ``a … b−1`` of one segment."""
