@@ -122,6 +122,8 @@ class LevelResult:
     tracked: int
     rejudged_on_change: int
     structure_searches: int
+    searches_at_once: int = 0
+    stale_structures: int = 0
     statuses: dict = field(default_factory=dict)
 
     @property
@@ -466,7 +468,8 @@ def summarise(layout, names, offset_us, ticks, batch, update_us, put_ns, receive
         rss_start_mib=round(rss[0] / 1024, 1), rss_end_mib=round(rss[1] / 1024, 1),
         rss_per_stream_kib=round((rss[1] - rss[0]) / n, 1),
         judged=total("judged"), tracked=total("tracked"), rejudged_on_change=total("rejudged_on_change"),
-        structure_searches=total("structure_searches"), statuses=dict(kinds))
+        structure_searches=total("structure_searches"), searches_at_once=total("searches_at_once"),
+        stale_structures=total("stale_structures"), statuses=dict(kinds))
 
 
 def header(args) -> str:

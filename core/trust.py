@@ -254,10 +254,12 @@ class Selection:
         return 100.0 * (1.0 - math.sqrt(s)) if np.isfinite(s) else float("-inf")
 
 
-def cross_validate(res: Resampling, candidates: dict[int, list[int]], estimate_d: bool) -> Selection:
+def cross_validate(res: Resampling, candidates: dict[int, list[int]], estimate_d: bool,
+                   span: int | None = None) -> Selection:
     """Held-out errors of every ``{horizon: [orders]}`` candidate over the folds (step 3), all folds of a
-    candidate in one stacked fit."""
-    f_max = max(candidates)
+    candidate in one stacked fit, over the lag window of the longest candidate horizon (or of ``span``,
+    when longer: a reused structure is scored over the lags its search scored it on)."""
+    f_max = max(max(candidates), span or 0)
     n_r, n_u, n_y = res.full.channels
     lags = slice(-f_max - res.full.tau0, window_length(f_max, n_r, n_u, n_y) - f_max - res.full.tau0)
     folds = [res.fold(k) for k in range(res.folds)]
@@ -496,7 +498,13 @@ def _identify_window(window: WindowSums, *, order: int | str = "auto", horizon: 
     if not candidates:
         return Model.failed("ill_conditioned", f"order {order} does not fit horizon {horizon}", ts=ts, n_u=n_u,
                             n_y=n_y, method="corr", info=info)
-    selection = cross_validate(res, candidates, estimate_d)
+    searched = None  # a reused structure's search: the longest horizon it scored, and its score then
+    if structure is not None:
+        spans = [f_c for f_c in {c.horizon for c in structure.candidates}
+                 if _covers(window, lag_window(n_r, n_u, n_y, f_c, config))]
+        then = [c.score for c in structure.candidates if (c.horizon, c.order) == (horizon, order)]
+        searched = (max(spans, default=None), then[0] if then else math.nan)
+    selection = cross_validate(res, candidates, estimate_d, None if searched is None else searched[0])
     close: list = []
     if horizon is None or order == "auto":
         (f, n), reason, close = choose(selection)
@@ -525,6 +533,8 @@ def _identify_window(window: WindowSums, *, order: int | str = "auto", horizon: 
         return Model.failed("ill_conditioned", f"the fit at horizon {f}, order {n} failed numerically", ts=ts,
                             n_u=n_u, n_y=n_y, method="corr", singular_values=sv, info=info, structure=chosen)
     holdout = selection.holdout_fit_pct((f, n))
+    if searched is not None and searched[1] > 0:
+        info["score_ratio"] = selection.score((f, n)) / searched[1]
     fits = replicate_fits(res, f, n, estimate_d)
     unc, failed = band(res, fit, f, estimate_d, ts, config, alternatives, fits=fits)
     model = Model(fit.a[0], fit.b[0], fit.c[0], fit.d[0], ts, method="corr", singular_values=sv,

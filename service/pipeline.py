@@ -23,9 +23,16 @@ Rules
   service's :class:`SearchBudget` (``searches_per_s``): a search due beyond it waits, and a stream
   that has no structure yet says so (``uncertain``, :data:`DEFERRED`).
 * **Marginal models**: a judgement whose band is wider than half the usable width is never ``ok`` in
-  the service (``uncertain``, :data:`MARGINAL`): at a reused structure the window is searched at once,
-  budget permitting, and the searched verdict stands. It is never tracked, so the stream is judged at
-  every update.
+  the service (``uncertain``, :data:`MARGINAL`). It is never tracked, so the stream is judged at every
+  update.
+* **Stale structures**: a reused structure is scored on each judged window over the lags its search
+  scored it on; held-out error over :data:`STALE_RATIO` times its error at the search
+  (``info.score_ratio``, counter ``stale_structures``) makes the structure stale, and the model is not
+  ``ok`` unless a search of that window says so (``uncertain``, :data:`STALE`).
+* **A search at once**: a judgement at a reused structure that is marginal, stale, or not ``ok`` for its
+  band or its fit (``uncertain``, ``ill_conditioned``) is followed at once by a search of the same window,
+  budget permitting (``searches_at_once``), and the searched verdict stands; without budget the next
+  judgement searches.
 * **Between judgements** an ``ok`` model is *tracked* (:func:`servoid.core.trust.track`): republished
   while it still predicts the new window's correlations (its prediction error at most
   ``TrustConfig.track_ratio`` times the one on its own window; ``structure.selection`` ``tracked``,
@@ -269,6 +276,8 @@ class StreamCounters:
     judge_errors: int = 0
     structure_searches: int = 0
     searches_deferred: int = 0
+    stale_structures: int = 0
+    searches_at_once: int = 0
     coalesced_blocks: int = 0
     rejected_too_many_rows: int = 0
     rejected_fragmented: int = 0
@@ -331,6 +340,21 @@ def is_marginal(model: Model, trust: TrustConfig) -> bool:
     u = model.uncertainty
     return u is None or (u.width_db > MARGINAL_FRACTION * trust.max_width_db
                          or u.width_deg > MARGINAL_FRACTION * trust.max_width_deg)
+
+
+#: A reused structure whose held-out error on a window (``info.score_ratio``) is more than this many times its
+#: error on the window it was searched on is stale: that window is searched at once (docs/trust.md §7).
+STALE_RATIO = 2.5
+STALE = ("horizon {f}, order {n} (searched at an earlier window) predict this window's held-out data {ratio:.1f}× "
+         "worse than when they were chosen: the structure is stale, and a search of this window waits for the "
+         "service's search budget (--searches-per-s)")
+
+
+def is_stale(model: Model) -> bool:
+    """Whether ``model``, fitted at a reused structure, predicts held-out data over :data:`STALE_RATIO` times
+    worse than its structure did when it was searched."""
+    ratio = model.info.get("score_ratio")
+    return ratio is not None and ratio > STALE_RATIO
 
 
 class SearchBudget:
@@ -813,10 +837,22 @@ class _Stream:
                 self.counters.judge_errors += 1
                 model = Model.failed("error", f"the judgement failed: {type(exc).__name__}: {exc}",
                                      ts=job.snap.window.ts, n_u=self.shape[1], n_y=self.shape[2], method="corr")
-            if not job.searching and model.ok and is_marginal(model, self.config.trust) and self.budget.take(now):
-                self._start(replace(job, searching=True))  # marginal at a reused structure: search this window
+            if not job.searching and model.ok and is_stale(model):
+                self.counters.stale_structures += 1
+            if not job.searching and self._search_may_help(model) and self.budget.take(now):
+                self.counters.searches_at_once += 1
+                self._start(replace(job, searching=True))  # at a reused structure: search this window now
                 continue
             self._apply(job, model)
+
+    def _search_may_help(self, model: Model) -> bool:
+        """A judgement at a reused structure that a search of the same window may better: ``ok`` but marginal or
+        stale, or not ``ok`` for its band or its fit (the data were not refused)."""
+        if model.structure is None:
+            return False
+        if model.ok:
+            return is_marginal(model, self.config.trust) or is_stale(model)
+        return model.status in ("uncertain", "ill_conditioned")
 
     def _apply(self, job: "_Job", model: Model) -> None:
         """A finished judgement: the structure, the counters and the verdict later updates track or carry."""
@@ -836,9 +872,14 @@ class _Stream:
                                            f"{model.structure.reason} (searched at block {job.block})")
         else:
             self.since_search += 1
-            if job.last_status == "ok" and not model.ok:
-                self.search_due = True  # no longer ok: the structure may be stale, search at the next judgement
+            if not model.ok and (job.last_status == "ok" or model.structure is not None):
+                self.search_due = True  # no longer ok, or not ok at this structure: search at the next judgement
         self.since_judged = 0
+        stale = model.ok and not searching and is_stale(model)  # the search it wants waits for the budget
+        if stale:
+            model = model.rejected("uncertain", STALE.format(f=model.structure.horizon, n=model.structure.order,
+                                                             ratio=model.info["score_ratio"]))
+            self.search_due = True
         marginal = model.ok and is_marginal(model, cfg.trust)  # never tracked: judged at every update
         if marginal:
             u, t = model.uncertainty, cfg.trust
@@ -854,7 +895,8 @@ class _Stream:
         baseline = predictor.error(snap.point or snap.window.correlations()) if predictor else math.nan
         structure = None if model.structure is None else replace(model.structure, selection="tracked")
         self.latest = _Judged(job.block, model, structure, baseline, predictor)
-        self.judged = self.latest if model.structure is not None and confirmed and not marginal else None
+        self.judged = (self.latest if model.structure is not None and confirmed and not (marginal or stale)
+                       else None)
 
     def _last_verdict(self, snap: Snapshot, block: int) -> Model:
         """The last verdict for the window ending with ``block`` while a judgement is queued or runs: an ok

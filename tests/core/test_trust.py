@@ -225,3 +225,37 @@ def test_a_reused_structure_keeps_the_band_over_the_structures_its_search_could_
     assert u.width_db > alone.uncertainty.width_db
     back = Model.from_json(reused.to_json())
     assert [c.close for c in back.structure.candidates] == [c.close for c in reused.structure.candidates]
+
+
+def test_a_reused_structure_is_scored_over_its_search_lags_and_a_stale_one_shows_it():
+    """A judgement at a reused structure scores it over the lags its search scored it on (docs/trust.md §7):
+    on the search's own window the ratio to the search's score is 1 exactly. On the 2 kHz rate axis (the
+    benchmarks' held-out rate-2k-d2.5, seed 131) the structure searched on the window ending at 49 s fits the
+    window ending at 71 s with an FR error of 1.03 and a band that holds the truth at 43 % of its frequencies;
+    only the score ratio says that the structure went stale (measured: 4.96; the service searches at once
+    above 2.5), and a search of that window finds a model close to the truth."""
+    from servoid.core.physical import template_model
+    from servoid.core.sliding import window_sums
+    from servoid.core.trust import identify_window, lag_window
+    from servoid.sim import Controller, PlantSpec
+
+    ts, gain, tau = 0.0005, 120.0, 0.015
+    truth = template_model("integrator-lag", {"gain": gain, "tau": tau, "delay": 2.5 * ts}, ts)
+    kp = 0.3 / (gain * tau)
+    spec = PlantSpec("rate-2k-d2.5", "rate axis, 2.5-sample delay, 2 kHz", truth, Controller.pi(kp, kp * ts),
+                     output_noise_std=0.05, output_noise_pole=0.95, input_noise_std=0.01, excitation_std=4.0)
+    data = simulate_closed_loop(spec, 240_000, np.random.default_rng(131)).signals  # 120 s, as the benchmark
+    lo, hi = lag_window(1, 1, 1)
+
+    def window(end_s: int):
+        return window_sums(data[(end_s - 20) * 2000:end_s * 2000], lo, hi, blocks=20)
+
+    earlier, later = window(50), window(72)
+    searched = identify_window(earlier)
+    assert identify_window(earlier, structure=searched.structure).info["score_ratio"] == pytest.approx(1.0, abs=1e-12)
+    reused = identify_window(later, structure=searched.structure)
+    assert reused.ok and (reused.structure.horizon, reused.structure.order) == (22, 2)
+    assert frequency_response_error(reused, truth) > 0.9 and band_coverage(reused.uncertainty, truth) < 0.5
+    assert reused.info["score_ratio"] > 4.0
+    fresh = identify_window(later)
+    assert fresh.ok and frequency_response_error(fresh, truth) < 0.3
