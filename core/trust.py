@@ -245,6 +245,7 @@ class Selection:
     train: tuple = ()
     held: tuple = ()
     trains: tuple = ()
+    span_scores: dict = field(default_factory=dict)  # scores over a longer lag window (cross_validate's span)
 
     def score(self, key) -> float:
         return float(self.errors[key].sum() / self.targets.sum())
@@ -257,18 +258,28 @@ class Selection:
 def cross_validate(res: Resampling, candidates: dict[int, list[int]], estimate_d: bool,
                    span: int | None = None) -> Selection:
     """Held-out errors of every ``{horizon: [orders]}`` candidate over the folds (step 3), all folds of a
-    candidate in one stacked fit, over the lag window of the longest candidate horizon (or of ``span``,
-    when longer: a reused structure is scored over the lags its search scored it on)."""
-    f_max = max(max(candidates), span or 0)
+    candidate in one stacked fit, over the lag window of the longest candidate horizon. ``span``: a longer
+    horizon whose lag window the candidates are also scored over (``Selection.span_scores``: a reused
+    structure against its search, which scored it there)."""
+    f_max = max(candidates)
     n_r, n_u, n_y = res.full.channels
-    lags = slice(-f_max - res.full.tau0, window_length(f_max, n_r, n_u, n_y) - f_max - res.full.tau0)
+
+    def lags(f: int) -> slice:
+        return slice(-f - res.full.tau0, window_length(f, n_r, n_u, n_y) - f - res.full.tau0)
+
     folds = [res.fold(k) for k in range(res.folds)]
     folds = [(t, h) for t, h in folds if t is not None and h is not None]
     trains = [t for t, _ in folds]
-    train = (np.stack([t.r_ur[lags] for t in trains]), np.stack([t.r_yr[lags] for t in trains]))
-    held = (np.stack([h.r_ur[lags] for _, h in folds]), np.stack([h.r_yr[lags] for _, h in folds]))
+
+    def cut(f: int) -> tuple[tuple, tuple]:
+        k = lags(f)
+        return ((np.stack([t.r_ur[k] for t in trains]), np.stack([t.r_yr[k] for t in trains])),
+                (np.stack([h.r_ur[k] for _, h in folds]), np.stack([h.r_yr[k] for _, h in folds])))
+
+    train, held = cut(f_max)
     targets = np.sum(held[1] ** 2, axis=(1, 2, 3))
-    errors = {}
+    longer = cut(span) if span is not None and span > f_max else None
+    errors, span_scores = {}, {}
     for f, orders in candidates.items():
         try:
             proj = project(trains, f, hu_singular_values=False)
@@ -277,7 +288,10 @@ def cross_validate(res: Resampling, candidates: dict[int, list[int]], estimate_d
         for n in orders:
             fit = None if proj is None else fit_order(proj, n, estimate_d)
             errors[(f, n)] = np.full(len(folds), np.inf) if fit is None else _held_out_errors(fit, train, held)
-    return Selection(errors, targets, train, held, tuple(trains))
+            if longer is not None:
+                err = np.inf if fit is None else _held_out_errors(fit, *longer).sum()
+                span_scores[(f, n)] = float(err / np.sum(longer[1][1] ** 2))
+    return Selection(errors, targets, train, held, tuple(trains), span_scores)
 
 
 def _as_fit(model: Model, n_r: int) -> Fit:
@@ -534,7 +548,7 @@ def _identify_window(window: WindowSums, *, order: int | str = "auto", horizon: 
                             n_u=n_u, n_y=n_y, method="corr", singular_values=sv, info=info, structure=chosen)
     holdout = selection.holdout_fit_pct((f, n))
     if searched is not None and searched[1] > 0:
-        info["score_ratio"] = selection.score((f, n)) / searched[1]
+        info["score_ratio"] = selection.span_scores.get((f, n), selection.score((f, n))) / searched[1]
     fits = replicate_fits(res, f, n, estimate_d)
     unc, failed = band(res, fit, f, estimate_d, ts, config, alternatives, fits=fits)
     model = Model(fit.a[0], fit.b[0], fit.c[0], fit.d[0], ts, method="corr", singular_values=sv,

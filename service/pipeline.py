@@ -25,8 +25,8 @@ Rules
 * **Marginal models**: a judgement whose band is wider than half the usable width is never ``ok`` in
   the service (``uncertain``, :data:`MARGINAL`). It is never tracked, so the stream is judged at every
   update.
-* **Stale structures**: a reused structure is scored on each judged window over the lags its search
-  scored it on; held-out error over :data:`STALE_RATIO` times its error at the search
+* **Stale structures**: a reused structure is also scored on each judged window over the lags its search
+  scored it on; held-out error there over :data:`STALE_RATIO` times its error at the search
   (``info.score_ratio``, counter ``stale_structures``) makes the structure stale, and the model is not
   ``ok`` unless a search of that window says so (``uncertain``, :data:`STALE`).
 * **A search at once**: a judgement at a reused structure that is marginal, stale, or not ``ok`` for its
