@@ -172,11 +172,11 @@ class Estimate:
         [lo, hi])`` after the unit when the interval says nothing, :meth:`undetermined`)."""
         scale, unit = (1e3, "ms") if self.unit == "s" and abs(self.value) < 1 else (1.0, self.unit)
         text = f"{self.value * scale:.3g}"
-        bounds = f"[{self.lo * scale:.3g}, {self.hi * scale:.3g}]"
-        if math.isfinite(self.lo) and math.isfinite(self.hi) and not self.undetermined():
+        bounds, wide = f"[{self.lo * scale:.3g}, {self.hi * scale:.3g}]", self.undetermined()
+        if math.isfinite(self.lo) and math.isfinite(self.hi) and not wide:
             text += f" {bounds}"
         text = text if unit in ("", "-") else f"{text} {unit}"
-        return f"{text} (undetermined: {bounds})" if self.undetermined() else text
+        return f"{text} (undetermined: {bounds})" if wide else text
 
 
 #: Statuses of a physical fit; only ``ok`` means "use these parameters".

@@ -512,13 +512,13 @@ def _identify_window(window: WindowSums, *, order: int | str = "auto", horizon: 
     if not candidates:
         return Model.failed("ill_conditioned", f"order {order} does not fit horizon {horizon}", ts=ts, n_u=n_u,
                             n_y=n_y, method="corr", info=info)
-    searched = None  # a reused structure's search: the longest horizon it scored, and its score then
+    span, score_then = None, math.nan  # a reused structure's search: the longest horizon it scored, its score then
     if structure is not None:
-        spans = [f_c for f_c in {c.horizon for c in structure.candidates}
-                 if _covers(window, lag_window(n_r, n_u, n_y, f_c, config))]
-        then = [c.score for c in structure.candidates if (c.horizon, c.order) == (horizon, order)]
-        searched = (max(spans, default=None), then[0] if then else math.nan)
-    selection = cross_validate(res, candidates, estimate_d, None if searched is None else searched[0])
+        span = max((f_c for f_c in {c.horizon for c in structure.candidates}
+                    if _covers(window, lag_window(n_r, n_u, n_y, f_c, config))), default=None)
+        score_then = next((c.score for c in structure.candidates if (c.horizon, c.order) == (horizon, order)),
+                          math.nan)
+    selection = cross_validate(res, candidates, estimate_d, span)
     close: list = []
     if horizon is None or order == "auto":
         (f, n), reason, close = choose(selection)
@@ -547,8 +547,8 @@ def _identify_window(window: WindowSums, *, order: int | str = "auto", horizon: 
         return Model.failed("ill_conditioned", f"the fit at horizon {f}, order {n} failed numerically", ts=ts,
                             n_u=n_u, n_y=n_y, method="corr", singular_values=sv, info=info, structure=chosen)
     holdout = selection.holdout_fit_pct((f, n))
-    if searched is not None and searched[1] > 0:
-        info["score_ratio"] = selection.span_scores.get((f, n), selection.score((f, n))) / searched[1]
+    if score_then > 0:
+        info["score_ratio"] = selection.span_scores.get((f, n), selection.score((f, n))) / score_then
     fits = replicate_fits(res, f, n, estimate_d)
     unc, failed = band(res, fit, f, estimate_d, ts, config, alternatives, fits=fits)
     model = Model(fit.a[0], fit.b[0], fit.c[0], fit.d[0], ts, method="corr", singular_values=sv,

@@ -837,8 +837,7 @@ class _Stream:
                 self.counters.judge_errors += 1
                 model = Model.failed("error", f"the judgement failed: {type(exc).__name__}: {exc}",
                                      ts=job.snap.window.ts, n_u=self.shape[1], n_y=self.shape[2], method="corr")
-            if not job.searching and model.ok and is_stale(model):
-                self.counters.stale_structures += 1
+            self.counters.stale_structures += not job.searching and model.ok and is_stale(model)
             if not job.searching and self._search_may_help(model) and self.budget.take(now):
                 self.counters.searches_at_once += 1
                 self._start(replace(job, searching=True))  # at a reused structure: search this window now

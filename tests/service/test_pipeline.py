@@ -443,8 +443,8 @@ def test_held_batches_give_exactly_what_batch_by_batch_gives(seed):
 
 
 def test_a_structure_that_no_longer_fits_is_searched_again_at_once():
-    """The ESC's first-order structure (horizon 8, order 1) cannot describe the rate axis that replaces it at 60 s: the
-    judgements at the reused structure are not ok, and each is followed at once by a search of the same window
+    """The ESC's first-order structure (horizon 8, order 1) cannot describe the rate axis that replaces it at
+    60 s: the judgements at the reused structure are not ok, and each is followed at once by a search of the same window
     (``searches_at_once``), so the stream finds the new plant's structure; waiting for the next scheduled
     judgement left it without an ok model for the 41 windows after the change (measured before the rule)."""
     esc, rate, _ = fleet_plants()
@@ -453,7 +453,7 @@ def test_a_structure_that_no_longer_fits_is_searched_again_at_once():
     both = Signals(r=np.vstack([first.r, second.r]), u=np.vstack([first.u, second.u]),
                    y=np.vstack([first.y, second.y]), ts=first.ts)
     updates, status = run(Pipeline(PipelineConfig(window_s=20.0, update_s=1.0)), to_batches(both, "v", "a", 250))
-    before = [u for u in updates if u.window.end <= 60 and u.window.start >= 0 and u.model.ok]
+    before = [u for u in updates if u.window.end <= 60 and u.model.ok]
     assert before and before[-1].model.structure.order == 1
     after = [u for u in updates if u.window.start >= 60]
     ok = [u for u in after if u.model.ok]
