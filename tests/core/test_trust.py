@@ -232,8 +232,8 @@ def test_a_reused_structure_is_scored_over_its_search_lags_and_a_stale_one_shows
     §7): on the search's own window the ratio to the search's score (``info.score_ratio``) is 1 exactly. On the
     2 kHz rate axis (the benchmarks' held-out rate-2k-d2.5, seed 131) the structure searched on the window ending
     at 49 s fits the window ending at 71 s with an FR error of 1.03 and a band that holds the truth at 43 % of
-    its frequencies; only the score ratio says that the structure went stale (measured: 4.96; the service searches at once
-    above 2.5), and a search of that window finds a model close to the truth."""
+    its frequencies; only the score ratio says that the structure went stale (measured: 4.96; the service
+    searches at once above 2.5), and a search of that window finds a model close to the truth."""
     from servoid.core.physical import template_model
     from servoid.core.sliding import window_sums
     from servoid.core.trust import identify_window, lag_window
