@@ -70,13 +70,19 @@ class JudgeProcess(Executor):
         pool, self._pool = self._pool, None
         if pool is None:
             return
-        processes = list((getattr(pool, "_processes", None) or {}).values())  # no public handle on them
+        # No public handle on the pool's process or its manager thread. The thread must be joined here:
+        # ``shutdown(wait=False)`` forgets it, and one still closing its wakeup pipe when the interpreter
+        # exits races concurrent.futures' exit hook into "OSError: Bad file descriptor" on stderr. It ends
+        # once the process has; not ``is_alive()``: the thread reaps the process too, and the loser of
+        # that race sees a dead process as alive.
+        processes = list((getattr(pool, "_processes", None) or {}).values())
+        manager = getattr(pool, "_executor_manager_thread", None)
         pool.shutdown(wait=False, cancel_futures=True)
         for process in processes:
             process.terminate()
         if wait:
             for process in processes:
                 process.join(STOP_TIMEOUT_S)
-            if not any(process.is_alive() for process in processes):
-                pool.shutdown(wait=True)  # its manager thread, done once the process is: not racing the exit
+            if manager is not None:
+                manager.join(STOP_TIMEOUT_S)
 

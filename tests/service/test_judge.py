@@ -4,6 +4,8 @@ judgement runs, the republication when it ends, a judge that fails, and the real
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 import time
 from concurrent.futures import BrokenExecutor, Executor, Future
 from pathlib import Path
@@ -172,6 +174,33 @@ def test_a_stop_abandons_the_judgement_under_way_and_ends_the_judge_process():
         running.result(timeout=10)
     with pytest.raises(ProcessLookupError):
         os.kill(pid, 0)
+
+
+EXIT_RIGHT_AFTER_A_STOP = """
+import sys, threading, time
+from servoid.service.judge import JudgeProcess
+if __name__ == "__main__":
+    judge = JudgeProcess()
+    judge.start()
+    time.sleep(float(sys.argv[1]))
+    judge.submit(time.sleep, 1.0)
+    judge.shutdown()
+    print(threading.active_count())
+"""
+
+
+def test_a_stop_leaves_no_thread_behind_and_the_exit_says_nothing(tmp_path):
+    """The pool's manager thread is joined at a stop: one still closing its pipe at the interpreter's exit
+    printed "OSError: Bad file descriptor" from concurrent.futures' exit hook (a shard's stop, in CI): in
+    14 of 40 exits 50 ms after a start, and the thread was still alive after every stop (this script
+    before the fix; 0 of 240 after)."""
+    script = tmp_path / "stop.py"
+    script.write_text(EXIT_RIGHT_AFTER_A_STOP)
+    for run in range(16):
+        delay = (0.0, 0.05, 0.1, 0.5)[run % 4]  # the judge still spawning, importing, or idle
+        done = subprocess.run([sys.executable, str(script), str(delay)], capture_output=True, text=True,
+                              timeout=60, cwd=tmp_path)
+        assert (done.returncode, done.stdout, done.stderr) == (0, "1\n", ""), (delay, done.stderr)
 
 
 def test_a_service_killed_while_its_judge_starts_leaves_no_judge_behind(serve):
