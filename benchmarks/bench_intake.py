@@ -1,0 +1,175 @@
+"""The floor under ``servoid serve`` (not a test): what receiving a fleet's batches costs one Python process
+on one core before any identification — the part of the service's budget no numerical change can win back.
+
+The drivers are those of ``benchmarks/bench_service.py`` (the fleet loops, real time, one batch per
+stream every ``--batch-ms``, puts spread over the period, BLOCK); the service is replaced by a bare
+zenoh peer on ``--service-cpu`` listening on 127.0.0.1 (scouting off) that does, per batch, only:
+
+* ``count``: its subscriber callback counts the sample (zenoh's receive path and the callback);
+* ``intake``: the service's intake without the pipeline — the callback copies the payload and queues it
+  (``sample.payload.to_bytes()``, a deque), a worker thread takes it and reads its header
+  (:func:`servoid.core.wire.peek`, names checked against the key), polling every
+  :data:`servoid.service.app.POLL_ACTIVE_S` when the queue is empty, as ``servoid serve`` does before
+  :meth:`servoid.service.pipeline.Pipeline.offer`.
+
+Reported per level: batches received of those put, the peer's CPU (% of one core) and per batch, and
+what is left of the core for everything else, per stream and second.
+
+    python benchmarks/bench_intake.py --streams 112,250,500 --duration 30
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing
+import os
+import sys
+import tempfile
+import threading
+import time
+from collections import deque
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_service import _cpus, cpu_seconds, fleet_blocks, fleet_data, fleet_names, free_port, publish  # noqa: E402
+
+MODES = ("count", "intake")
+
+
+def floor_peer(endpoint: str, mode: str, cpu: int, out_path: str, ready, stop) -> None:
+    """Child process: a zenoh peer that receives every batch and does only what ``mode`` says."""
+    import zenoh
+
+    from servoid.core.wire import peek
+    from servoid.edge.bus import make_config
+
+    os.sched_setaffinity(0, {cpu})
+    received = [0, 0]  # callbacks, headers read
+    from servoid.service.app import POLL_ACTIVE_S
+
+    queue: deque = deque()
+    finished = threading.Event()  # a thread's event, as the service's worker polls (not the processes' ``stop``)
+
+    def on_count(sample) -> None:
+        received[0] += 1
+
+    def on_intake(sample) -> None:
+        received[0] += 1
+        queue.append((str(sample.key_expr), sample.payload.to_bytes()))
+
+    def worker() -> None:
+        while not finished.is_set() or queue:
+            try:
+                key, payload = queue.popleft()
+            except IndexError:
+                finished.wait(POLL_ACTIVE_S)
+                continue
+            header = peek(payload)
+            received[1] += key == f"servoid/{header.vehicle}/{header.actuator}/samples"
+
+    with zenoh.open(make_config(mode="peer", listen=[endpoint])) as session:
+        sub = session.declare_subscriber("servoid/*/*/samples", on_count if mode == "count" else on_intake)
+        thread = threading.Thread(target=worker, daemon=True)
+        if mode == "intake":
+            thread.start()
+        ready.set()
+        stop.wait()
+        time.sleep(0.5)
+        finished.set()
+        if mode == "intake":
+            thread.join(10)
+        sub.undeclare()
+    Path(out_path).write_text(json.dumps({"callbacks": received[0], "headers": received[1]}))
+
+
+def run_level(n: int, mode: str, args, blocks) -> dict:
+    names = fleet_names(str(n))
+    batch = int(round(args.rate * args.batch_ms / 1000))
+    step_us = int(round(1e6 / args.rate))
+    phases = max(int(round(1000 / args.batch_ms)), 1)
+    offset_us = [(i % phases) * batch * step_us for i in range(n)]
+    ticks = int(round(args.duration * 1000 / args.batch_ms))
+    ctx = multiprocessing.get_context("spawn")
+    cpus = sorted(_cpus(args.publisher_cpus))
+    with tempfile.TemporaryDirectory(prefix="bench-intake-") as tmp:
+        endpoint = f"tcp/127.0.0.1:{free_port()}"
+        ready, stop = ctx.Event(), ctx.Event()
+        peer = ctx.Process(target=floor_peer, args=(endpoint, mode, args.service_cpu, f"{tmp}/peer.json", ready, stop))
+        peer.start()
+        ready.wait(60)
+        start = time.monotonic() + 5.0 + n / 200
+        args_d = {"rate": args.rate, "batch_ms": args.batch_ms, "duration": args.duration, "update_s": 1.0,
+                  "burst": False}
+        publishers = []
+        for p in range(args.publishers):
+            ev = ctx.Event()
+            child = ctx.Process(target=publish, args=(endpoint, names, list(range(p, n, args.publishers)), blocks,
+                                                      args_d, start, offset_us, {cpus[p % len(cpus)]},
+                                                      f"{tmp}/pub{p}.json", ev))
+            child.start()
+            publishers.append((child, ev))
+        for _, ev in publishers:
+            ev.wait(120)
+        while time.monotonic() < start:
+            time.sleep(0.001)
+        cpu0 = cpu_seconds(peer.pid)
+        for child, _ in publishers:
+            child.join()
+        elapsed = time.monotonic() - start
+        cpu = cpu_seconds(peer.pid) - cpu0
+        stop.set()
+        peer.join(60)
+        got = json.loads(Path(f"{tmp}/peer.json").read_text())
+        pubs = [json.loads(Path(f"{tmp}/pub{p}.json").read_text()) for p in range(args.publishers)]
+    put = n * ticks
+    per_stream_left_ms = 1e3 * max(1.0 - cpu / elapsed, 0.0) / n
+    return {"streams": n, "mode": mode, "seconds": round(elapsed, 2), "batches_put": put,
+            "batches_received": got["callbacks"], "headers_read": got["headers"],
+            "batches_per_s": round(got["callbacks"] / elapsed, 1),
+            "peer_cpu_pct": round(100 * cpu / elapsed, 1),
+            "cpu_per_batch_us": round(1e6 * cpu / max(got["callbacks"], 1), 1),
+            "left_per_stream_ms_per_s": round(per_stream_left_ms, 2),
+            "publisher_cpu_pct": round(100 * sum(p["cpu_s"] for p in pubs) / elapsed, 1),
+            "publisher_lag_max_ms": round(1e3 * max(p["lag_max"] for p in pubs), 1)}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--streams", default="112,250,500", help="stream counts (8 per vehicle) [112,250,500]")
+    p.add_argument("--modes", default=",".join(MODES), help=f"what the peer does per batch [{','.join(MODES)}]")
+    p.add_argument("--duration", type=float, default=30.0, help="seconds of load per level [30]")
+    p.add_argument("--rate", type=float, default=1000.0, help="samples per second per stream [1000]")
+    p.add_argument("--batch-ms", type=float, default=50.0, help="batch period of a driver [50]")
+    p.add_argument("--service-cpu", type=int, default=0, help="CPU of the peer [0]")
+    p.add_argument("--publishers", type=int, default=1, help="publisher processes [1]")
+    p.add_argument("--publisher-cpus", default="1", help="CPUs of the publishers, one each in turn [1]")
+    p.add_argument("--json", type=Path, help="write every figure to this file")
+    args = p.parse_args(argv)
+    modes = args.modes.split(",")
+    if not set(modes) <= set(MODES):
+        p.error(f"--modes: choose among {', '.join(MODES)}")
+    batch = int(round(args.rate * args.batch_ms / 1000))
+    blocks = fleet_blocks(fleet_data(args.rate, args.duration), batch)
+    print(f"# bench_intake: peer on CPU {args.service_cpu}, {args.publishers} publisher(s) on CPU(s) "
+          f"{args.publisher_cpus}; {args.rate:g} Hz streams, {args.batch_ms:g} ms batches, "
+          f"{args.duration:g} s per level")
+    print("streams | mode | received / put | batches/s | peer CPU % | CPU/batch µs | left per stream ms/s "
+          "| publisher CPU % | publisher lag max ms")
+    results = []
+    for n in (int(s) for s in args.streams.split(",")):
+        for mode in modes:
+            r = run_level(n, mode, args, blocks)
+            results.append(r)
+            print(f"{n} | {mode} | {r['batches_received']}/{r['batches_put']} | {r['batches_per_s']} | "
+                  f"{r['peer_cpu_pct']} | {r['cpu_per_batch_us']} | {r['left_per_stream_ms_per_s']} | "
+                  f"{r['publisher_cpu_pct']} | {r['publisher_lag_max_ms']}", flush=True)
+    if args.json:
+        args.json.write_text(json.dumps({"args": {k: str(v) for k, v in vars(args).items()}, "results": results},
+                                        indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
