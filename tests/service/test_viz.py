@@ -316,3 +316,48 @@ def test_an_interval_is_drawn_within_a_decade_of_its_value():
     assert viz.shown_interval(115.0, 7e-4, 1.8e7) == (11.5, 1150.0)
     assert viz.shown_interval(20.0, -2e4, 2e4) == (-180.0, 220.0)
     assert viz.shown_interval(0.0, 0.0, 2.5, floor=1.0) == (0.0, 2.5)  # a delay at 0 ms keeps its interval
+
+
+def load_tool(name: str):
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[2] / "tools" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module  # its dataclasses look their module up
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_recording_errors_tool_reads_each_windows_error_against_the_truth_back(tmp_path):
+    """tools/recording_errors.py: per window, the status published last and the drawn Bode curves' error
+    against the truth — the same, to float32 drawing precision, as the models' own responses give."""
+    spec = dataclasses.replace(plant("servo"), output_noise_std=0.05, input_noise_std=0.01)
+    path = tmp_path / "truth.rrd"
+    pipeline = Pipeline(PipelineConfig(window_s=4.0, update_s=1.0))
+    rec = viz.open_service_recording(rrd=path, connect_url=None, recording_id="errors")
+    recorder = viz.Recorder(rec, display_hz=20.0, truths={("bench", "servo3"): spec.truth})
+    updates = {}
+    data = simulate_closed_loop(spec, 3000, np.random.default_rng(4)).signals
+    for b in to_batches(data, "bench", "servo3", 200):
+        recorder.on_batch(b)
+        for update in pipeline.on_batch(b, now=0.0).models:
+            recorder.on_model(update)
+            updates[update.window.end] = update
+    recorder.close()
+
+    rows = load_tool("recording_errors").window_errors(path)
+    assert [r.end_s for r in rows] == pytest.approx(sorted(updates)) and {r.stream for r in rows} == {"/bench/servo3"}
+    checked = 0
+    for row in rows:
+        model = updates[min(updates, key=lambda end: abs(end - row.end_s))].model
+        assert row.status.startswith(f"{model.status}: order {model.order}"), (row.status, model.status)
+        if row.bode_error is None:  # drawn on another grid than the truth's (a band's)
+            continue
+        freqs = viz.bode_curves(model)[0]
+        g, truth = model.frequency_response(freqs)[:, 0, 0], spec.truth.frequency_response(freqs)[:, 0, 0]
+        assert row.bode_error == pytest.approx(np.linalg.norm(g - truth) / np.linalg.norm(truth), rel=1e-3, abs=1e-4)
+        checked += 1
+    assert checked >= 5, rows
