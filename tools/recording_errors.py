@@ -71,14 +71,12 @@ def window_errors(path: str | Path) -> list[WindowError]:
     out = []
     for truth_path in sorted(p for p in chunks if p.endswith("/truth") and MAGNITUDE in p):
         magnitude = truth_path[:-len("/truth")]
-        stream_root = magnitude.split(MAGNITUDE)[0]
-        pair = magnitude.split(MAGNITUDE)[1]
+        stream_root, pair = magnitude.split(MAGNITUDE)
         phase = f"{stream_root}{PHASE}{pair}"
         truth_strip = next(iter(_rows(chunks[truth_path], "LineStrips2D:strips").values()))[0]
         truth = _response(truth_strip, next(iter(_rows(chunks[f"{phase}/truth"], "LineStrips2D:strips").values()))[0])
         truth_x = np.asarray(truth_strip, float)[:, 0]
-        mags, phases = (_rows(chunks.get(p, []), "LineStrips2D:strips") if p in chunks else {}
-                        for p in (magnitude, phase))
+        mags, phases = (_rows(chunks[p], "LineStrips2D:strips") if p in chunks else {} for p in (magnitude, phase))
         statuses = _rows(chunks[f"{stream_root}/model/status"], "TextLog:text")
         for end in sorted(t for t in set(statuses) | set(mags) if t is not None):
             error = None
