@@ -10,7 +10,9 @@ zenoh peer on ``--service-cpu`` listening on 127.0.0.1 (scouting off) that does,
   (``sample.payload.to_bytes()``, a deque), a worker thread takes it and reads its header
   (:func:`servoid.core.wire.peek`, names checked against the key), polling every
   :data:`servoid.service.app.POLL_ACTIVE_S` when the queue is empty, as ``servoid serve`` does before
-  :meth:`servoid.service.pipeline.Pipeline.offer`.
+  :meth:`servoid.service.pipeline.Pipeline.offer`;
+* ``channel``: the same work, the samples taken from zenoh's FIFO channel by the worker
+  (``zenoh.handlers.FifoChannel``, ``try_recv``) instead of handed over by a callback.
 
 Reported per level: batches received of those put, the peer's CPU (% of one core) and per batch, and
 what is left of the core for everything else, per stream and second.
@@ -34,7 +36,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_service import _cpus, cpu_seconds, fleet_blocks, fleet_data, fleet_names, free_port, publish  # noqa: E402
 
-MODES = ("count", "intake")
+MODES = ("count", "intake", "channel")
 
 
 def floor_peer(endpoint: str, mode: str, cpu: int, out_path: str, ready, stop) -> None:
@@ -58,6 +60,10 @@ def floor_peer(endpoint: str, mode: str, cpu: int, out_path: str, ready, stop) -
         received[0] += 1
         queue.append((str(sample.key_expr), sample.payload.to_bytes()))
 
+    def read(key: str, payload: bytes) -> None:
+        header = peek(payload)
+        received[1] += key == f"servoid/{header.vehicle}/{header.actuator}/samples"
+
     def worker() -> None:
         while not finished.is_set() or queue:
             try:
@@ -65,19 +71,28 @@ def floor_peer(endpoint: str, mode: str, cpu: int, out_path: str, ready, stop) -
             except IndexError:
                 finished.wait(POLL_ACTIVE_S)
                 continue
-            header = peek(payload)
-            received[1] += key == f"servoid/{header.vehicle}/{header.actuator}/samples"
+            read(key, payload)
+
+    def channel_worker() -> None:
+        while not finished.is_set():
+            sample = sub.try_recv()
+            if sample is None:
+                finished.wait(POLL_ACTIVE_S)
+                continue
+            received[0] += 1
+            read(str(sample.key_expr), sample.payload.to_bytes())
 
     with zenoh.open(make_config(mode="peer", listen=[endpoint])) as session:
-        sub = session.declare_subscriber("servoid/*/*/samples", on_count if mode == "count" else on_intake)
-        thread = threading.Thread(target=worker, daemon=True)
-        if mode == "intake":
+        handler = {"count": on_count, "intake": on_intake, "channel": zenoh.handlers.FifoChannel(1 << 16)}[mode]
+        sub = session.declare_subscriber("servoid/*/*/samples", handler)
+        thread = threading.Thread(target=channel_worker if mode == "channel" else worker, daemon=True)
+        if mode != "count":
             thread.start()
         ready.set()
         stop.wait()
         time.sleep(0.5)
         finished.set()
-        if mode == "intake":
+        if mode != "count":
             thread.join(10)
         sub.undeclare()
     Path(out_path).write_text(json.dumps({"callbacks": received[0], "headers": received[1]}))
