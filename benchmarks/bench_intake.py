@@ -34,7 +34,8 @@ from collections import deque
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_service import _cpus, cpu_seconds, fleet_blocks, fleet_data, fleet_names, free_port, publish  # noqa: E402
+from bench_service import (_cpus, add_driver_arguments, cpu_seconds, fleet_blocks, fleet_data,  # noqa: E402
+                           fleet_names, free_port, publish)
 
 MODES = ("count", "intake", "channel")
 
@@ -155,11 +156,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--streams", default="112,250,500", help="stream counts (8 per vehicle) [112,250,500]")
     p.add_argument("--modes", default=",".join(MODES), help=f"what the peer does per batch [{','.join(MODES)}]")
     p.add_argument("--duration", type=float, default=30.0, help="seconds of load per level [30]")
-    p.add_argument("--rate", type=float, default=1000.0, help="samples per second per stream [1000]")
-    p.add_argument("--batch-ms", type=float, default=50.0, help="batch period of a driver [50]")
     p.add_argument("--service-cpu", type=int, default=0, help="CPU of the peer [0]")
-    p.add_argument("--publishers", type=int, default=1, help="publisher processes [1]")
-    p.add_argument("--publisher-cpus", default="1", help="CPUs of the publishers, one each in turn [1]")
+    add_driver_arguments(p)
     p.add_argument("--json", type=Path, help="write every figure to this file")
     args = p.parse_args(argv)
     modes = args.modes.split(",")

@@ -580,6 +580,14 @@ def print_breakdown(out: dict, args) -> None:
           f"{out['streams_per_core_at_100pct']} streams on one core at 100 % (before zenoh, queue and puts)")
 
 
+def add_driver_arguments(p: argparse.ArgumentParser) -> None:
+    """The drivers' flags: their streams' rate and batches, the publisher processes and their CPUs."""
+    p.add_argument("--rate", type=float, default=1000.0, help="samples per second per stream [1000]")
+    p.add_argument("--batch-ms", type=float, default=50.0, help="batch period of a driver [50]")
+    p.add_argument("--publishers", type=int, default=1, help="publisher processes [1]")
+    p.add_argument("--publisher-cpus", default="1", help="CPUs of the publishers, one each in turn [1]")
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--streams", help="stream counts to run (8 per vehicle), e.g. 100,200")
@@ -588,8 +596,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--judge", choices=("process", "inline"), help="the service's --judge [its default: process]")
     p.add_argument("--structure-every", type=int, metavar="N", help="the service's --structure-every [its default]")
     p.add_argument("--warmup-s", type=float, help="latency counts windows ending after this [window + 10 s]")
-    p.add_argument("--rate", type=float, default=1000.0, help="samples per second per stream [1000]")
-    p.add_argument("--batch-ms", type=float, default=50.0, help="batch period of a driver [50]")
+    add_driver_arguments(p)
     p.add_argument("--window-s", type=float, default=20.0, help="service window [20]")
     p.add_argument("--update-s", type=float, default=1.0, help="service update period [1]")
     p.add_argument("--workers", type=int, default=0, help="shards (servoid serve --workers N); 0: one process [0]")
@@ -600,8 +607,6 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--state-dir", action="store_true", help="let the service persist models (temporary)")
     p.add_argument("--service-cpu", type=int, default=0, help="CPU of the single service process [0]")
     p.add_argument("--service-cpus", default="0,1", help="CPUs of the hub and shards with --workers [0,1]")
-    p.add_argument("--publishers", type=int, default=1, help="publisher processes [1]")
-    p.add_argument("--publisher-cpus", default="1", help="CPUs of the publishers, one each in turn [1]")
     p.add_argument("--breakdown", action="store_true", help="measure the cost per stage in this process instead")
     p.add_argument("--breakdown-streams", type=int, default=30, help="streams of --breakdown [30]")
     p.add_argument("--breakdown-s", type=float, default=30.0, help="seconds measured by --breakdown [30]")

@@ -514,8 +514,8 @@ def _identify_window(window: WindowSums, *, order: int | str = "auto", horizon: 
                             n_y=n_y, method="corr", info=info)
     span, score_then = None, math.nan  # a reused structure's search: the longest horizon it scored, its score then
     if structure is not None:
-        span = max((f_c for f_c in {c.horizon for c in structure.candidates}
-                    if _covers(window, lag_window(n_r, n_u, n_y, f_c, config))), default=None)
+        span = max((c.horizon for c in structure.candidates
+                    if _covers(window, lag_window(n_r, n_u, n_y, c.horizon, config))), default=None)
         score_then = next((c.score for c in structure.candidates if (c.horizon, c.order) == (horizon, order)),
                           math.nan)
     selection = cross_validate(res, candidates, estimate_d, span)
