@@ -210,3 +210,28 @@ def test_a_service_killed_while_its_judge_starts_leaves_no_judge_behind(serve):
     svc.proc.kill()
     svc.proc.wait(timeout=TIMEOUT_S)
     wait_for(lambda: not alive(judges[0]), what="the judge of a killed service to end")
+
+
+def test_the_fleet_study_judge_does_what_its_capacity_allows_and_the_windows_it_cannot_judge_are_counted():
+    """``benchmarks/trust_judge.py --fleet-capacity``: one judge for several streams, deterministic. A judge with a
+    fifth of a judgement per second falls behind (fewer judgements, windows resting on old judgements); one that
+    always keeps up judges every window in time; the same capacity twice gives the same figures."""
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[2] / "benchmarks" / "trust_judge.py"
+    sys.path.insert(0, str(path.parent))
+    try:
+        spec = importlib.util.spec_from_file_location("trust_judge", path)
+        study = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(study)
+    finally:
+        sys.path.remove(str(path.parent))
+    cases = {f"fleet-{s.name}": s for s in fleet_plants()[:2]}
+    slow, again, fast = (study.fly_fleet(cases, 50.0, 5, 2, capacity, 100) for capacity in (0.2, 0.2, 100.0))
+    assert slow == again
+    done = lambda r: r["judge"]["judgements"] + study.SEARCH_COST * r["judge"]["searches"]  # noqa: E731
+    assert done(slow) <= 0.2 * 55 + 2 * study.SEARCH_COST < done(fast)
+    total = lambda r, key: sum(row[key] for row in r["rows"].values())  # noqa: E731
+    assert total(fast, "windows") == total(slow, "windows") == 4 * 30
+    assert total(fast, "judged_in_time") == total(fast, "windows")
+    assert total(slow, "judged_in_time") < total(fast, "judged_in_time")
