@@ -16,7 +16,7 @@ does ``C`` judgements at a reused structure per second of flight (a search costs
 the order the pipeline's scheduler hands them over. Deterministic, unlike the bus (``bench_service.py``), and
 against the truth, which the bus cannot say:
 
-    python benchmarks/trust_judge.py --seconds 120 --seed 181 --fleet-capacity 3,4.5,100   # ≈ 6 min
+    python benchmarks/trust_judge.py --seconds 120 --seed 181 --fleet-capacity 3,4.5,100   # ≈ 2 min
 """
 
 from __future__ import annotations
@@ -137,7 +137,7 @@ class CapacityJudge(Executor):
         self.credit = min(self.credit + self.capacity * seconds, 2 * SEARCH_COST)  # an idle judge saves nothing
         while self.held:
             future, fn, args = self.held[0]
-            search = args[3] is None  # no structure handed over: the judgement searches
+            search = args[3] is None  # no structure handed over: a search (costed so even when the data are refused)
             cost = SEARCH_COST if search else 1.0
             if self.credit < cost:
                 return
