@@ -34,8 +34,8 @@ from collections import deque
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_service import (_cpus, add_driver_arguments, cpu_seconds, fleet_blocks, fleet_data,  # noqa: E402
-                           fleet_names, free_port, publish)
+from bench_service import (add_driver_arguments, cpu_seconds, fleet_blocks, fleet_data, fleet_names,  # noqa: E402
+                           fleet_offsets, free_port, start_publishers)
 
 MODES = ("count", "intake", "channel")
 
@@ -47,10 +47,10 @@ def floor_peer(endpoint: str, mode: str, cpu: int, out_path: str, ready, stop) -
     from servoid.core.wire import peek
     from servoid.edge.bus import make_config
 
-    os.sched_setaffinity(0, {cpu})
-    received = [0, 0]  # callbacks, headers read
     from servoid.service.app import POLL_ACTIVE_S
 
+    os.sched_setaffinity(0, {cpu})
+    received = [0, 0]  # callbacks, headers read
     queue: deque = deque()
     finished = threading.Event()  # a thread's event, as the service's worker polls (not the processes' ``stop``)
 
@@ -101,13 +101,9 @@ def floor_peer(endpoint: str, mode: str, cpu: int, out_path: str, ready, stop) -
 
 def run_level(n: int, mode: str, args, blocks) -> dict:
     names = fleet_names(str(n))
-    batch = int(round(args.rate * args.batch_ms / 1000))
-    step_us = int(round(1e6 / args.rate))
-    phases = max(int(round(1000 / args.batch_ms)), 1)
-    offset_us = [(i % phases) * batch * step_us for i in range(n)]
+    offset_us = fleet_offsets(n, args)
     ticks = int(round(args.duration * 1000 / args.batch_ms))
     ctx = multiprocessing.get_context("spawn")
-    cpus = sorted(_cpus(args.publisher_cpus))
     with tempfile.TemporaryDirectory(prefix="bench-intake-") as tmp:
         endpoint = f"tcp/127.0.0.1:{free_port()}"
         ready, stop = ctx.Event(), ctx.Event()
@@ -115,18 +111,7 @@ def run_level(n: int, mode: str, args, blocks) -> dict:
         peer.start()
         ready.wait(60)
         start = time.monotonic() + 5.0 + n / 200
-        args_d = {"rate": args.rate, "batch_ms": args.batch_ms, "duration": args.duration, "update_s": 1.0,
-                  "burst": False}
-        publishers = []
-        for p in range(args.publishers):
-            ev = ctx.Event()
-            child = ctx.Process(target=publish, args=(endpoint, names, list(range(p, n, args.publishers)), blocks,
-                                                      args_d, start, offset_us, {cpus[p % len(cpus)]},
-                                                      f"{tmp}/pub{p}.json", ev))
-            child.start()
-            publishers.append((child, ev))
-        for _, ev in publishers:
-            ev.wait(120)
+        publishers = start_publishers(ctx, endpoint, names, blocks, args, start, offset_us, tmp)
         while time.monotonic() < start:
             time.sleep(0.001)
         cpu0 = cpu_seconds(peer.pid)
@@ -159,6 +144,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--service-cpu", type=int, default=0, help="CPU of the peer [0]")
     add_driver_arguments(p)
     p.add_argument("--json", type=Path, help="write every figure to this file")
+    p.set_defaults(update_s=1.0, burst=False, aligned=False)  # the drivers spread their puts as bench_service's do
     args = p.parse_args(argv)
     modes = args.modes.split(",")
     if not set(modes) <= set(MODES):

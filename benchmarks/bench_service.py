@@ -337,19 +337,47 @@ def publish(endpoint: str, names: list, indices: list[int], blocks: list[list[by
     Path(out_path).write_text(json.dumps({"put_ns": put_ns, "lag_max": lag_max, "cpu_s": cpu}))
 
 
+def fleet_offsets(n: int, args) -> list[int]:
+    """Each stream's first sample time [µs]: the streams' batches spread over an update period (``--aligned``: all
+    at 0)."""
+    batch, step_us = int(round(args.rate * args.batch_ms / 1000)), int(round(1e6 / args.rate))
+    phases = max(int(round(args.update_s * 1000 / args.batch_ms)), 1)
+    return [0 if args.aligned else (i % phases) * batch * step_us for i in range(n)]
+
+
+def start_publishers(ctx, endpoint: str, names, blocks, args, start: float, offset_us: list[int], tmp: str) -> list:
+    """``--publishers`` processes putting the fleet's batches from ``start`` (each writes ``tmp/pub<k>.json``), their
+    sessions open: ``[(process, ready event), …]``."""
+    args_d = {k: getattr(args, k) for k in ("rate", "batch_ms", "duration", "update_s", "burst")}
+    cpus = sorted(_cpus(args.publisher_cpus))
+    publishers = []
+    for p in range(args.publishers):
+        ev = ctx.Event()
+        child = ctx.Process(target=publish, args=(endpoint, names, list(range(p, len(names), args.publishers)), blocks,
+                                                  args_d, start, offset_us, {cpus[p % len(cpus)]},
+                                                  f"{tmp}/pub{p}.json", ev))
+        child.start()
+        publishers.append((child, ev))
+    for _, ev in publishers:
+        ev.wait(120)
+    if time.monotonic() > start:
+        for child, _ in publishers:
+            child.terminate()
+        raise SystemExit(f"publishers were not ready before the start ({len(names)} streams): raise the lead time")
+    return publishers
+
+
 def run_level(layout: str, args, blocks) -> LevelResult:
     names = fleet_names(layout)
     n = len(names)
     batch = int(round(args.rate * args.batch_ms / 1000))
     step_us = int(round(1e6 / args.rate))
-    phases = max(int(round(args.update_s * 1000 / args.batch_ms)), 1)
     ticks = int(round(args.duration * 1000 / args.batch_ms))
-    offset_us = [0 if args.aligned else (i % phases) * batch * step_us for i in range(n)]
+    offset_us = fleet_offsets(n, args)
     update_us = int(round(args.update_s * 1e6))
     check = SampleBatch.decode(payload(b"v", b"a", 7, args.rate, np.arange(batch) * step_us, blocks[0][0]))
     assert check.seq == 7 and len(check) == batch
     ctx = multiprocessing.get_context("spawn")
-    cpus = sorted(_cpus(args.publisher_cpus))
     with tempfile.TemporaryDirectory(prefix="bench-serve-") as tmp:
         endpoint = f"tcp/127.0.0.1:{free_port()}"
         proc = start_service(args, endpoint, Path(tmp))
@@ -362,18 +390,7 @@ def run_level(layout: str, args, blocks) -> LevelResult:
             time.sleep(1.0)
             rss0 = rss_kib(proc.pid)
             start = time.monotonic() + 5.0 + n / 200  # publishers' sessions open before it
-            args_d = {k: getattr(args, k) for k in ("rate", "batch_ms", "duration", "update_s", "burst")}
-            for p in range(args.publishers):
-                indices = list(range(p, n, args.publishers))
-                ev = ctx.Event()
-                child = ctx.Process(target=publish, args=(endpoint, names, indices, blocks, args_d, start, offset_us,
-                                                          {cpus[p % len(cpus)]}, f"{tmp}/pub{p}.json", ev))
-                child.start()
-                publishers.append((child, ev))
-            for _, ev in publishers:
-                ev.wait(120)
-            if time.monotonic() > start:
-                raise SystemExit(f"publishers were not ready before the start ({n} streams): raise the lead time")
+            publishers += start_publishers(ctx, endpoint, names, blocks, args, start, offset_us, tmp)
             cpu0, wait0 = None, None
             while time.monotonic() < start:
                 time.sleep(0.001)

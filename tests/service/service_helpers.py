@@ -40,6 +40,23 @@ def to_batches(signals: Signals, vehicle: str, actuator: str, sizes, *, t0_us: i
     return out
 
 
+def load_script(folder: str, name: str):
+    """A script of the repository's ``folder`` (``tools``, ``benchmarks``) as a module, its folder importable
+    while it loads (benchmarks import each other)."""
+    import importlib.util
+
+    where = Path(__file__).resolve().parents[2] / folder
+    spec = importlib.util.spec_from_file_location(name, where / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module  # its dataclasses look their module up
+    sys.path.insert(0, str(where))
+    try:
+        spec.loader.exec_module(module)
+    finally:
+        sys.path.remove(str(where))
+    return module
+
+
 def free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))

@@ -19,7 +19,7 @@ from servoid.service.pipeline import JUDGING, NO_LONGER_PREDICTS, Pipeline, Pipe
 from servoid.sim import simulate_closed_loop
 from servoid.sim.plants.fleet import fleet_plants
 
-from service_helpers import TIMEOUT_S, alive, children_of, to_batches, wait_for
+from service_helpers import TIMEOUT_S, alive, children_of, load_script, to_batches, wait_for
 
 
 class HeldJudge(Executor):
@@ -216,16 +216,7 @@ def test_the_fleet_study_judge_does_what_its_capacity_allows_and_the_windows_it_
     """``benchmarks/trust_judge.py --fleet-capacity``: one judge for several streams, deterministic. A judge with a
     fifth of a judgement per second falls behind (fewer judgements, windows resting on old judgements); one that
     always keeps up judges every window in time; the same capacity twice gives the same figures."""
-    import importlib.util
-
-    path = Path(__file__).resolve().parents[2] / "benchmarks" / "trust_judge.py"
-    sys.path.insert(0, str(path.parent))
-    try:
-        spec = importlib.util.spec_from_file_location("trust_judge", path)
-        study = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(study)
-    finally:
-        sys.path.remove(str(path.parent))
+    study = load_script("benchmarks", "trust_judge")
     cases = {f"fleet-{s.name}": s for s in fleet_plants()[:2]}
     slow, again, fast = (study.fly_fleet(cases, 50.0, 5, 2, capacity, 100) for capacity in (0.2, 0.2, 100.0))
     assert slow == again

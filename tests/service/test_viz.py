@@ -11,7 +11,7 @@ import pytest
 from servoid.service import viz
 from servoid.service.pipeline import Pipeline, PipelineConfig
 from servoid.sim import plant, simulate_closed_loop
-from service_helpers import to_batches
+from service_helpers import load_script, to_batches
 
 from rerun.chunk import RrdReader  # noqa: E402  (after servoid.service.viz set CI / telemetry off)
 
@@ -318,19 +318,6 @@ def test_an_interval_is_drawn_within_a_decade_of_its_value():
     assert viz.shown_interval(0.0, 0.0, 2.5, floor=1.0) == (0.0, 2.5)  # a delay at 0 ms keeps its interval
 
 
-def load_tool(name: str):
-    import importlib.util
-    import sys
-    from pathlib import Path
-
-    path = Path(__file__).resolve().parents[2] / "tools" / f"{name}.py"
-    spec = importlib.util.spec_from_file_location(name, path)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module  # its dataclasses look their module up
-    spec.loader.exec_module(module)
-    return module
-
-
 def test_the_recording_errors_tool_reads_each_windows_error_against_the_truth_back(tmp_path):
     """tools/recording_errors.py: per window, the status published last and the drawn Bode curves' error
     against the truth — the same, to float32 drawing precision, as the models' own responses give."""
@@ -348,7 +335,7 @@ def test_the_recording_errors_tool_reads_each_windows_error_against_the_truth_ba
             updates[update.window.end] = update
     recorder.close()
 
-    rows = load_tool("recording_errors").window_errors(path)
+    rows = load_script("tools", "recording_errors").window_errors(path)
     assert [r.end_s for r in rows] == pytest.approx(sorted(updates)) and {r.stream for r in rows} == {"/bench/servo3"}
     checked = 0
     for row in rows:
