@@ -12,6 +12,7 @@ import signal
 import subprocess
 import sys
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -35,14 +36,22 @@ def servo_batches(vehicle: str, actuator: str, n: int, seed: int, **kw):
     return to_batches(data, vehicle, actuator, 500, **kw)
 
 
-def model_ending_at(session, key: str, end: float):
-    """The window's final model: the one without ``info.judging_block`` (a judgement of it under way)."""
+def model_ending_at(session, key: str, end: float, *, settle_s: float = 0.0):
+    """The window's final model: the one without ``info.judging_block`` (a judgement of it under way), and with
+    ``settle_s`` the one that stays so that long (a search the judgement asked for may republish the window)."""
     def found():
         obj = get_models(session, key).get(key)
         final = obj is not None and obj["window"]["end"] == pytest.approx(end) and "judging_block" not in obj["info"]
         return obj if final else None
 
-    return wait_for(found, what=f"the final model of {key} ending at {end} s")
+    obj = wait_for(found, what=f"the final model of {key} ending at {end} s")
+    deadline, since = time.monotonic() + TIMEOUT_S, time.monotonic()
+    while time.monotonic() - since < settle_s and time.monotonic() < deadline:
+        time.sleep(0.1)
+        now = found()
+        if now != obj:
+            obj, since = now or obj, time.monotonic()
+    return obj
 
 
 def test_serve_identifies_streams_across_processes_and_stops_cleanly(serve, client, tmp_path):
@@ -109,7 +118,7 @@ def test_restart_after_sigkill_serves_the_last_model_at_once(serve, client, tmp_
     first = serve(args, name="first")
     batches = servo_batches("uav1", "roll", 20_000, seed=3)
     publish(client(first.endpoint), batches[:20])  # 50 s of vehicle time
-    before = model_ending_at(client(first.endpoint), "servoid/uav1/roll/model", 50.0)
+    before = model_ending_at(client(first.endpoint), "servoid/uav1/roll/model", 50.0, settle_s=2.0)
     first.proc.send_signal(signal.SIGKILL)
     first.proc.wait(timeout=TIMEOUT_S)
 
