@@ -124,6 +124,7 @@ class LevelResult:
     structure_searches: int
     searches_at_once: int = 0
     stale_structures: int = 0
+    spare_searches: int = 0
     statuses: dict = field(default_factory=dict)
 
     @property
@@ -486,7 +487,7 @@ def summarise(layout, names, offset_us, ticks, batch, update_us, put_ns, receive
         rss_per_stream_kib=round((rss[1] - rss[0]) / n, 1),
         judged=total("judged"), tracked=total("tracked"), rejudged_on_change=total("rejudged_on_change"),
         structure_searches=total("structure_searches"), searches_at_once=total("searches_at_once"),
-        stale_structures=total("stale_structures"), statuses=dict(kinds))
+        stale_structures=total("stale_structures"), spare_searches=total("spare_searches"), statuses=dict(kinds))
 
 
 def header(args) -> str:

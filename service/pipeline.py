@@ -29,6 +29,10 @@ Rules
   scored it on; held-out error there over :data:`STALE_RATIO` times its error at the search
   (``info.score_ratio``, counter ``stale_structures``) makes the structure stale, and the model is not
   ``ok`` unless a search of that window says so (``uncertain``, :data:`STALE`).
+* **Spare searches**: a judge executor that no other stream is waiting for searches the structure at the
+  scheduled judgement of a tracked ``ok`` model, where the rules above would reuse it (``spare_searches``,
+  budget permitting): searched judgements publish fewer wrong ``ok`` models than judgements at a reused
+  structure (docs/trust.md §7). An inline judge never does.
 * **A search at once**: a judgement at a reused structure that is marginal, stale, or not ``ok`` for its
   band or its fit (``uncertain``, ``ill_conditioned``) is followed at once by a search of the same window,
   budget permitting (``searches_at_once``), and the searched verdict stands; without budget the next
@@ -278,6 +282,7 @@ class StreamCounters:
     searches_deferred: int = 0
     stale_structures: int = 0
     searches_at_once: int = 0
+    spare_searches: int = 0
     coalesced_blocks: int = 0
     rejected_too_many_rows: int = 0
     rejected_fragmented: int = 0
@@ -805,7 +810,12 @@ class _Stream:
         full = cfg.forgetting is None and len(snap.window.blocks) >= cfg.window_blocks * self.window.sub
         due = (self.structure is None or self.search_due or self.since_search + 1 >= cfg.structure_every
                or (full and not self.searched_full))  # a structure chosen on a filling window: search again
-        searching = due and self.budget.take(now)
+        # A judge with nothing else to do searches a tracked model's structure anyway: searched judgements publish
+        # fewer wrong ok models than judgements at a reused structure (docs/trust.md §7, "Spare searches").
+        spare = (not due and self.judge is not None and not self.scheduler.wanting
+                 and self.judged is not None and self.judged.model.ok)
+        searching = (due or spare) and self.budget.take(now)
+        c.spare_searches += spare and searching
         if due and not searching:
             c.searches_deferred += 1
             if self.structure is None:

@@ -226,3 +226,39 @@ def test_the_fleet_study_judge_does_what_its_capacity_allows_and_the_windows_it_
     assert total(fast, "windows") == total(slow, "windows") == 4 * 30
     assert total(fast, "judged_in_time") == total(fast, "windows")
     assert total(slow, "judged_in_time") < total(fast, "judged_in_time")
+
+
+def test_a_judge_with_time_to_spare_searches_the_structure_of_tracked_models_and_a_busy_one_does_not():
+    """docs/trust.md §7, "Spare searches": a judge that no other stream is waiting for searches the structure at a
+    tracked model's scheduled judgement, where an inline judge reuses it; one that other streams wait for does not
+    (and an inline judge has no spare time: it is the worker's)."""
+    data = {v: simulate_closed_loop(fleet_plants()[0], 50_000, np.random.default_rng(seed)).signals
+            for v, seed in (("v1", 5), ("v2", 6), ("v3", 7))}
+    config = PipelineConfig(window_s=20.0, update_s=1.0, searches_per_s=None)
+
+    def full_window_structures(updates) -> list[str]:  # how each judgement of a full window chose its structure
+        return [u.model.structure.selection for u in updates if u.block >= 20
+                and u.model.structure is not None and u.model.structure.selection != "tracked"]
+
+    idle = HeldJudge()
+    pipeline = Pipeline(config, judge=idle)
+    judged_alone = []
+    for k, b in enumerate(to_batches(data["v1"], "v1", "a", 50)):
+        judged_alone += feed(pipeline, [b], t0=k * 0.05)
+        idle.finish()
+    inline = Pipeline(config)
+    judged_inline = feed(inline, to_batches(data["v1"], "v1", "a", 50))
+    alone, own = full_window_structures(judged_alone), full_window_structures(judged_inline)
+    assert pipeline.status("v1", "a").counters["spare_searches"] > 0
+    assert inline.status("v1", "a").counters["spare_searches"] == 0
+    assert "reused" in own and alone.count("holdout") > own.count("holdout")
+
+    busy = HeldJudge()
+    pipeline = Pipeline(config, judge=busy)
+    streams = [to_batches(d, v, "a", 50) for v, d in data.items()]
+    for k, batches in enumerate(zip(*streams)):
+        feed(pipeline, batches, t0=k * 0.05)
+        if k % 160 == 159:  # one judgement every 8 s for three streams: always someone waiting
+            busy.finish()
+    shared = [pipeline.status(v, "a").counters for v in data]
+    assert sum(c["judged"] for c in shared) >= 5 and all(c["spare_searches"] == 0 for c in shared), shared
