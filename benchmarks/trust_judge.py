@@ -119,19 +119,14 @@ def summary(spec, final: dict[int, object], counters: dict) -> dict:
             "worst_coverage": float(min(coverage)) if coverage else None}
 
 
-class CapacityJudge(Executor):
+class CapacityJudge(ScheduledJudge):
     """A judge that does ``capacity`` judgements at a reused structure per second of flight (a search costs
     :data:`SEARCH_COST`), the submitted ones in turn, when :meth:`advance` says the time has passed."""
 
     def __init__(self, capacity: float):
+        super().__init__()
         self.capacity, self.credit = capacity, 0.0
-        self.held: list = []
         self.done = {"judgements": 0, "searches": 0}
-
-    def submit(self, fn, /, *args, **kwargs):
-        future = Future()
-        self.held.append((future, fn, args))
-        return future
 
     def advance(self, seconds: float) -> None:
         self.credit = min(self.credit + self.capacity * seconds, 2 * SEARCH_COST)  # an idle judge saves nothing
