@@ -1,17 +1,15 @@
 """servoid.core — pure numerics: closed-loop subspace identification from correlation functions.
 
 What lives here: identifier input (:mod:`.signals`), the correlation sums and their windows
-(:mod:`.correlation`, :mod:`.sliding`, :mod:`.windows`), the method (:mod:`.subspace`, :mod:`.identify`),
-trust: judging, resampling, structure selection (:mod:`.judge`, :mod:`.resample`, :mod:`.trust`), the
-model and its views (:mod:`.model`, :mod:`.statespace`, :mod:`.lti`), physical parameters
-(:mod:`.physical`), the open- and closed-loop baselines (:mod:`.moesp`, :mod:`.sopim`, :mod:`.simpca`,
-:mod:`.pbsid`), the sample aligner (:mod:`.align`), the bus contract (:mod:`.wire`) and the error
-tree (:mod:`.errors`).
+(:mod:`.correlation`, :mod:`.sliding`, :mod:`.windows`), the method (:mod:`.subspace`, its compiled loops
+:mod:`.kernels`, :mod:`.identify`), trust: judging, resampling, structure selection (:mod:`.judge`,
+:mod:`.resample`, :mod:`.trust`), the model and its views (:mod:`.model`, :mod:`.statespace`, :mod:`.lti`),
+physical parameters (:mod:`.physical`), the open- and closed-loop baselines (:mod:`.moesp`, :mod:`.sopim`,
+:mod:`.simpca`, :mod:`.pbsid`), the sample aligner (:mod:`.align`), the bus contract (:mod:`.wire`) and the
+error tree (:mod:`.errors`).
 
-May import: numpy and scipy only — no I/O, no servoid floor above. docs/method.md states the
-method as implemented.
-
->>> from servoid.core import Signals, identify
+May import: numpy, scipy and numba (which compiles :mod:`.kernels` and caches it on disk) only — no other
+I/O, no servoid floor above. docs/method.md states the method as implemented.
 """
 
 from servoid.core.correlation import CorrelationAccumulator, Correlations, RawSums, combine_correlations, correlations

@@ -112,7 +112,7 @@ def correlation_fit(model: Model, data: Signals | Correlations) -> float:
     tau1 = int(model.info.get("tau1", tau0 + 40))
     corr = data if isinstance(data, Correlations) else correlations(data, tau0, tau1)
     corr = corr.at(tau0, tau1)
-    phi = correlation_regressors(model.a, model.c, corr.r_ur, with_b=False)
+    phi = correlation_regressors(model.a, model.c, corr.r_ur)
     n_lags, n_u, n_r = corr.r_ur.shape
     # Known part: response to R_ur from zero correlation state, plus D R_ur.
     forced = np.zeros_like(corr.r_yr)

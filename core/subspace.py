@@ -27,6 +27,7 @@ from scipy import fft as sfft
 
 from servoid.core.correlation import Correlations
 from servoid.core.errors import DataShapeError
+from servoid.core.kernels import fit_members
 from servoid.core.model import Model
 
 #: Normalised cross-correlation ``max|R_ur| / (σ_u σ_r)`` below this many ``1/√N`` counts as "r does
@@ -113,8 +114,8 @@ def select_order(singular_values: np.ndarray, max_order: int) -> int:
 # --- the linear algebra of the instrument equation, on stacks ---------------------------------------
 #
 # Every function below takes a *stack* of problems along a leading axis ``S`` (the folds or block
-# replicates of one window, :mod:`servoid.core.trust`): numpy's linear algebra runs on stacks of small
-# matrices at nearly the cost of one.
+# replicates of one window, :mod:`servoid.core.trust`). The fits themselves (steps 4–5, :func:`fit_order`)
+# are compiled loops over the members (:mod:`servoid.core.kernels`).
 
 
 def observability_powers(a: np.ndarray, c: np.ndarray, count: int) -> np.ndarray:
@@ -147,16 +148,6 @@ def no_dynamics(proj: "Projection") -> bool:
     return bool(proj.singular_values[0][0] <= 1e-12 * max(float(proj.hy_norm[0]), np.finfo(float).tiny))
 
 
-def lstsq_stack(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Least squares ``argmin ‖a x − b‖`` per stack member (``a (S, m, n)`` of full column rank, via QR)."""
-    q, r = np.linalg.qr(a)
-    with np.errstate(all="ignore"):
-        try:
-            return np.linalg.solve(r, np.swapaxes(q, -1, -2) @ b)
-        except np.linalg.LinAlgError:  # rank-deficient (degenerate data): the minimum-norm solution,
-            return np.linalg.pinv(a) @ b  # which the judge then refuses with a status, never a traceback
-
-
 def causal_matmul(h: np.ndarray, x: np.ndarray) -> np.ndarray:
     """``out[..., i, :, :] = Σ_{k≤i} h[..., i−k, :, :] @ x[..., k, :, :]`` (lags on axis −3; FFT)."""
     length = h.shape[-3]
@@ -166,56 +157,21 @@ def causal_matmul(h: np.ndarray, x: np.ndarray) -> np.ndarray:
     return sfft.irfft(hf @ xf, nfft, axis=-3)[..., :length, :, :]
 
 
-def markov_parameters(a, b, c, d, count: int) -> np.ndarray:
-    """``M_0 = D``, ``M_k = C A^{k−1} B``: ``(S, count, n_y, n_u)``."""
-    out = np.empty(a.shape[:-2] + (count,) + (c.shape[-2], b.shape[-1]))
-    out[..., 0, :, :] = d
-    if count > 1:
-        out[..., 1:, :, :] = observability_powers(a, c, count - 1) @ b[..., None, :, :]
-    return out
+def correlation_regressors(a: np.ndarray, c: np.ndarray, r_ur: np.ndarray) -> np.ndarray:
+    """Regressor of the correlation initial state ``θ = vec R_xr(τ0)`` in the instrument equation (one problem or
+    a stack): ``R_yr(τ0+i) = C Aⁱ R_xr(τ0) + (the response to R_ur)``.
 
-
-def forced_response(a, b, c, d, r_ur: np.ndarray) -> np.ndarray:
-    """The model's ``R_yr`` from a zero correlation state, driven by ``R_ur (S, L, n_u, n_r)``: ``(S, L, n_y, n_r)``."""
-    return causal_matmul(markov_parameters(a, b, c, d, r_ur.shape[-3]), r_ur)
-
-
-def correlation_regressors(a: np.ndarray, c: np.ndarray, r_ur: np.ndarray, *, with_b: bool = True,
-                           with_d: bool = False) -> np.ndarray:
-    """Regressor of the instrument equation for ``θ = [vec R_xr(τ0); vec B; vec D]`` (one problem or a stack).
-
-    ``R_yr(τ0+i) = C Aⁱ R_xr(τ0) + Σ_{k<i} C A^{i−1−k} B R_ur(τ0+k) + D R_ur(τ0+i)``.
-    Returns ``Φ`` of shape ``([S,] L·n_r·n_y, n·n_r [+ n·n_u] [+ n_y·n_u])``, rows ordered (τ, r-channel,
-    y-channel) to match :func:`vec_yr`. ``vec`` is column-major.
+    Returns ``Φ`` of shape ``([S,] L·n_r·n_y, n·n_r)``, rows ordered (τ, r-channel, y-channel), ``vec``
+    column-major. (With ``B`` and ``D`` as unknowns too: :func:`fit_order`.)
     """
     single = a.ndim == 2
     if single:
         a, c, r_ur = a[None], c[None], r_ur[None]
     s_count, n_lags, n_u, n_r = r_ur.shape
     n, n_y = a.shape[-1], c.shape[-2]
-    rows = n_lags * n_r * n_y
     powers = observability_powers(a, c, n_lags)  # (S, L, n_y, n)
-    blocks = [np.einsum("siyn,rq->siryqn", powers, np.eye(n_r)).reshape(s_count, rows, n_r * n)]
-    if with_b:
-        # Coefficient of B[m, u] in column r at lag i: Σ_{k<i} (C A^{i−1−k})[y, m] R_ur(k)[u, r].
-        conv = np.zeros((s_count, n_lags, n_y, n, n_u, n_r))
-        if n_lags > 1:
-            length = n_lags - 1
-            nfft = _rfft_len(length)
-            hf = sfft.rfft(powers[:, :-1].reshape(s_count, length, n_y * n), nfft, axis=1)
-            xf = sfft.rfft(r_ur[:, :-1].reshape(s_count, length, n_u * n_r), nfft, axis=1)
-            prod = sfft.irfft(hf[:, :, :, None] * xf[:, :, None, :], nfft, axis=1)[:, :length]
-            conv[:, 1:] = prod.reshape(s_count, length, n_y, n, n_u, n_r)
-        blocks.append(conv.transpose(0, 1, 5, 2, 4, 3).reshape(s_count, rows, n_u * n))
-    if with_d:
-        blocks.append(np.einsum("siur,yz->siryuz", r_ur, np.eye(n_y)).reshape(s_count, rows, n_u * n_y))
-    out = np.concatenate(blocks, axis=2)
+    out = np.einsum("siyn,rq->siryqn", powers, np.eye(n_r)).reshape(s_count, n_lags * n_r * n_y, n_r * n)
     return out[0] if single else out
-
-
-def vec_yr(r_yr: np.ndarray) -> np.ndarray:
-    """``R_yr ([S,] L, n_y, n_r)`` in the row order of :func:`correlation_regressors`."""
-    return np.swapaxes(r_yr, -1, -2).reshape(r_yr.shape[:-3] + (-1,))
 
 
 # --- structures ---------------------------------------------------------------------------------------
@@ -303,54 +259,14 @@ class Fit:
         return Fit(self.a[k], self.b[k], self.c[k], self.d[k], self.x0[k], self.fit_pct[k], self.valid[k])
 
 
-def _lstsq_stack(phi: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Column-equilibrated least squares per stack member: ``(θ (S, p), full rank (S,))``."""
-    with np.errstate(over="ignore", invalid="ignore"):  # degenerate data (y = u) overflow; refused below
-        col = np.linalg.norm(phi, axis=1)
-    col[(col == 0) | ~np.isfinite(col)] = 1.0
-    q, r = np.linalg.qr(phi / col[:, None, :])
-    diag = np.abs(np.diagonal(r, axis1=1, axis2=2))
-    full = diag.min(axis=1) > 1e-12 * np.maximum(diag.max(axis=1), 1e-300)
-    with np.errstate(all="ignore"):
-        rhs = np.einsum("srp,sr->sp", q, target)
-        lhs = r + np.where(full, 0.0, 1.0)[:, None, None] * np.eye(r.shape[-1])
-        try:
-            theta = np.linalg.solve(lhs, rhs[..., None])[..., 0]
-        except np.linalg.LinAlgError:  # an exactly singular member (degenerate data): that one is not valid
-            theta, full = np.full(rhs.shape, np.nan), full.copy()
-            for k in range(len(lhs)):
-                try:
-                    theta[k] = np.linalg.solve(lhs[k], rhs[k])
-                except np.linalg.LinAlgError:
-                    full[k] = False
-    return theta / col, full
-
-
 def fit_order(proj: Projection, order: int, estimate_d: bool = False) -> Fit | None:
-    """Steps 4–5 at one order for every member of the stack; ``None`` when the order does not fit the horizon."""
-    s_count, n_lags, n_u, n_r = proj.r_ur.shape
+    """Steps 4–5 at one order for every member of the stack; ``None`` when the order does not fit the horizon.
+    The loops are compiled (:func:`servoid.core.kernels.fit_members`)."""
     n_y = proj.r_yr.shape[2]
     n = order
     if n < 1 or n > proj.horizon * n_y - n_y or n > proj.singular_values.shape[1]:
         return None
-    gamma = proj.u_svd[:, :, :n] * np.sqrt(proj.singular_values[:, None, :n])
-    c = gamma[:, :n_y]
-    a = lstsq_stack(gamma[:, :-n_y], gamma[:, n_y:])
-    phi = correlation_regressors(a, c, proj.r_ur, with_b=True, with_d=estimate_d)
-    target = vec_yr(proj.r_yr)
-    finite = np.isfinite(phi).all(axis=(1, 2))
-    phi = np.where(finite[:, None, None], phi, 0.0)
-    theta, full = _lstsq_stack(phi, target)
-    k0, kb = n * n_r, n * n_r + n * n_u
-    x0 = theta[:, :k0].reshape(s_count, n_r, n).transpose(0, 2, 1)
-    b = theta[:, k0:kb].reshape(s_count, n_u, n).transpose(0, 2, 1)
-    d = (theta[:, kb:].reshape(s_count, n_u, n_y).transpose(0, 2, 1) if estimate_d
-         else np.zeros((s_count, n_y, n_u)))
-    valid = finite & full & np.isfinite(a).all(axis=(1, 2)) & np.isfinite(theta).all(axis=1)
-    norm = np.linalg.norm(target, axis=1)
-    resid = np.linalg.norm(target - np.einsum("srp,sp->sr", phi, np.where(np.isfinite(theta), theta, 0.0)), axis=1)
-    fit = np.where(norm > 0, 100.0 * (1.0 - resid / np.where(norm > 0, norm, 1.0)), 0.0)
-    return Fit(a, b, c, d, x0, fit, valid)
+    return Fit(*fit_members(proj.u_svd, proj.singular_values, proj.r_ur, proj.r_yr, n, estimate_d))
 
 
 def _failed(status, message, corr: Correlations, **kw) -> Model:

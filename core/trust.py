@@ -37,12 +37,13 @@ from servoid.core.correlation import Correlations
 from servoid.core.errors import DataShapeError
 from servoid.core.judge import (Finding, excitation_rank, feedback, feedback_lag_window, lag_support, not_exciting,
                     output_reach, short_segments, MIN_LAG_SUPPORT)
+from servoid.core.kernels import held_out_errors
 from servoid.core.model import Band, Candidate, Model, Physical, Structure
 from servoid.core.physical import AUTO_TEMPLATES, characteristics, check_template, choose_template, estimate_physical
 from servoid.core.resample import Resampling, group_blocks, jackknife, simultaneous_multiplier
 from servoid.core.sliding import WindowSums
-from servoid.core.subspace import (NO_DYNAMICS, Fit, causal_matmul, check_excitation, default_columns, fit_order,
-                                   Projection, lstsq_stack, no_dynamics, observability_powers, project)
+from servoid.core.subspace import (NO_DYNAMICS, Fit, Projection, check_excitation, default_columns, fit_order,
+                                   no_dynamics, observability_powers, project)
 
 #: Horizons tried by the automatic structure selection (about ×1.4 apart).
 HORIZONS: tuple[int, ...] = (4, 6, 8, 11, 16, 22, 32, 45)
@@ -223,17 +224,9 @@ def _orders(horizon: int, n_y: int, max_order: int) -> list[int]:
 
 def _held_out_errors(fit: Fit, train: tuple, held: tuple) -> np.ndarray:
     """``‖R_yr − R̂_yr‖²`` per fold: the held-out ``R_yr`` against the model driven by the held-out ``R_ur``,
-    with the correlation initial state estimated on the training sums (step 3)."""
-    s_count, length, n_y, n_r = held[1].shape
-    with np.errstate(all="ignore"):
-        powers = observability_powers(fit.a, fit.c, length)  # (S, L, n_y, n)
-        markov = np.concatenate([fit.d[:, None], powers[:, :-1] @ fit.b[:, None]], axis=1)
-        flat = powers.reshape(s_count, length * n_y, fit.order)
-        resid = train[1] - causal_matmul(markov, train[0])
-        x0 = lstsq_stack(flat, resid.reshape(s_count, length * n_y, n_r))
-        pred = causal_matmul(markov, held[0]) + (flat @ x0).reshape(s_count, length, n_y, n_r)
-        err = np.sum((held[1] - pred) ** 2, axis=(1, 2, 3))
-    return np.where(fit.valid & np.isfinite(err), err, np.inf)
+    with the correlation initial state estimated on the training sums (step 3; compiled loops,
+    :func:`servoid.core.kernels.held_out_errors`)."""
+    return held_out_errors(fit.a, fit.b, fit.c, fit.d, fit.valid, *train, *held)
 
 
 @dataclass(frozen=True, slots=True, eq=False)

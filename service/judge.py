@@ -20,6 +20,7 @@ import os
 import signal
 from concurrent.futures import Executor, ProcessPoolExecutor
 
+from servoid.core.kernels import warm as warm_kernels
 from servoid.edge.process import die_with_parent
 
 #: Niceness added in the judge process: its share of a busy core against the worker's is about 1:10.
@@ -50,8 +51,9 @@ class JudgeProcess(Executor):
                                    initializer=_start_judge, initargs=(os.getpid(),))
 
     def start(self) -> None:
-        """Start the process now rather than at the first judgement (it takes a second to import)."""
-        self.submit(os.getpid)
+        """Start the process now rather than at the first judgement: it takes a second to import, and to load
+        the compiled fit kernels (≈ 20 s to compile them on the first run after an install)."""
+        self.submit(warm_kernels)
 
     def submit(self, fn, /, *args, **kwargs):
         if self._pool is None:

@@ -22,9 +22,9 @@ FOLDER_OF = {"servoid.core": "core", "servoid.edge": "edge", "servoid.sim": "sim
              "servoid.service": "service", "servoid": "servoid"}
 FLOOR = {"servoid.core": 0, "servoid.edge": 1, "servoid.sim": 2, "servoid.drivers": 2, "servoid.service": 2,
          "servoid": 3}
-#: Third-party packages each floor may import (core: numerics only).
+#: Third-party packages each floor may import (core: numerics only; numba compiles core/kernels.py's loops).
 THIRD_PARTY = {
-    "servoid.core": {"numpy", "scipy"},
+    "servoid.core": {"numpy", "scipy", "numba"},
     "servoid.edge": {"numpy", "scipy", "zenoh", "rerun", "pymavlink", "can", "dronecan", "pyulog"},
     "servoid.sim": {"numpy", "scipy", "can", "dronecan", "rerun", "matplotlib"},
     "servoid.drivers": {"numpy", "zenoh", "can", "dronecan"},
