@@ -266,6 +266,8 @@ def _held_out_errors(a, b, c, d, valid, train_ur, train_yr, held_ur, held_yr):
 def _arg(x, dtype=np.float64) -> np.ndarray:
     """Every call with one array type (contiguous, writable, float64 or bool): one compiled signature, not one per
     layout (numba compiles again for a read-only or strided argument)."""
+    if isinstance(x, np.ndarray) and x.dtype == dtype and x.flags.c_contiguous and x.flags.writeable:
+        return x
     return np.require(x, dtype, "CW")
 
 

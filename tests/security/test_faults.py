@@ -107,7 +107,10 @@ def test_service_killed_and_restarted_mid_stream(serve, client, tmp_path):
         publisher.join(timeout=TIMEOUT_S)
 
     ends = [m["window"]["end"] for m in models]
-    assert ends == sorted(ends) and len(set(ends)) == len(ends), "a model window was published twice as new"
+    assert ends == sorted(ends), "model windows went back in time"
+    for before, after in zip(models, models[1:]):  # a window comes again only with the verdict it was awaiting
+        if after["window"]["end"] == before["window"]["end"]:
+            assert "judging_block" in before["info"], "a model window was published twice as new"
     after = [m for m in models if m["service"] == "second"]
     assert min(m["window"]["end"] for m in after) > max(seen_before)
     # the second service's first window starts where the resumed batches do (nothing older came in again)
