@@ -27,7 +27,6 @@ from scipy import fft as sfft
 
 from servoid.core.correlation import Correlations
 from servoid.core.errors import DataShapeError
-from servoid.core.kernels import fit_members
 from servoid.core.model import Model
 
 #: Normalised cross-correlation ``max|R_ur| / (σ_u σ_r)`` below this many ``1/√N`` counts as "r does
@@ -266,6 +265,8 @@ def fit_order(proj: Projection, order: int, estimate_d: bool = False) -> Fit | N
     n = order
     if n < 1 or n > proj.horizon * n_y - n_y or n > proj.singular_values.shape[1]:
         return None
+    from servoid.core.kernels import fit_members  # numba loads with the first fit (docs/dependencies.md)
+
     return Fit(*fit_members(proj.u_svd, proj.singular_values, proj.r_ur, proj.r_yr, n, estimate_d))
 
 

@@ -37,7 +37,6 @@ from servoid.core.correlation import Correlations
 from servoid.core.errors import DataShapeError
 from servoid.core.judge import (Finding, excitation_rank, feedback, feedback_lag_window, lag_support, not_exciting,
                     output_reach, short_segments, MIN_LAG_SUPPORT)
-from servoid.core.kernels import held_out_errors
 from servoid.core.model import Band, Candidate, Model, Physical, Structure
 from servoid.core.physical import AUTO_TEMPLATES, characteristics, check_template, choose_template, estimate_physical
 from servoid.core.resample import Resampling, group_blocks, jackknife, simultaneous_multiplier
@@ -226,6 +225,8 @@ def _held_out_errors(fit: Fit, train: tuple, held: tuple) -> np.ndarray:
     """``‖R_yr − R̂_yr‖²`` per fold: the held-out ``R_yr`` against the model driven by the held-out ``R_ur``,
     with the correlation initial state estimated on the training sums (step 3; compiled loops,
     :func:`servoid.core.kernels.held_out_errors`)."""
+    from servoid.core.kernels import held_out_errors  # numba loads with the first fit (docs/dependencies.md)
+
     return held_out_errors(fit.a, fit.b, fit.c, fit.d, fit.valid, *train, *held)
 
 

@@ -35,7 +35,6 @@ from typing import TextIO
 import zenoh
 
 from servoid.core.errors import DataShapeError, UsageError
-from servoid.core.kernels import warm as warm_kernels
 from servoid.core.wire import (MODEL_KEYS, SAMPLES_KEYS, DecodeError, StreamStatus, liveliness_key,
                                model_key, parse_stream_key, peek, samples_key, status_key)
 from servoid.edge.bus import endpoints, make_config
@@ -226,7 +225,9 @@ class Service:
         self._open_state()
         self._open_recording()  # before the subscriber: the first batches are recorded too
         if self.judge is None:  # judging inline: the fit kernels before the first batch, not inside its model
-            seconds = warm_kernels()
+            from servoid.core.kernels import warm  # only here: a service whose judge is a process never loads numba
+
+            seconds = warm()
             if seconds > 2.0:
                 self._say(f"compiled the fit kernels in {seconds:.0f} s (once per install: numba caches them)")
         self.session = s = zenoh.open(zconf)

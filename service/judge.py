@@ -20,7 +20,6 @@ import os
 import signal
 from concurrent.futures import Executor, ProcessPoolExecutor
 
-from servoid.core.kernels import warm as warm_kernels
 from servoid.edge.process import die_with_parent
 
 #: Niceness added in the judge process: its share of a busy core against the worker's is about 1:10.
@@ -29,6 +28,14 @@ NICENESS = 10
 
 #: Seconds a stopping service waits for its terminated judge to end.
 STOP_TIMEOUT_S = 5.0
+
+
+def _warm_kernels() -> float:
+    """In the judge process: compile or load the fit kernels (imported here, so that the service process, which
+    only pickles a reference to this function, never loads numba)."""
+    from servoid.core.kernels import warm
+
+    return warm()
 
 
 def _start_judge(service: int) -> None:
@@ -53,7 +60,7 @@ class JudgeProcess(Executor):
     def start(self) -> None:
         """Start the process now rather than at the first judgement: it takes a second to import, and to load
         the compiled fit kernels (≈ 20 s to compile them on the first run after an install)."""
-        self.submit(warm_kernels)
+        self.submit(_warm_kernels)
 
     def submit(self, fn, /, *args, **kwargs):
         if self._pool is None:
