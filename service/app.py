@@ -227,9 +227,12 @@ class Service:
         if self.judge is None:  # judging inline: the fit kernels before the first batch, not inside its model
             from servoid.core.kernels import warm  # only here: a service whose judge is a process never loads numba
 
+            notice = threading.Timer(2.0, self._say, ["compiling the fit kernels (once per install, ≈ 20 s)"])
+            notice.start()
             seconds = warm()
+            notice.cancel()
             if seconds > 2.0:
-                self._say(f"compiled the fit kernels in {seconds:.0f} s (once per install: numba caches them)")
+                self._say(f"compiled the fit kernels in {seconds:.0f} s (numba caches them for later runs)")
         self.session = s = zenoh.open(zconf)
         self._declared = [
             *(s.declare_subscriber(keys, self._on_sample, allowed_origin=zenoh.Locality.REMOTE)
