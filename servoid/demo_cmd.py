@@ -42,6 +42,10 @@ from servoid.edge.cli import CommandParser, parse_command, usage_failure
 
 PROG = "servoid demo"
 SERVICE_START_TIMEOUT_S = 30.0
+#: More seconds to wait when the service says it is compiling its fit kernels (docs/dependencies.md, numba).
+COMPILE_TIMEOUT_S = 120.0
+#: What the service says then (service/app.py).
+COMPILING = "compiling the fit kernels"
 #: The longest the service may take to identify what the driver sent after the flight [s]: every model
 #: fits its template (≈ 2 s for the roll axis's 20 s windows on 2 cores) while the emulator flies 20x
 #: faster than real time.
@@ -147,11 +151,18 @@ def _client(endpoint: str):
     return zenoh.open(make_config(connect=[endpoint]))
 
 
-def _wait_for_service(endpoint: str, service: subprocess.Popen, procs: _Processes):
+def _wait_for_service(endpoint: str, service: subprocess.Popen, procs: _Processes, say):
+    """A session once the service is up; ``say`` relays its notice that it is compiling the fit kernels (the
+    first run after an install), and the wait grows by :data:`COMPILE_TIMEOUT_S` for it."""
     deadline = time.monotonic() + SERVICE_START_TIMEOUT_S
+    compiling = False
     while time.monotonic() < deadline:
         if service.poll() is not None:
             raise RuntimeError(f"servoid serve exited early:\n{procs.tail(service)}")
+        if not compiling and COMPILING in procs.tail(service, 20):
+            compiling = True
+            deadline += COMPILE_TIMEOUT_S
+            say(f"servoid serve is {COMPILING} (once per install, ≈ 20 s)")
         try:
             session = _client(endpoint)
         except Exception:  # the hub is not listening yet
@@ -419,7 +430,7 @@ def run_online(args: DemoArgs) -> int:
             config = _service_config(args, work)
             service = procs.start("serve", "serve", "--listen", hub, "--rrd", str(args.rrd.resolve()),
                                   "--state-dir", str(work / "state"), "--config", str(config), *truth_args)
-            session = _wait_for_service(hub, service, procs)
+            session = _wait_for_service(hub, service, procs, lambda text: _print(t0, text))
             bus = _BusStatus(session)
             _print(t0, f"servoid serve listening on {hub}, recording to {args.rrd}; templates: "
                        + ", ".join(f"{v}/{a} {t}" for (v, a), t in _templates(args).items()))
