@@ -35,6 +35,8 @@ def _solve_qr(a, b):
     not valid."""
     m, p = a.shape
     k = b.shape[1]
+    if m < p:  # fewer equations than unknowns: no least-squares solution of this kind (numba checks no bounds)
+        return np.full((p, k), np.nan), np.zeros(p)
     r = a.copy()
     rhs = b.copy()
     diag = np.zeros(p)
