@@ -2,11 +2,10 @@
 
 A judgement fits dozens of structures on stacks of 1–20 members whose matrices have tens to a few hundred
 rows and at most a dozen columns. With numpy's stacked linear algebra such a fit is some forty calls of a
-few microseconds each around a few microseconds of arithmetic; here each member is one pass of loops and
-LAPACK calls compiled by numba (cached on disk after the first use). The equations are those of
-:mod:`servoid.core.subspace` (steps 4–5 of docs/method.md) and of the held-out score of
-:mod:`servoid.core.trust` (step 3 of docs/trust.md); convolutions over lags are direct sums and the
-observability powers a recursion, which at these sizes cost less than the transforms they replace.
+few microseconds each around a few microseconds of arithmetic; here each member is one pass of loops compiled
+by numba (cached on disk after the first use): Householder least squares, and recursions over the lags where
+the numpy code convolved with FFTs. The equations are those of :mod:`servoid.core.subspace` (steps 4–5 of
+docs/method.md) and of the held-out score of :mod:`servoid.core.trust` (step 3 of docs/trust.md).
 
 Every function takes and returns plain arrays; a member whose numbers are not finite is returned as not
 valid (NaN matrices, infinite error) instead of raising, as the numpy versions did.
