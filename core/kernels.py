@@ -28,6 +28,20 @@ def _finite(x) -> bool:
 
 
 @njit(cache=True)
+def _reflect(r, j, v0, vv, target, col):
+    """Apply the Householder reflection of column ``j`` (``v = [v0, r[j+1:, j]]``, ``‖v‖² = vv``) to
+    ``target[j:, col]``."""
+    m = r.shape[0]
+    dot = v0 * target[j, col]
+    for i in range(j + 1, m):
+        dot += r[i, j] * target[i, col]
+    f = 2.0 * dot / vv
+    target[j, col] -= f * v0
+    for i in range(j + 1, m):
+        target[i, col] -= f * r[i, j]
+
+
+@njit(cache=True)
 def _solve_qr(a, b):
     """Least squares ``argmin ‖a x − b‖`` by Householder QR, ``a (m, p)`` with ``m ≥ p``, ``b (m, k)``:
     ``(x, |diag R|)``. A zero pivot (an exactly dependent column) leaves ``x`` NaN: the caller's member is then
@@ -54,21 +68,9 @@ def _solve_qr(a, b):
         if vv == 0.0:
             continue
         for col in range(j + 1, p):
-            dot = v0 * r[j, col]
-            for i in range(j + 1, m):
-                dot += r[i, j] * r[i, col]
-            f = 2.0 * dot / vv
-            r[j, col] -= f * v0
-            for i in range(j + 1, m):
-                r[i, col] -= f * r[i, j]
+            _reflect(r, j, v0, vv, r, col)
         for col in range(k):
-            dot = v0 * rhs[j, col]
-            for i in range(j + 1, m):
-                dot += r[i, j] * rhs[i, col]
-            f = 2.0 * dot / vv
-            rhs[j, col] -= f * v0
-            for i in range(j + 1, m):
-                rhs[i, col] -= f * r[i, j]
+            _reflect(r, j, v0, vv, rhs, col)
     x = np.empty((p, k))
     for col in range(k):
         for i in range(p - 1, -1, -1):
