@@ -430,6 +430,14 @@ class Model:
             parts.append(("characteristics", lambda: [c.to_dict() for c in self.characteristics]))
         return parts
 
+    def with_json_parts(self) -> "Model":
+        """``self``, the JSON text of its large parts made now: the service's judge process does this, so that the
+        worker publishing the model only writes the small ones (they travel with the model, being its fields)."""
+        for name, _ in self._large_parts():
+            for part in (self.characteristics if name == "characteristics" else (getattr(self, name),)):
+                _cached_json(part)
+        return self
+
     def to_json(self, **context) -> str:
         """:func:`model_json` of :meth:`to_dict`, the large immutable parts (structure, band, physical)
         serialised once per object: a tracked model carries its judgement's, so a service publishing

@@ -105,6 +105,20 @@ class WindowSums:
                 seen.append(p.block)
         return tuple(seen)
 
+    def __reduce__(self):
+        """Pickled as a few stacked arrays instead of eight objects per piece: the service hands every window it
+        judges to its judge process (docs/resources.md, "Hand-overs"), and the pickling holds the service's
+        interpreter lock; ``_prefix`` is left for the judge to make, ``_whole`` travels (the tracked update made it)."""
+        p = self.pieces
+        if not p:
+            return WindowSums, (p, self.tau0, self.tau1, self.layout, self.ts, self._total)
+        counts = np.array([(x.block, x.segment, x.samples, len(x.pre), len(x.head)) for x in p], dtype=np.int64)
+        arrays = (np.stack([x.internal.pairs for x in p]), np.stack([x.internal.sq for x in p]),
+                  np.stack([x.cross.pairs for x in p]), np.stack([x.cross.sq for x in p]),
+                  np.concatenate([x.pre for x in p]), np.concatenate([x.head for x in p]),
+                  np.stack([x.shift for x in p]))
+        return _unpacked, (counts, arrays, self.tau0, self.tau1, self.layout, self.ts, self._total, self._whole)
+
     def samples_per_block(self) -> dict[int, int]:
         out: dict[int, int] = {}
         for p in self.pieces:
@@ -187,6 +201,18 @@ class WindowSums:
         head = np.vstack([p.head for p in self.pieces[a:b]])[:self.reach]
         # A short first piece: pairs from before the run reach past it into later pieces.
         return total + first.cross - crossing(first.pre, head, self.lo, self.hi, self.layout)
+
+
+def _unpacked(counts, arrays, tau0, tau1, layout, ts, total, whole) -> WindowSums:
+    """:class:`WindowSums` from :meth:`WindowSums.__reduce__`'s arrays (the pieces' arrays are views into them)."""
+    pairs, sq, cross_pairs, cross_sq, pre, head, shift = arrays
+    pre_at, head_at = np.r_[0, np.cumsum(counts[:, 3])], np.r_[0, np.cumsum(counts[:, 4])]
+    pieces = tuple(Piece(int(b), int(s), int(n), RawSums(pairs[k], sq[k]), RawSums(cross_pairs[k], cross_sq[k]),
+                         pre[pre_at[k]:pre_at[k + 1]], head[head_at[k]:head_at[k + 1]], shift[k])
+                   for k, (b, s, n, _, _) in enumerate(counts))
+    out = WindowSums(pieces, tau0, tau1, layout, ts, total)
+    out._whole.extend(whole)
+    return out
 
 
 def crossing(before: np.ndarray, after: np.ndarray, lo: int, hi: int, layout: Layout) -> RawSums:

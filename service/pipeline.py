@@ -395,12 +395,13 @@ class SearchBudget:
 def _identify(snapshot: Snapshot, options: IdentifyOptions, trust: TrustConfig, structure: Structure | None) -> Model:
     window = snapshot.window
     try:
-        return identify_window(window, order=options.order, horizon=options.horizon, estimate_d=options.estimate_d,
-                               config=trust, structure=structure, point=snapshot.point, template=options.template,
-                               fixed_params=dict(options.fixed_params) or None)
+        model = identify_window(window, order=options.order, horizon=options.horizon, estimate_d=options.estimate_d,
+                                config=trust, structure=structure, point=snapshot.point, template=options.template,
+                                fixed_params=dict(options.fixed_params) or None)
     except (ServoIdError, np.linalg.LinAlgError) as exc:
         return Model.failed("error", f"identification failed: {exc}", ts=window.ts, n_u=window.layout.n_u,
                             n_y=window.layout.n_y, method="corr")
+    return model.with_json_parts()  # in the judge process: off the worker's path (docs/resources.md, "Hand-overs")
 
 
 @dataclass(frozen=True, slots=True, eq=False)

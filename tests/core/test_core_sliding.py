@@ -192,19 +192,23 @@ def test_any_subset_of_blocks_equals_batch_with_gaps(seed, blocks, cuts, drop):
             np.testing.assert_allclose(getattr(got, name), getattr(want, name), rtol=1e-9, atol=1e-11, err_msg=name)
 
 
+def segmented_window(seed: int, blocks: int, cuts: list[int], n: int = 400):
+    """The window sums of a seeded stream of ``n`` samples in ``blocks`` blocks, a new segment at each cut."""
+    x = stream(seed, n)
+    segments = np.zeros(n, dtype=int)
+    for c in sorted(set(cuts)):
+        segments[c:] += 1
+    return window_sums(Signals(r=x[:, :1], u=x[:, 1:2], y=x[:, 2:], ts=TS, segments=segments), TAU0, TAU1,
+                       blocks=blocks)
+
+
 @settings(max_examples=30, deadline=None)
 @given(seed=st.integers(0, 10_000), blocks=st.integers(2, 12), cuts=st.lists(st.integers(1, 399), max_size=4),
        drops=st.lists(st.sets(st.integers(0, 11), max_size=4), min_size=1, max_size=6))
 def test_many_subsets_at_once_are_those_subsets_one_by_one(seed, blocks, cuts, drops):
     """``correlations_of`` (a judgement's replicates and folds in one stacked pass) gives exactly the numbers of
     ``correlations`` subset by subset: segments, short pieces, empty and whole subsets included."""
-    n = 400
-    x = stream(seed, n)
-    segments = np.zeros(n, dtype=int)
-    for c in sorted(set(cuts)):
-        segments[c:] += 1
-    window = window_sums(Signals(r=x[:, :1], u=x[:, 1:2], y=x[:, 2:], ts=TS, segments=segments), TAU0, TAU1,
-                         blocks=blocks)
+    window = segmented_window(seed, blocks, cuts)
     subsets = [s for d in drops for s in ((None, frozenset(d)), (frozenset(d), None))] + [(None, None)]
     for (include, exclude), got in zip(subsets, window.correlations_of(subsets), strict=True):
         want = window.correlations(include=include, exclude=exclude)
@@ -215,3 +219,27 @@ def test_many_subsets_at_once_are_those_subsets_one_by_one(seed, blocks, cuts, d
         for name in ("lags", "r_ur", "r_yr", "r_rr", "r_yy", "pairs", "var_r", "var_u", "var_y", "mean_r", "mean_u",
                      "mean_y"):
             np.testing.assert_array_equal(getattr(got, name), getattr(want, name), err_msg=name)
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 10_000), blocks=st.integers(2, 12), cuts=st.lists(st.integers(1, 399), max_size=4),
+       drop=st.sets(st.integers(0, 11), max_size=4), whole=st.booleans())
+def test_a_window_handed_to_another_process_gives_the_same_numbers(seed, blocks, cuts, drop, whole):
+    """A window pickled (as the service hands it to its judge process: stacked arrays, not its pieces one by one)
+    gives every subset's correlations to the bit, short pieces and segments included."""
+    import pickle
+
+    window = segmented_window(seed, blocks, cuts)
+    if whole:
+        window.correlations()  # cached on the window as a tracked update leaves it
+    copy = pickle.loads(pickle.dumps(window))
+    assert [(p.block, p.segment, p.samples) for p in copy.pieces] == [(p.block, p.segment, p.samples)
+                                                                     for p in window.pieces]
+    subsets = [(None, frozenset(drop)), (frozenset(drop), None), (None, None)]
+    for got, want in zip(copy.correlations_of(subsets), window.correlations_of(subsets), strict=True):
+        if want is None:
+            assert got is None
+            continue
+        for name in ("r_ur", "r_yr", "r_rr", "r_yy", "pairs", "var_u", "mean_y"):
+            np.testing.assert_array_equal(getattr(got, name), getattr(want, name), err_msg=name)
+    np.testing.assert_array_equal(copy.correlations().pairs, window.correlations().pairs)

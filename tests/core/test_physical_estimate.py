@@ -172,6 +172,23 @@ def test_physical_and_characteristics_survive_json(rate_model):
         assert d.at_hz == pytest.approx(c.at_hz)
 
 
+def test_a_judged_model_carries_its_large_parts_json_to_the_service(rate_model):
+    """The service's judge process makes the JSON of a model's structure, band, physical parameters and
+    characteristics (``with_json_parts``); pickled back to the service, the model publishes the same text without
+    making them again."""
+    import pickle
+
+    def parts(m):
+        return [m.structure, m.uncertainty, m.physical, *m.characteristics]
+
+    text = rate_model.to_json(vehicle="uav-7")
+    unrendered, rendered = Model.from_json(text), Model.from_json(text)
+    assert all(part._json is None for part in parts(rendered))
+    sent = pickle.loads(pickle.dumps(rendered.with_json_parts()))
+    assert all(part._json is not None for part in parts(sent))
+    assert sent.to_json(vehicle="uav-7") == unrendered.to_json(vehicle="uav-7")
+
+
 def test_auto_candidates_survive_json(rate_auto):
     p = rate_auto.physical
     back = Model.from_dict(json.loads(rate_auto.to_json())).physical
