@@ -42,6 +42,9 @@ MODES = ("count", "intake", "channel")
 
 def floor_peer(endpoint: str, mode: str, cpu: int, out_path: str, ready, stop) -> None:
     """Child process: a zenoh peer that receives every batch and does only what ``mode`` says."""
+    from servoid.edge.process import die_with_parent
+
+    die_with_parent()
     import zenoh
 
     from servoid.core.wire import peek

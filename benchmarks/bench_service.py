@@ -67,6 +67,7 @@ import zenoh
 from servoid.core.wire import (ENCODING, MAGIC, MODEL_KEYS, STATUS_KEYS, VERSION, SampleBatch, model_key, samples_key,
                                status_key)
 from servoid.edge.bus import make_config
+from servoid.edge.process import die_with_parent
 from servoid.service.pipeline import DEFERRED, JUDGING
 from servoid.sim import simulate_closed_loop
 from servoid.sim.plants.fleet import fleet_plants
@@ -227,7 +228,7 @@ def start_service(args, endpoint: str, workdir: Path) -> subprocess.Popen:
     out = open(workdir / "serve.out", "w")
     cpus = {args.service_cpu} if not workers else _cpus(getattr(args, "service_cpus", "0,1"))
     proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env,
-                            preexec_fn=lambda: os.sched_setaffinity(0, cpus))
+                            preexec_fn=lambda: (os.sched_setaffinity(0, cpus), die_with_parent()))
     deadline = time.monotonic() + 90
     while "servoid serve: ready" not in (workdir / "serve.out").read_text():
         if proc.poll() is not None or time.monotonic() > deadline:
@@ -238,6 +239,7 @@ def start_service(args, endpoint: str, workdir: Path) -> subprocess.Popen:
 
 def receive(endpoint: str, out_path: str, ready, stop) -> None:
     """Child process: stamp model puts on arrival (CLOCK_MONOTONIC, shared with the publishers), keep statuses."""
+    die_with_parent()  # a benchmark stopped by a signal leaves no receiver behind
     models: list[tuple[int, str, bytes]] = []
     statuses: dict[str, dict] = {}
     with zenoh.open(make_config(mode="client", connect=[endpoint])) as session:
@@ -303,6 +305,7 @@ def fleet_blocks(data: list[np.ndarray], batch: int) -> list[list[bytes]]:
 def publish(endpoint: str, names: list, indices: list[int], blocks: list[list[bytes]], args_d: dict, start: float,
             offset_us: list[int], cpus: set[int], out_path: str, ready) -> None:
     """Child process: play the drivers of streams ``indices`` in real time; write put times and lag."""
+    die_with_parent()
     os.sched_setaffinity(0, cpus)
     rate, n_all = args_d["rate"], len(names)
     batch = int(round(rate * args_d["batch_ms"] / 1000))
