@@ -401,7 +401,10 @@ def _identify(snapshot: Snapshot, options: IdentifyOptions, trust: TrustConfig, 
     except (ServoIdError, np.linalg.LinAlgError) as exc:
         return Model.failed("error", f"identification failed: {exc}", ts=window.ts, n_u=window.layout.n_u,
                             n_y=window.layout.n_y, method="corr")
-    return model.with_json_parts()  # in the judge process: off the worker's path (docs/resources.md, "Hand-overs")
+    try:  # in the judge process: off the worker's path (docs/resources.md, "Hand-overs")
+        return model.with_json_parts()
+    except ValueError:  # a part strict JSON cannot hold: the publish says so, as without this
+        return model
 
 
 @dataclass(frozen=True, slots=True, eq=False)
