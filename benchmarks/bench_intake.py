@@ -14,10 +14,14 @@ zenoh peer on ``--service-cpu`` listening on 127.0.0.1 (scouting off) that does,
 * ``channel``: the same work, the samples taken from zenoh's FIFO channel by the worker
   (``zenoh.handlers.FifoChannel``, ``try_recv``) instead of handed over by a callback.
 
+``--via-hub``: the peer is instead a client of a zenoh router (its own process, on ``--hub-cpu``) to which the
+drivers connect, as a shard of ``servoid serve --workers N`` receives through its hub.
+
 Reported per level: batches received of those put, the peer's CPU (% of one core) and per batch, and
 what is left of the core for everything else, per stream and second.
 
     python benchmarks/bench_intake.py --streams 112,250,500 --duration 30
+    python benchmarks/bench_intake.py --streams 112,250 --duration 20 --via-hub
 """
 
 from __future__ import annotations
@@ -40,7 +44,22 @@ from bench_service import (add_driver_arguments, cpu_seconds, fleet_blocks, flee
 MODES = ("count", "intake", "channel")
 
 
-def floor_peer(endpoint: str, mode: str, cpu: int, out_path: str, ready, stop) -> None:
+def hub(endpoint: str, cpu: int, ready, stop) -> None:
+    """Child process (``--via-hub``): a zenoh router the drivers and the peer connect to, as ``servoid serve
+    --workers N``'s hub is to its shards."""
+    import zenoh
+
+    from servoid.edge.bus import make_config
+    from servoid.edge.process import die_with_parent
+
+    die_with_parent()
+    os.sched_setaffinity(0, {cpu})
+    with zenoh.open(make_config(mode="router", listen=[endpoint])):
+        ready.set()
+        stop.wait()
+
+
+def floor_peer(endpoint: str, mode: str, cpu: int, out_path: str, ready, stop, client: bool = False) -> None:
     """Child process: a zenoh peer that receives every batch and does only what ``mode`` says."""
     from servoid.edge.process import die_with_parent
 
@@ -86,7 +105,8 @@ def floor_peer(endpoint: str, mode: str, cpu: int, out_path: str, ready, stop) -
             received[0] += 1
             read(str(sample.key_expr), sample.payload.to_bytes())
 
-    with zenoh.open(make_config(mode="peer", listen=[endpoint])) as session:
+    config = make_config(mode="client", connect=[endpoint]) if client else make_config(mode="peer", listen=[endpoint])
+    with zenoh.open(config) as session:
         handler = {"count": on_count, "intake": on_intake, "channel": zenoh.handlers.FifoChannel(1 << 16)}[mode]
         sub = session.declare_subscriber("servoid/*/*/samples", handler)
         thread = threading.Thread(target=channel_worker if mode == "channel" else worker, daemon=True)
@@ -110,7 +130,14 @@ def run_level(n: int, mode: str, args, blocks) -> dict:
     with tempfile.TemporaryDirectory(prefix="bench-intake-") as tmp:
         endpoint = f"tcp/127.0.0.1:{free_port()}"
         ready, stop = ctx.Event(), ctx.Event()
-        peer = ctx.Process(target=floor_peer, args=(endpoint, mode, args.service_cpu, f"{tmp}/peer.json", ready, stop))
+        router = None
+        if args.via_hub:
+            hub_ready = ctx.Event()
+            router = ctx.Process(target=hub, args=(endpoint, args.hub_cpu, hub_ready, stop))
+            router.start()
+            hub_ready.wait(60)
+        peer = ctx.Process(target=floor_peer, args=(endpoint, mode, args.service_cpu, f"{tmp}/peer.json", ready, stop,
+                                                    args.via_hub))
         peer.start()
         ready.wait(60)
         start = time.monotonic() + 5.0 + n / 200
@@ -124,6 +151,8 @@ def run_level(n: int, mode: str, args, blocks) -> dict:
         cpu = cpu_seconds(peer.pid) - cpu0
         stop.set()
         peer.join(60)
+        if router is not None:
+            router.join(10)
         got = json.loads(Path(f"{tmp}/peer.json").read_text())
         pubs = [json.loads(Path(f"{tmp}/pub{p}.json").read_text()) for p in range(args.publishers)]
     put = n * ticks
@@ -145,6 +174,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--modes", default=",".join(MODES), help=f"what the peer does per batch [{','.join(MODES)}]")
     p.add_argument("--duration", type=float, default=30.0, help="seconds of load per level [30]")
     p.add_argument("--service-cpu", type=int, default=0, help="CPU of the peer [0]")
+    p.add_argument("--via-hub", action="store_true", help="the peer is a client of a zenoh router the drivers "
+                   "connect to, as a shard of servoid serve --workers N is")
+    p.add_argument("--hub-cpu", type=int, default=1, help="CPU of the router with --via-hub [1]")
     add_driver_arguments(p)
     p.add_argument("--json", type=Path, help="write every figure to this file")
     p.set_defaults(update_s=1.0, burst=False, aligned=False)  # the drivers spread their puts as bench_service's do
@@ -154,7 +186,9 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--modes: choose among {', '.join(MODES)}")
     batch = int(round(args.rate * args.batch_ms / 1000))
     blocks = fleet_blocks(fleet_data(args.rate, args.duration), batch)
-    print(f"# bench_intake: peer on CPU {args.service_cpu}, {args.publishers} publisher(s) on CPU(s) "
+    print(f"# bench_intake: peer on CPU {args.service_cpu}"
+          + (f" (a client of a router on CPU {args.hub_cpu})" if args.via_hub else "")
+          + f", {args.publishers} publisher(s) on CPU(s) "
           f"{args.publisher_cpus}; {args.rate:g} Hz streams, {args.batch_ms:g} ms batches, "
           f"{args.duration:g} s per level")
     print("streams | mode | received / put | batches/s | peer CPU % | CPU/batch µs | left per stream ms/s "
