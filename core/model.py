@@ -430,12 +430,15 @@ class Model:
             parts.append(("characteristics", lambda: [c.to_dict() for c in self.characteristics]))
         return parts
 
+    def _part_texts(self) -> list[tuple[str, str]]:
+        """``(JSON key, JSON text)`` of each large part present, the text made once per part object and kept on it."""
+        return [(name, f"[{', '.join(_cached_json(c) for c in self.characteristics)}]" if name == "characteristics"
+                 else _cached_json(getattr(self, name))) for name, _ in self._large_parts()]
+
     def with_json_parts(self) -> "Model":
         """``self``, the JSON text of its large parts made now: the service's judge process does this, so that the
         worker publishing the model only writes the small ones (they travel with the model, being its fields)."""
-        for name, _ in self._large_parts():
-            for part in (self.characteristics if name == "characteristics" else (getattr(self, name),)):
-                _cached_json(part)
+        self._part_texts()
         return self
 
     def to_json(self, **context) -> str:
@@ -444,9 +447,7 @@ class Model:
         every second serialises them once per judgement (the same JSON object; only the key order
         differs)."""
         text = model_json(self._small_dict(context))
-        parts = [f"{json.dumps(name)}: " + (_cached_json(getattr(self, name)) if name != "characteristics" else
-                                            f"[{', '.join(_cached_json(c) for c in self.characteristics)}]")
-                 for name, _ in self._large_parts()]
+        parts = [f"{json.dumps(name)}: {part}" for name, part in self._part_texts()]
         return f"{text[:-1]}, {', '.join(parts)}}}" if parts else text
 
     @classmethod
