@@ -9,7 +9,7 @@ and the minimum over ``--repeats`` passes (the minimum is the least disturbed by
 service's ``--judge process``): handing the window to it (pickling ≈ 1 MB of block sums through the pool's pipe,
 in the pool's feeder thread), taking the model back and writing the model's JSON, as the service's CPU time
 (``getrusage``: all its threads) per judgement, mean and median of ``--handovers`` judgements at a reused
-structure, the judge process at niceness 10 on the same CPU.
+structure, the service's judge process (niceness 10) on the same CPU.
 
     python benchmarks/bench_judgement.py                 # ≈ 30 s
     taskset -c 1 python benchmarks/bench_judgement.py --json judgement.json
@@ -20,12 +20,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing
 import os
 import resource
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -44,34 +42,40 @@ def timed(window: WindowSums, **kwargs) -> float:
     return time.perf_counter() - start
 
 
-def _judge_process() -> None:
-    os.nice(10)  # as servoid.service.judge.JudgeProcess
+def fleet_window(spec, seed: int) -> WindowSums:
+    """A 20 s window of fleet loop ``spec`` in 20 blocks, as the service keeps it."""
+    lo, hi = lag_window(1, 1, 1)
+    signals = simulate_closed_loop(spec, int(round(20.0 / spec.truth.ts)), np.random.default_rng(seed)).signals
+    return window_sums(signals, lo, hi, blocks=20)
 
 
 def handover(count: int) -> dict:
-    """The service process's CPU per judgement handed to a judge process (module docstring)."""
+    """The service process's CPU per judgement handed to its judge process (module docstring)."""
     from servoid.core.windows import Snapshot
+    from servoid.service.judge import JudgeProcess
     from servoid.service.pipeline import PipelineConfig, _identify
 
     os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})  # the judge process inherits the one CPU
     spec = fleet_plants()[0]
-    lo, hi = lag_window(1, 1, 1)
-    window = window_sums(simulate_closed_loop(spec, int(round(20.0 / spec.truth.ts)), np.random.default_rng(1)).signals,
-                         lo, hi, blocks=20)
+    window = fleet_window(spec, 1)
     whole = window.correlations()  # as a tracked update leaves the window
     snap = Snapshot(window, None, 0, 20_000_000, whole.samples, whole.segments, float(whole.samples))
     config = PipelineConfig(window_s=20.0, update_s=1.0)
     options = config.options("v000", "a0")
-    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"), initializer=_judge_process) as pool:
-        structure = pool.submit(_identify, snap, options, config.trust, None).result().structure
+    judge = JudgeProcess()  # the service's own: spawned, niced, the fit kernels loaded first
+    judge.start()
+    try:
+        structure = judge.submit(_identify, snap, options, config.trust, None).result().structure
         for _ in range(5):
-            pool.submit(_identify, snap, options, config.trust, structure).result().to_json()
+            judge.submit(_identify, snap, options, config.trust, structure).result().to_json()
         cpu = []
         for _ in range(count):
             before = resource.getrusage(resource.RUSAGE_SELF)
-            pool.submit(_identify, snap, options, config.trust, structure).result().to_json(service="bench")
+            judge.submit(_identify, snap, options, config.trust, structure).result().to_json(service="bench")
             after = resource.getrusage(resource.RUSAGE_SELF)
             cpu.append(after.ru_utime - before.ru_utime + after.ru_stime - before.ru_stime)
+    finally:
+        judge.shutdown()
     out = {"loop": spec.name, "handovers": count, "mean_ms": 1e3 * float(np.mean(cpu)),
            "median_ms": 1e3 * float(np.median(cpu))}
     print(f"service CPU per judgement ({spec.name}, reused structure, {count} judgements): "
@@ -92,13 +96,10 @@ def main(argv: list[str] | None = None) -> int:
         if args.json:
             args.json.write_text(json.dumps({"args": vars(args) | {"json": str(args.json)}, "handover": out}, indent=1))
         return 0
-    lo, hi = lag_window(1, 1, 1)
     out = {}
     print("loop | close structures | reused: median (min) ms | search: median (min) ms")
     for spec in fleet_plants():
-        windows = [window_sums(simulate_closed_loop(spec, int(round(20.0 / spec.truth.ts)),
-                                                    np.random.default_rng(seed)).signals, lo, hi, blocks=20)
-                   for seed in range(1, args.windows + 2)]
+        windows = [fleet_window(spec, seed) for seed in range(1, args.windows + 2)]
         structure = identify_window(windows[0]).structure
         reused = [timed(w, structure=structure) for _ in range(args.repeats) for w in windows[1:]]
         searched = [timed(w) for w in windows[1:4]]
