@@ -81,7 +81,9 @@ class Band:
     upper bounds at ``freq_hz`` (log-spaced up to Nyquist); ``poles_std (n, 2)`` — standard
     deviations of the real and imaginary parts of each pole, in the order of :meth:`Model.poles`;
     ``width_db`` / ``width_deg`` — median half-widths over the frequencies where the model's gain is
-    within 40 dB of its peak; ``replicates`` — block replicates behind the band.
+    within 40 dB of its peak; ``replicates`` — block replicates behind the band; ``relative_se`` — the
+    jackknife standard error of the whole response relative to its size, in the norm the frequency-response
+    error is measured in (docs/trust.md §4, "The response as a whole"; NaN: a band from before it was measured).
     """
 
     level: float
@@ -97,6 +99,7 @@ class Band:
     width_db: float
     width_deg: float
     replicates: int
+    relative_se: float = math.nan
     _json: str | None = field(default=None, init=False, repr=False, compare=False)  # Model.to_json's cache
 
     def __post_init__(self) -> None:
@@ -109,8 +112,9 @@ class Band:
         for name in ("freq_hz", "mag_db", "mag_db_lo", "mag_db_hi", "phase_deg", "phase_deg_lo", "phase_deg_hi",
                      "poles_std"):
             out[name] = np.round(getattr(self, name), 6).tolist()
+        # NaN (no frequency judged, or a band from before relative_se): strict JSON has no NaN
         out.update(width_db=_finite_or_none(self.width_db), width_deg=_finite_or_none(self.width_deg),
-                   replicates=self.replicates)  # NaN when no frequency was judged: strict JSON has no NaN
+                   replicates=self.replicates, relative_se=_finite_or_none(self.relative_se))
         return out
 
     @classmethod
@@ -120,7 +124,7 @@ class Band:
         poles_std = np.array(obj.get("poles_std") or [], dtype=float).reshape(-1, 2)
         return cls(float(obj["level"]), str(obj.get("method", "")), **arrays, poles_std=poles_std,
                    width_db=_float_or_nan(obj.get("width_db")), width_deg=_float_or_nan(obj.get("width_deg")),
-                   replicates=int(obj.get("replicates", 0)))
+                   replicates=int(obj.get("replicates", 0)), relative_se=_float_or_nan(obj.get("relative_se")))
 
 
 def _finite_or_none(x: float) -> float | None:

@@ -18,8 +18,9 @@
 5. **Band.** The same fit on each delete-one-group replicate; the jackknife spread of magnitude
    [dB] and phase [deg] on a log frequency grid, widened to a *simultaneous* 95 % band (it covers the
    whole response at once, not frequency by frequency); pole spreads by matching replicate poles.
-   Too wide (median half-width > 6 dB or 45° where the gain is within 40 dB of its peak) is
-   ``uncertain``.
+   Too wide (median half-width > 6 dB or 45° where the gain is within 40 dB of its peak), or the
+   response as a whole too uncertain (jackknife standard error > 30 % of its size in the error norm),
+   is ``uncertain``.
 6. **Fit.** ``holdout_fit_pct`` = ``100 (1 − √(Σ‖e‖² / Σ‖R_yr‖²))`` over the held-out folds at the
    chosen structure; ``correlation_fit_pct`` is the in-sample residual (kept for compatibility).
 """
@@ -37,6 +38,7 @@ from servoid.core.correlation import Correlations
 from servoid.core.errors import DataShapeError
 from servoid.core.judge import (Finding, excitation_rank, feedback, feedback_lag_window, lag_support, not_exciting,
                     output_reach, short_segments, MIN_LAG_SUPPORT)
+from servoid.core.lti import frequency_grid
 from servoid.core.model import Band, Candidate, Model, Physical, Structure
 from servoid.core.physical import AUTO_TEMPLATES, characteristics, check_template, choose_template, estimate_physical
 from servoid.core.resample import Resampling, group_blocks, jackknife, simultaneous_multiplier
@@ -57,6 +59,8 @@ class TrustConfig:
     horizons : candidate horizons when none is fixed; max_order : highest order tried;
     folds : held-out folds; min_groups / max_groups : groups of blocks for the resampling;
     level : band level; max_width_db / max_width_deg : widest usable band (median half-width);
+    max_relative_se : largest usable standard error of the whole response relative to its size (the norm
+        frequency-response errors are measured in: docs/trust.md §4);
     min_holdout_fit_pct : a model predicting held-out correlations worse than this is ``uncertain`` (0: no
         better than predicting zero; held-out blocks carry their own noise, so even the true model
         scores well below 100 % on short records);
@@ -73,6 +77,7 @@ class TrustConfig:
     level: float = 0.95
     max_width_db: float = 6.0
     max_width_deg: float = 45.0
+    max_relative_se: float = 0.3
     min_holdout_fit_pct: float = 0.0
     check_feedback: bool = True
     frequencies: int = 60
@@ -387,13 +392,26 @@ def _judged(freqs: np.ndarray, mag_db: np.ndarray, f_low_hz: float) -> np.ndarra
     return (mag_db >= np.nanmax(mag_db, axis=0, keepdims=True) - 40.0) & (freqs >= f_low_hz)[:, None, None]
 
 
+def _relative_se(freqs: np.ndarray, g0: np.ndarray, replicates: np.ndarray, ts: float) -> float:
+    """The jackknife standard error of the response ``g0 (F, n_y, n_u)`` over its size, in the norm of
+    :func:`servoid.core.lti.frequency_response_error` (docs/trust.md §4, "The response as a whole"): on the
+    band's log grid each frequency weighs its spacing (``∝ f``), from the error grid's first frequency
+    (Nyquist/200) up, so that the sums approximate the error grid's."""
+    spacing = np.where(freqs >= frequency_grid(ts)[0] * (1 - 1e-9), freqs, 0.0)[:, None, None]
+    with np.errstate(all="ignore"):
+        variance = jackknife(replicates.real)[1] ** 2 + jackknife(replicates.imag)[1] ** 2
+        out = float(np.sqrt(np.sum(spacing * variance) / np.sum(spacing * np.abs(g0) ** 2)))
+    return out if math.isfinite(out) else float("inf")
+
+
 def band(res: Resampling, fit: Fit, horizon: int, estimate_d: bool, ts: float,
          config: TrustConfig = DEFAULT_TRUST, alternatives=(), fits: Fit | None = None) -> tuple[Band | None, int]:
     """The simultaneous band of ``fit`` (a stack of one) from delete-one-group refits (step 5; ``fits``, or
     computed here), widened to contain the responses of the ``alternatives`` (structures the held-out data
     could not tell apart from the chosen one); also how many refits failed."""
     freqs = frequency_grid_log(ts, config.frequencies)
-    mag0, ph0 = _mag_phase(_response(fit, ts, freqs)[0])
+    g0 = _response(fit, ts, freqs)[0]
+    mag0, ph0 = _mag_phase(g0)
     p0 = _poles(fit.a[0])
     if fits is None:
         fits = replicate_fits(res, horizon, fit.order, estimate_d)
@@ -405,6 +423,7 @@ def band(res: Resampling, fit: Fit, horizon: int, estimate_d: bool, ts: float,
         return None, failed
     g = _response(fits, ts, freqs)[keep]
     mag, ph = _mag_phase(g)
+    relative_se = _relative_se(freqs, g0, g, ts)
     d_mag, sd_mag = jackknife(mag - mag0)
     d_ph, sd_ph = jackknife(_wrap(ph - ph0))
     count = len(keep)
@@ -441,7 +460,7 @@ def band(res: Resampling, fit: Fit, horizon: int, estimate_d: bool, ts: float,
     if alternatives:
         method += f", spanning {len(alternatives)} equally good structure(s)"
     out = Band(config.level, method, freqs, mag0, lo_m, hi_m, ph0, ph0 + lo_p, ph0 + hi_p,
-               np.stack([sd_re, sd_im], axis=1), width_db, width_deg, count)
+               np.stack([sd_re, sd_im], axis=1), width_db, width_deg, count, relative_se)
     return out, failed
 
 
@@ -661,6 +680,12 @@ def _verdict(model: Model, finding: Finding | None, unc: Band | None, failed: in
                               f"(median where the gain is within 40 dB of its peak; usable: <= {config.max_width_db:g} "
                               f"dB and {config.max_width_deg:g}°): too little data or excitation for order {n}; "
                               f"record longer, excite more, or fix a lower --order")
+    if not unc.relative_se <= config.max_relative_se:
+        return model.rejected("uncertain", f"the response as a whole is known to ±{100 * unc.relative_se:.0f} % "
+                              f"(standard error over its size, weighted as its error is measured; usable: <= "
+                              f"{100 * config.max_relative_se:g} %): the data do not pin down where the gain is "
+                              f"largest (for an integrating loop, the lowest frequencies); excite lower "
+                              f"frequencies (a slower square wave or a chirp) or record longer")
     if not holdout > config.min_holdout_fit_pct:
         return model.rejected("uncertain", f"the model predicts held-out data to {holdout:.0f} % (needs > "
                               f"{config.min_holdout_fit_pct:g} %): the data are not consistent with one linear model "

@@ -21,10 +21,17 @@ Rules
   when that judgement is not ``ok`` either), and at the latest every ``structure_every`` updates; in
   between the structure is reused (``structure.selection`` ``reused``). Searches take a token of the
   service's :class:`SearchBudget` (``searches_per_s``): a search due beyond it waits, and a stream
-  that has no structure yet says so (``uncertain``, :data:`DEFERRED`).
+  that has no structure yet says so (``uncertain``, :data:`DEFERRED`). A searched structure whose own
+  window it does not predict (held-out fit at or below ``TrustConfig.min_holdout_fit_pct``) is not
+  reused: the stream keeps the structure it had, and the next judgement searches again.
 * **Marginal models**: a judgement whose band is wider than half the usable width is never ``ok`` in
   the service (``uncertain``, :data:`MARGINAL`). It is never tracked, so the stream is judged at every
   update.
+* **Unsettled verdicts** (:func:`is_unsettled`): ``uncertain`` because the response as a whole is not
+  pinned down (``uncertainty.relative_se``, docs/trust.md §4) — a verdict the next window may change. It
+  is never carried (the stream is judged at every update, as a marginal one) and schedules no search; a
+  search at once after one at a reused structure is a *spare* search, never taken while a stream waits
+  for its first structure.
 * **Stale structures**: a reused structure is also scored on each judged window over the lags its search
   scored it on; held-out error there over :data:`STALE_RATIO` times its error at the search
   (``info.score_ratio``, counter ``stale_structures``) makes the structure stale, and the model is not
@@ -340,6 +347,14 @@ MARGINAL_UNSEARCHED = MARGINAL + (" — a search of this window's horizon and or
                                   "budget (--searches-per-s)")
 
 
+def is_unsettled(model: Model, trust: TrustConfig) -> bool:
+    """Whether ``model`` is ``uncertain`` because its response as a whole is not pinned down (its band's
+    ``relative_se``; docs/trust.md §4): like a marginal band, a verdict the next window may change, so it is
+    judged again at the next update instead of being carried (docs/trust.md §8 has the measurements)."""
+    u = model.uncertainty
+    return model.status == "uncertain" and u is not None and not u.relative_se <= trust.max_relative_se
+
+
 def is_marginal(model: Model, trust: TrustConfig) -> bool:
     """Whether ``model``'s band is wider than :data:`MARGINAL_FRACTION` of the usable width (or it has none)."""
     u = model.uncertainty
@@ -369,6 +384,7 @@ class SearchBudget:
     def __init__(self, rate: float | None, burst: float):
         self.rate, self.burst = rate, burst
         self.tokens, self.last = burst, None
+        self.waiting: set[tuple[str, str]] = set()  # streams without a structure whose first search waits
 
     def available(self, now: float) -> bool:
         """A search could start now (nothing taken)."""
@@ -379,8 +395,9 @@ class SearchBudget:
         self.last = now
         return self.tokens >= 1.0
 
-    def take(self, now: float) -> bool:
-        if not self.available(now):
+    def take(self, now: float, *, spare: bool = False) -> bool:
+        """Take a search; a ``spare`` one (that only may help) never while a stream waits for its first."""
+        if spare and self.waiting or not self.available(now):
             return False
         if self.rate is not None:
             self.tokens -= 1.0
@@ -760,6 +777,7 @@ class _Stream:
         self.scheduler.want((self.vehicle, self.actuator), 0 if self.changed else 1 if scheduled else 2,
                             self.structure is not None)
         if self.latest is None and self.structure is None and not self.budget.available(now):
+            self.budget.waiting.add((self.vehicle, self.actuator))
             self.counters.searches_deferred += 1
             return Model.failed("uncertain", DEFERRED, ts=snap.window.ts, n_u=self.shape[1], n_y=self.shape[2],
                                 method="corr", info={"samples": snap.samples, "segments": snap.segments,
@@ -820,6 +838,8 @@ class _Stream:
                  and self.judged is not None and self.judged.model.ok)
         searching = (due or spare) and self.budget.take(now)
         c.spare_searches += spare and searching
+        if self.structure is None:
+            (self.budget.waiting.discard if searching else self.budget.waiting.add)((self.vehicle, self.actuator))
         if due and not searching:
             c.searches_deferred += 1
             if self.structure is None:
@@ -852,7 +872,8 @@ class _Stream:
                 model = Model.failed("error", f"the judgement failed: {type(exc).__name__}: {exc}",
                                      ts=job.snap.window.ts, n_u=self.shape[1], n_y=self.shape[2], method="corr")
             self.counters.stale_structures += not job.searching and model.ok and is_stale(model)
-            if not job.searching and self._search_may_help(model) and self.budget.take(now):
+            spare = is_unsettled(model, self.config.trust)
+            if not job.searching and self._search_may_help(model) and self.budget.take(now, spare=spare):
                 self.counters.searches_at_once += 1
                 self._start(replace(job, searching=True))  # at a reused structure: search this window now
                 continue
@@ -879,13 +900,15 @@ class _Stream:
             c.structure_searches += 1
             self.searched_full = job.full
             self.since_search, self.search_due = 0, False
-            if model.structure is not None and model.structure.selection == "holdout":
+            predicts = model.fit.get("holdout_fit_pct", math.nan) > cfg.trust.min_holdout_fit_pct
+            if model.structure is not None and model.structure.selection == "holdout" and predicts:
                 self.structure = Structure(model.structure.horizon, model.structure.order, "holdout",
                                            model.structure.candidates,
                                            f"{model.structure.reason} (searched at block {job.block})")
         else:
             self.since_search += 1
-            if not model.ok and (job.last_status == "ok" or model.structure is not None):
+            retry = not model.ok and (job.last_status == "ok" or model.structure is not None)
+            if retry and not is_unsettled(model, cfg.trust):  # an unsettled one: a spare search at once only
                 self.search_due = True  # no longer ok, or not ok at this structure: search at the next judgement
         self.since_judged = 0
         stale = model.ok and not searching and is_stale(model)  # the search it wants waits for the budget
@@ -908,8 +931,8 @@ class _Stream:
         baseline = predictor.error(snap.point or snap.window.correlations()) if predictor else math.nan
         structure = None if model.structure is None else replace(model.structure, selection="tracked")
         self.latest = _Judged(job.block, model, structure, baseline, predictor)
-        self.judged = (self.latest if model.structure is not None and confirmed and not (marginal or stale)
-                       else None)
+        unsettled = marginal or stale or is_unsettled(model, cfg.trust)
+        self.judged = self.latest if model.structure is not None and confirmed and not unsettled else None
 
     def _last_verdict(self, snap: Snapshot, block: int) -> Model:
         """The last verdict for the window ending with ``block`` while a judgement is queued or runs: an ok
@@ -1000,6 +1023,7 @@ class Pipeline:
         if stream is not None and not stream.accepts(batch):
             self.stream_resets += 1  # channels or rate changed: a different stream under the same name
             del self._streams[key], self._budgets[key]
+            self.search_budget.waiting.discard(key)
             stream = None
         if stream is None:
             stream, refused = self._admit(key, batch)

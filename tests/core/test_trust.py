@@ -13,7 +13,9 @@ import numpy as np
 import pytest
 
 from servoid.core import DataShapeError, Signals, frequency_response_error, identify
-from servoid.core.trust import band_coverage
+from servoid.core.model import Band
+from servoid.core.sliding import window_sums
+from servoid.core.trust import band_coverage, identify_window, lag_window
 from servoid.sim import plant, simulate_closed_loop
 from servoid.sim.plants.excitation import log_chirp, square_wave
 from servoid.sim.plants.flight import quad_roll_rate
@@ -115,6 +117,26 @@ def test_well_excited_unseen_loops_are_ok_and_within_their_band():
         assert m.ok, (name, m.message)
         assert frequency_response_error(m, spec.truth) < 0.2, name  # measured 0.13 / 0.01
         assert band_coverage(m.uncertainty, spec.truth) >= 0.9, name
+
+
+@pytest.mark.parametrize("seed", [7301, 7306])
+def test_an_integrating_loop_its_data_do_not_pin_down_at_low_frequency_is_uncertain(seed):
+    """The quadrotor rate axis (an integrator behind a motor lag) under filtered-noise excitation, 20 s: the
+    fit puts the integrator at ≈ 0.99 and is off below 2 Hz, where the response is largest; its median band
+    width (from 7 Hz up, where the lag window spans a period) looks fine. The response's standard error as a
+    whole says it is not pinned down (docs/trust.md §4, "The response as a whole"; measured 0.58 and 0.60:
+    before, both were ``ok`` at FR errors 0.39 and 0.60). The same axis under a square wave is ``ok``."""
+    spec = plant("quad-roll-rate")
+    sig = simulate_closed_loop(spec, 5000, np.random.default_rng(seed)).signals
+    m = identify_window(window_sums(sig, *lag_window(1, 1, 1), blocks=20))
+    assert m.status == "uncertain" and "response as a whole" in m.message, m.message
+    assert m.uncertainty.relative_se > 0.3 and m.uncertainty.width_db < 6.0, m.uncertainty.relative_se
+    assert frequency_response_error(m.with_(status="ok"), spec.truth) > 0.3  # the rejection is right
+
+    good = identify_window(window_sums(case_data(spec, 5000, 12, "square").signals, *lag_window(1, 1, 1), blocks=20))
+    assert good.ok, good.message
+    assert good.uncertainty.relative_se < 0.1 and frequency_response_error(good, spec.truth) < 0.1  # 0.03, 0.05
+    assert Band.from_dict(good.uncertainty.to_dict()).relative_se == pytest.approx(good.uncertainty.relative_se)
 
 
 def test_band_coverage_is_calibrated_and_not_vacuous():

@@ -141,7 +141,7 @@ def test_the_judge_process_judges_at_a_lower_priority_and_its_models_come_back()
     try:
         assert judge.submit(os.nice, 0).result(timeout=60) == os.nice(0) + NICENESS
         pipeline = Pipeline(PipelineConfig(window_s=20.0, update_s=1.0), judge=judge)
-        batches = esc_batches(30, seed=6)
+        batches = esc_batches(30, seed=7)  # seed 6's last window: poles at |p| 1.0008, uncertain as a whole
         updates = feed(pipeline, batches)
 
         def final_in() -> bool:  # the last window's own verdict, as a consumer waits for it

@@ -460,3 +460,19 @@ def test_a_structure_that_no_longer_fits_is_searched_again_at_once():
     assert status.counters["searches_at_once"] >= 1
     assert len(ok) >= 10, len(ok)  # measured: 17 of 41
     assert all(frequency_response_error(u.model, rate.truth) < 0.3 for u in ok)
+
+
+def test_a_verdict_unsettled_by_the_whole_response_is_judged_again_at_the_next_update_not_carried():
+    """The quadrotor rate axis under filtered noise (docs/trust.md §8): some of its full windows are
+    ``uncertain`` for their ``relative_se``. Such a verdict is not carried (docs/trust.md §7, "Unsettled
+    verdicts"): each is a judgement of its own window, where other verdicts that are not ok stand for
+    ``judge_every`` updates once the window is full. Measured: 6 unsettled full windows, none carried."""
+    spec = plant("quad-roll-rate")
+    data = simulate_closed_loop(spec, 15_000, np.random.default_rng(7304)).signals  # 60 s at 250 Hz
+    updates, status = run(Pipeline(PipelineConfig(window_s=20.0, update_s=1.0)), to_batches(data, "v", "a", 50))
+    full = [u for u in updates if u.window.end - u.window.start >= 20.0 - 1e-9]
+    unsettled = [u for u in full if u.model.status == "uncertain" and "response as a whole" in u.model.message]
+    assert len(unsettled) >= 4, [u.model.message[:50] for u in full]
+    assert all(u.model.info.get("judged_at_block", u.block) == u.block for u in unsettled)
+    assert all(u.model.uncertainty.relative_se > DEFAULT_TRUST.max_relative_se for u in unsettled)
+    assert status.counters["judged"] >= 20  # measured 20: a carried verdict would have stood 20 updates
