@@ -377,6 +377,11 @@ def is_stale(model: Model) -> bool:
     return ratio is not None and ratio > STALE_RATIO
 
 
+#: A stream waiting for its first structure search that has not asked again for this long [s of host time] has gone
+#: quiet: it no longer holds back spare searches (:meth:`SearchBudget.take`).
+WAITING_S = 10.0
+
+
 class SearchBudget:
     """Structure searches the service makes at most: ``rate`` per second of host time, ``burst`` at once
     (a token bucket). A restart in front of a fleet would otherwise search every stream at once."""
@@ -384,7 +389,7 @@ class SearchBudget:
     def __init__(self, rate: float | None, burst: float):
         self.rate, self.burst = rate, burst
         self.tokens, self.last = burst, None
-        self.waiting: set[tuple[str, str]] = set()  # streams without a structure whose first search waits
+        self.waiting: dict[tuple[str, str], float] = {}  # stream without a structure → host time it last waited
 
     def available(self, now: float) -> bool:
         """A search could start now (nothing taken)."""
@@ -395,9 +400,21 @@ class SearchBudget:
         self.last = now
         return self.tokens >= 1.0
 
+    def wait(self, key: tuple[str, str], now: float) -> None:
+        """``key`` has no structure and its search waits for the budget."""
+        self.waiting[key] = now
+
+    def served(self, key: tuple[str, str]) -> None:
+        self.waiting.pop(key, None)
+
     def take(self, now: float, *, spare: bool = False) -> bool:
-        """Take a search; a ``spare`` one (that only may help) never while a stream waits for its first."""
-        if spare and self.waiting or not self.available(now):
+        """Take a search; a ``spare`` one (that only may help) never while a stream waits for its first (one
+        that has not asked again for :data:`WAITING_S` of host time has gone quiet and no longer counts)."""
+        if spare:
+            self.waiting = {k: t for k, t in self.waiting.items() if now - t <= WAITING_S}
+            if self.waiting:
+                return False
+        if not self.available(now):
             return False
         if self.rate is not None:
             self.tokens -= 1.0
@@ -777,7 +794,7 @@ class _Stream:
         self.scheduler.want((self.vehicle, self.actuator), 0 if self.changed else 1 if scheduled else 2,
                             self.structure is not None)
         if self.latest is None and self.structure is None and not self.budget.available(now):
-            self.budget.waiting.add((self.vehicle, self.actuator))
+            self.budget.wait((self.vehicle, self.actuator), now)
             self.counters.searches_deferred += 1
             return Model.failed("uncertain", DEFERRED, ts=snap.window.ts, n_u=self.shape[1], n_y=self.shape[2],
                                 method="corr", info={"samples": snap.samples, "segments": snap.segments,
@@ -838,8 +855,10 @@ class _Stream:
                  and self.judged is not None and self.judged.model.ok)
         searching = (due or spare) and self.budget.take(now)
         c.spare_searches += spare and searching
-        if self.structure is None:
-            (self.budget.waiting.discard if searching else self.budget.waiting.add)((self.vehicle, self.actuator))
+        if self.structure is None and searching:
+            self.budget.served((self.vehicle, self.actuator))
+        elif self.structure is None:
+            self.budget.wait((self.vehicle, self.actuator), now)
         if due and not searching:
             c.searches_deferred += 1
             if self.structure is None:
@@ -1023,7 +1042,7 @@ class Pipeline:
         if stream is not None and not stream.accepts(batch):
             self.stream_resets += 1  # channels or rate changed: a different stream under the same name
             del self._streams[key], self._budgets[key]
-            self.search_budget.waiting.discard(key)
+            self.search_budget.served(key)
             stream = None
         if stream is None:
             stream, refused = self._admit(key, batch)

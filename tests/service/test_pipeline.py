@@ -13,7 +13,7 @@ from servoid.core.lti import from_continuous, pole_summary
 from servoid.core.sliding import window_sums
 from servoid.core.trust import DEFAULT_TRUST, IdentifyOptions, identify_window
 from servoid.core.wire import SampleBatch
-from servoid.service.pipeline import Pipeline, PipelineConfig, is_marginal
+from servoid.service.pipeline import WAITING_S, Pipeline, PipelineConfig, SearchBudget, is_marginal
 from servoid.core.windows import sub_block_of, sub_blocks
 from servoid.sim import Controller, PlantSpec, plant, simulate_closed_loop
 from servoid.sim.plants.fleet import fleet_plants
@@ -476,3 +476,14 @@ def test_a_verdict_unsettled_by_the_whole_response_is_judged_again_at_the_next_u
     assert all(u.model.info.get("judged_at_block", u.block) == u.block for u in unsettled)
     assert all(u.model.uncertainty.relative_se > DEFAULT_TRUST.max_relative_se for u in unsettled)
     assert status.counters["judged"] >= 20  # measured 20: a carried verdict would have stood 20 updates
+
+
+def test_spare_searches_wait_for_streams_waiting_for_their_first_structure_but_not_for_quiet_ones():
+    budget = SearchBudget(rate=1.0, burst=4.0)
+    budget.wait(("uav1", "roll"), now=0.0)
+    assert not budget.take(1.0, spare=True) and budget.take(1.0)  # the waiting stream's search comes first
+    assert not budget.take(WAITING_S - 1.0, spare=True)
+    budget.served(("uav1", "roll"))
+    assert budget.take(WAITING_S - 1.0, spare=True)
+    budget.wait(("uav2", "roll"), now=20.0)  # it asks once, then goes quiet (its vehicle left)
+    assert not budget.take(21.0, spare=True) and budget.take(20.0 + WAITING_S + 1.0, spare=True)
