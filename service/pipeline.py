@@ -350,7 +350,7 @@ MARGINAL_UNSEARCHED = MARGINAL + (" — a search of this window's horizon and or
 def is_unsettled(model: Model, trust: TrustConfig) -> bool:
     """Whether ``model`` is ``uncertain`` because its response as a whole is not pinned down (its band's
     ``relative_se``; docs/trust.md §4): like a marginal band, a verdict the next window may change, so it is
-    judged again at the next update instead of being carried (docs/trust.md §8 has the measurements)."""
+    judged again at the next update instead of being carried (docs/trust.md §7 has the measurements)."""
     u = model.uncertainty
     return model.status == "uncertain" and u is not None and not u.relative_se <= trust.max_relative_se
 
