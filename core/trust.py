@@ -13,7 +13,8 @@
    the held-out fold's ``R_yr`` from its ``R_ur`` over one common lag window, with the correlation
    initial state estimated on the training sums (nothing is re-estimated on held-out data). The
    score is the held-out relative squared error; the winner is the lowest order whose score is within
-   one standard error (of the per-fold log ratio) of the best, then the best score at that order.
+   one standard error (of the per-fold log ratio) of the best, then the shortest horizon — among those
+   whose band can be judged (some frequency the lag window resolves within 40 dB of the gain's peak).
 4. **Model.** One fit at the chosen structure on the whole window.
 5. **Band.** The same fit on each delete-one-group replicate; the jackknife spread of magnitude
    [dB] and phase [deg] on a log frequency grid, widened to a *simultaneous* 95 % band (it covers the
@@ -245,6 +246,7 @@ class Selection:
     held: tuple = ()
     trains: tuple = ()
     span_scores: dict = field(default_factory=dict)  # scores over a longer lag window (cross_validate's span)
+    judgeable: frozenset | None = None  # candidates whose band can be judged (None: not known)
 
     def score(self, key) -> float:
         return float(self.errors[key].sum() / self.targets.sum())
@@ -255,7 +257,8 @@ class Selection:
 
 
 def cross_validate(res: Resampling, candidates: dict[int, list[int]], estimate_d: bool,
-                   span: int | None = None) -> Selection:
+                   span: int | None = None, ts: float | None = None,
+                   config: TrustConfig = DEFAULT_TRUST) -> Selection:
     """Held-out errors of every ``{horizon: [orders]}`` candidate over the folds (step 3), all folds of a
     candidate in one stacked fit, over the lag window of the longest candidate horizon. ``span``: a longer
     horizon whose lag window the candidates are also scored over (``Selection.span_scores``: a reused
@@ -278,7 +281,8 @@ def cross_validate(res: Resampling, candidates: dict[int, list[int]], estimate_d
     train, held = cut(f_max)
     targets = np.sum(held[1] ** 2, axis=(1, 2, 3))
     longer = cut(span) if span is not None and span > f_max else None
-    errors, span_scores = {}, {}
+    errors, span_scores, judgeable = {}, {}, set()
+    freqs = None if ts is None else frequency_grid_log(ts, config.frequencies)
     for f, orders in candidates.items():
         try:
             proj = project(trains, f, hu_singular_values=False)
@@ -287,10 +291,16 @@ def cross_validate(res: Resampling, candidates: dict[int, list[int]], estimate_d
         for n in orders:
             fit = None if proj is None else fit_order(proj, n, estimate_d)
             errors[(f, n)] = np.full(len(folds), np.inf) if fit is None else _held_out_errors(fit, train, held)
+            if fit is not None and freqs is not None and fit.valid.any():
+                first = int(np.flatnonzero(fit.valid)[0])
+                mag = _mag_phase(_response(fit, ts, freqs)[first])[0]
+                if _judged(freqs, mag, 1.0 / ((f + proj_columns(res, f)) * ts)).any():
+                    judgeable.add((f, n))
             if longer is not None:
                 err = np.inf if fit is None else _held_out_errors(fit, *longer).sum()
                 span_scores[(f, n)] = float(err / np.sum(longer[1][1] ** 2))
-    return Selection(errors, targets, train, held, tuple(trains), span_scores)
+    return Selection(errors, targets, train, held, tuple(trains), span_scores,
+                     None if freqs is None else frozenset(judgeable))
 
 
 def _as_fit(model: Model, n_r: int) -> Fit:
@@ -315,7 +325,8 @@ def holdout_fit_pct(selection: Selection, fold_models) -> float:
 
 def choose(selection: Selection) -> tuple[tuple[int, int], str, list[tuple[int, int]]]:
     """The simplest candidate whose held-out error is within one standard error of the best (per-fold log
-    ratios): the lowest order, then the shortest horizon. Also returns all the candidates within one
+    ratios): the lowest order, then the shortest horizon, among those whose band can be judged when
+    ``selection.judgeable`` says (docs/trust.md §3, "Judgeable"). Also returns all the candidates within one
     standard error (the data cannot tell them apart: the band spans them)."""
     finite = {k: v for k, v in selection.errors.items() if np.isfinite(v).all() and (v > 0).all()}
     if not finite:
@@ -328,7 +339,8 @@ def choose(selection: Selection) -> tuple[tuple[int, int], str, list[tuple[int, 
         se = ratio.std(ddof=1) / math.sqrt(len(ratio)) if len(ratio) > 1 else 0.0
         if ratio.mean() <= se:
             close.append(key)
-    pick = min(close, key=lambda k: (k[1], k[0]))
+    judged = [k for k in close if selection.judgeable is None or k in selection.judgeable]
+    pick = min(judged or close, key=lambda k: (k[1], k[0]))
     reason = (f"lowest held-out error: horizon {best[0]}, order {best[1]} (score {selection.score(best):.4g}); "
               f"horizon {pick[0]}, order {pick[1]} (score {selection.score(pick):.4g}) is the simplest of the "
               f"{len(close)} candidates within one standard error of it" if pick != best else
@@ -531,7 +543,7 @@ def _identify_window(window: WindowSums, *, order: int | str = "auto", horizon: 
                     if _covers(window, lag_window(n_r, n_u, n_y, c.horizon, config))), default=None)
         score_then = next((c.score for c in structure.candidates if (c.horizon, c.order) == (horizon, order)),
                           math.nan)
-    selection = cross_validate(res, candidates, estimate_d, span)
+    selection = cross_validate(res, candidates, estimate_d, span, ts, config)
     close: list = []
     if horizon is None or order == "auto":
         (f, n), reason, close = choose(selection)

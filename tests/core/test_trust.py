@@ -18,7 +18,7 @@ from servoid.core.sliding import window_sums
 from servoid.core.trust import band_coverage, identify_window, lag_window
 from servoid.sim import plant, simulate_closed_loop
 from servoid.sim.plants.excitation import log_chirp, square_wave
-from servoid.sim.plants.flight import quad_roll_rate
+from servoid.sim.plants.flight import flight_plant, quad_roll_rate
 from servoid.sim.plants.validation import HELD_OUT, TUNING, case_data, outer_loop
 
 SERVO = plant("servo")
@@ -137,6 +137,19 @@ def test_an_integrating_loop_its_data_do_not_pin_down_at_low_frequency_is_uncert
     assert good.ok, good.message
     assert good.uncertainty.relative_se < 0.1 and frequency_response_error(good, spec.truth) < 0.1  # 0.03, 0.05
     assert Band.from_dict(good.uncertainty.to_dict()).relative_se == pytest.approx(good.uncertainty.relative_se)
+
+
+def test_the_structure_chosen_is_one_whose_band_can_be_judged():
+    """The rate axis under PX4's square wave (docs/trust.md §3, "Judgeable"): the simplest candidate within one
+    standard error was horizon 6, whose lag window resolves only frequencies where the integrator's gain is more
+    than 40 dB below its peak — nothing to judge the band on (``±inf``, ``uncertain``, FR 0.15). The search now
+    takes the simplest close candidate whose band can be judged: horizon 11, order 3, ``ok``, FR 0.08."""
+    fp = flight_plant("quad-roll-rate")
+    blk = fp.loop(np.random.default_rng(1)).take(5000)  # 20 s at 250 Hz
+    sig = Signals(r=blk.r, u=blk.u, y=blk.y, ts=fp.spec.truth.ts)
+    m = identify_window(window_sums(sig, *lag_window(1, 1, 1), blocks=20))
+    assert m.ok and np.isfinite(m.uncertainty.width_db), m.message
+    assert frequency_response_error(m, fp.spec.truth) < 0.12
 
 
 def test_band_coverage_is_calibrated_and_not_vacuous():
