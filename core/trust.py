@@ -47,6 +47,8 @@ from servoid.core.sliding import WindowSums
 from servoid.core.subspace import (NO_DYNAMICS, Fit, Projection, check_excitation, default_columns, fit_order,
                                    no_dynamics, observability_powers, project)
 
+#: Frequencies of a band's log grid (``TrustConfig.frequencies``).
+DEFAULT_FREQUENCIES = 60
 #: Horizons tried by the automatic structure selection (about ×1.4 apart).
 HORIZONS: tuple[int, ...] = (4, 6, 8, 11, 16, 22, 32, 45)
 #: The persistent-excitation check asks for the directions of this horizon at most.
@@ -81,7 +83,7 @@ class TrustConfig:
     max_relative_se: float = 0.3
     min_holdout_fit_pct: float = 0.0
     check_feedback: bool = True
-    frequencies: int = 60
+    frequencies: int = DEFAULT_FREQUENCIES
     track_ratio: float = 4.0
 
 
@@ -246,7 +248,9 @@ class Selection:
     held: tuple = ()
     trains: tuple = ()
     span_scores: dict = field(default_factory=dict)  # scores over a longer lag window (cross_validate's span)
-    judgeable: frozenset | None = None  # candidates whose band can be judged (None: not known)
+    fold_fits: dict = field(default_factory=dict)  # (f, n) → (Fit of one fold, lowest resolved frequency [Hz])
+    ts: float | None = None  # with fold_fits: which candidates' bands can be judged (judgeable) is known
+    frequencies: int = DEFAULT_FREQUENCIES  # the band's grid (TrustConfig.frequencies)
 
     def score(self, key) -> float:
         return float(self.errors[key].sum() / self.targets.sum())
@@ -281,8 +285,7 @@ def cross_validate(res: Resampling, candidates: dict[int, list[int]], estimate_d
     train, held = cut(f_max)
     targets = np.sum(held[1] ** 2, axis=(1, 2, 3))
     longer = cut(span) if span is not None and span > f_max else None
-    errors, span_scores, judgeable = {}, {}, set()
-    freqs = None if ts is None else frequency_grid_log(ts, config.frequencies)
+    errors, span_scores, fold_fits = {}, {}, {}
     for f, orders in candidates.items():
         try:
             proj = project(trains, f, hu_singular_values=False)
@@ -291,16 +294,15 @@ def cross_validate(res: Resampling, candidates: dict[int, list[int]], estimate_d
         for n in orders:
             fit = None if proj is None else fit_order(proj, n, estimate_d)
             errors[(f, n)] = np.full(len(folds), np.inf) if fit is None else _held_out_errors(fit, train, held)
-            if fit is not None and freqs is not None and fit.valid.any():
-                first = int(np.flatnonzero(fit.valid)[0])
-                mag = _mag_phase(_response(fit, ts, freqs)[first])[0]
-                if _judged(freqs, mag, 1.0 / ((f + proj_columns(res, f)) * ts)).any():
-                    judgeable.add((f, n))
+            if fit is not None and ts is not None and fit.valid.any():
+                i = int(np.flatnonzero(fit.valid)[0])
+                one = Fit(fit.a[i:i + 1], fit.b[i:i + 1], fit.c[i:i + 1], fit.d[i:i + 1], fit.x0[i:i + 1],
+                          fit.fit_pct[i:i + 1], fit.valid[i:i + 1])
+                fold_fits[(f, n)] = (one, 1.0 / ((f + proj_columns(res, f)) * ts))
             if longer is not None:
                 err = np.inf if fit is None else _held_out_errors(fit, *longer).sum()
                 span_scores[(f, n)] = float(err / np.sum(longer[1][1] ** 2))
-    return Selection(errors, targets, train, held, tuple(trains), span_scores,
-                     None if freqs is None else frozenset(judgeable))
+    return Selection(errors, targets, train, held, tuple(trains), span_scores, fold_fits, ts, config.frequencies)
 
 
 def _as_fit(model: Model, n_r: int) -> Fit:
@@ -323,10 +325,22 @@ def holdout_fit_pct(selection: Selection, fold_models) -> float:
     return 100.0 * (1.0 - math.sqrt(s)) if np.isfinite(s) else float("-inf")
 
 
+def _judgeable(selection: Selection, key: tuple[int, int]) -> bool:
+    """Whether candidate ``key``'s band could be judged (docs/trust.md §3, "Judgeable"): some frequency its lag
+    window resolves where its gain (its first fold's fit) is within 40 dB of its peak; ``True`` when unknown."""
+    if selection.ts is None:
+        return True
+    if key not in selection.fold_fits:
+        return False
+    fit, f_low = selection.fold_fits[key]
+    freqs = frequency_grid_log(selection.ts, selection.frequencies)
+    return bool(_judged(freqs, _mag_phase(_response(fit, selection.ts, freqs)[0])[0], f_low).any())
+
+
 def choose(selection: Selection) -> tuple[tuple[int, int], str, list[tuple[int, int]]]:
     """The simplest candidate whose held-out error is within one standard error of the best (per-fold log
-    ratios): the lowest order, then the shortest horizon, among those whose band can be judged when
-    ``selection.judgeable`` says (docs/trust.md §3, "Judgeable"). Also returns all the candidates within one
+    ratios): the lowest order, then the shortest horizon, the first whose band can be judged (:func:`_judgeable`;
+    docs/trust.md §3, "Judgeable") or, if none can, the simplest. Also returns all the candidates within one
     standard error (the data cannot tell them apart: the band spans them)."""
     finite = {k: v for k, v in selection.errors.items() if np.isfinite(v).all() and (v > 0).all()}
     if not finite:
@@ -339,8 +353,8 @@ def choose(selection: Selection) -> tuple[tuple[int, int], str, list[tuple[int, 
         se = ratio.std(ddof=1) / math.sqrt(len(ratio)) if len(ratio) > 1 else 0.0
         if ratio.mean() <= se:
             close.append(key)
-    judged = [k for k in close if selection.judgeable is None or k in selection.judgeable]
-    pick = min(judged or close, key=lambda k: (k[1], k[0]))
+    simplest_first = sorted(close, key=lambda k: (k[1], k[0]))
+    pick = next((k for k in simplest_first if _judgeable(selection, k)), simplest_first[0])
     reason = (f"lowest held-out error: horizon {best[0]}, order {best[1]} (score {selection.score(best):.4g}); "
               f"horizon {pick[0]}, order {pick[1]} (score {selection.score(pick):.4g}) is the simplest of the "
               f"{len(close)} candidates within one standard error of it" if pick != best else
