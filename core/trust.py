@@ -47,8 +47,6 @@ from servoid.core.sliding import WindowSums
 from servoid.core.subspace import (NO_DYNAMICS, Fit, Projection, check_excitation, default_columns, fit_order,
                                    no_dynamics, observability_powers, project)
 
-#: Frequencies of a band's log grid (``TrustConfig.frequencies``).
-DEFAULT_FREQUENCIES = 60
 #: Horizons tried by the automatic structure selection (about ×1.4 apart).
 HORIZONS: tuple[int, ...] = (4, 6, 8, 11, 16, 22, 32, 45)
 #: The persistent-excitation check asks for the directions of this horizon at most.
@@ -83,7 +81,7 @@ class TrustConfig:
     max_relative_se: float = 0.3
     min_holdout_fit_pct: float = 0.0
     check_feedback: bool = True
-    frequencies: int = DEFAULT_FREQUENCIES
+    frequencies: int = 60
     track_ratio: float = 4.0
 
 
@@ -248,9 +246,7 @@ class Selection:
     held: tuple = ()
     trains: tuple = ()
     span_scores: dict = field(default_factory=dict)  # scores over a longer lag window (cross_validate's span)
-    fold_fits: dict = field(default_factory=dict)  # (f, n) → (Fit of one fold, lowest resolved frequency [Hz])
-    ts: float | None = None  # with fold_fits: which candidates' bands can be judged (judgeable) is known
-    frequencies: int = DEFAULT_FREQUENCIES  # the band's grid (TrustConfig.frequencies)
+    fits: dict = field(default_factory=dict)  # (f, n) → the candidate's fit on every training fold
 
     def score(self, key) -> float:
         return float(self.errors[key].sum() / self.targets.sum())
@@ -261,8 +257,7 @@ class Selection:
 
 
 def cross_validate(res: Resampling, candidates: dict[int, list[int]], estimate_d: bool,
-                   span: int | None = None, ts: float | None = None,
-                   config: TrustConfig = DEFAULT_TRUST) -> Selection:
+                   span: int | None = None) -> Selection:
     """Held-out errors of every ``{horizon: [orders]}`` candidate over the folds (step 3), all folds of a
     candidate in one stacked fit, over the lag window of the longest candidate horizon. ``span``: a longer
     horizon whose lag window the candidates are also scored over (``Selection.span_scores``: a reused
@@ -285,7 +280,7 @@ def cross_validate(res: Resampling, candidates: dict[int, list[int]], estimate_d
     train, held = cut(f_max)
     targets = np.sum(held[1] ** 2, axis=(1, 2, 3))
     longer = cut(span) if span is not None and span > f_max else None
-    errors, span_scores, fold_fits = {}, {}, {}
+    errors, span_scores, fits = {}, {}, {}
     for f, orders in candidates.items():
         try:
             proj = project(trains, f, hu_singular_values=False)
@@ -294,15 +289,12 @@ def cross_validate(res: Resampling, candidates: dict[int, list[int]], estimate_d
         for n in orders:
             fit = None if proj is None else fit_order(proj, n, estimate_d)
             errors[(f, n)] = np.full(len(folds), np.inf) if fit is None else _held_out_errors(fit, train, held)
-            if fit is not None and ts is not None and fit.valid.any():
-                i = int(np.flatnonzero(fit.valid)[0])
-                one = Fit(fit.a[i:i + 1], fit.b[i:i + 1], fit.c[i:i + 1], fit.d[i:i + 1], fit.x0[i:i + 1],
-                          fit.fit_pct[i:i + 1], fit.valid[i:i + 1])
-                fold_fits[(f, n)] = (one, 1.0 / ((f + proj_columns(res, f)) * ts))
+            if fit is not None:
+                fits[(f, n)] = fit
             if longer is not None:
                 err = np.inf if fit is None else _held_out_errors(fit, *longer).sum()
                 span_scores[(f, n)] = float(err / np.sum(longer[1][1] ** 2))
-    return Selection(errors, targets, train, held, tuple(trains), span_scores, fold_fits, ts, config.frequencies)
+    return Selection(errors, targets, train, held, tuple(trains), span_scores, fits)
 
 
 def _as_fit(model: Model, n_r: int) -> Fit:
@@ -325,22 +317,21 @@ def holdout_fit_pct(selection: Selection, fold_models) -> float:
     return 100.0 * (1.0 - math.sqrt(s)) if np.isfinite(s) else float("-inf")
 
 
-def _judgeable(selection: Selection, key: tuple[int, int]) -> bool:
-    """Whether candidate ``key``'s band could be judged (docs/trust.md §3, "Judgeable"): some frequency its lag
-    window resolves where its gain (its first fold's fit) is within 40 dB of its peak; ``True`` when unknown."""
-    if selection.ts is None:
-        return True
-    if key not in selection.fold_fits:
+def judgeable(res: Resampling, fits: Fit | None, horizon: int, config: TrustConfig = DEFAULT_TRUST) -> bool:
+    """Whether a candidate's band could be judged (docs/trust.md §3, "Judgeable"): some frequency its lag window
+    resolves where its gain (its first valid fold's fit in ``fits``) is within 40 dB of its peak."""
+    if fits is None or not fits.valid.any():
         return False
-    fit, f_low = selection.fold_fits[key]
-    freqs = frequency_grid_log(selection.ts, selection.frequencies)
-    return bool(_judged(freqs, _mag_phase(_response(fit, selection.ts, freqs)[0])[0], f_low).any())
+    ts = res.full.ts
+    freqs = frequency_grid_log(ts, config.frequencies)
+    mag = _mag_phase(_response(fits, ts, freqs)[int(np.flatnonzero(fits.valid)[0])])[0]
+    return bool(_judged(freqs, mag, lowest_resolved_hz(res, horizon)).any())
 
 
-def choose(selection: Selection) -> tuple[tuple[int, int], str, list[tuple[int, int]]]:
+def choose(selection: Selection, can_judge=lambda key: True) -> tuple[tuple[int, int], str, list[tuple[int, int]]]:
     """The simplest candidate whose held-out error is within one standard error of the best (per-fold log
-    ratios): the lowest order, then the shortest horizon, the first whose band can be judged (:func:`_judgeable`;
-    docs/trust.md §3, "Judgeable") or, if none can, the simplest. Also returns all the candidates within one
+    ratios): the lowest order, then the shortest horizon, the first whose band ``can_judge`` (:func:`judgeable`;
+    docs/trust.md §3, "Judgeable") or, if none, the simplest. Also returns all the candidates within one
     standard error (the data cannot tell them apart: the band spans them)."""
     finite = {k: v for k, v in selection.errors.items() if np.isfinite(v).all() and (v > 0).all()}
     if not finite:
@@ -354,7 +345,7 @@ def choose(selection: Selection) -> tuple[tuple[int, int], str, list[tuple[int, 
         if ratio.mean() <= se:
             close.append(key)
     simplest_first = sorted(close, key=lambda k: (k[1], k[0]))
-    pick = next((k for k in simplest_first if _judgeable(selection, k)), simplest_first[0])
+    pick = next((k for k in simplest_first if can_judge(k)), simplest_first[0])
     reason = (f"lowest held-out error: horizon {best[0]}, order {best[1]} (score {selection.score(best):.4g}); "
               f"horizon {pick[0]}, order {pick[1]} (score {selection.score(pick):.4g}) is the simplest of the "
               f"{len(close)} candidates within one standard error of it" if pick != best else
@@ -400,6 +391,11 @@ def _poles(a: np.ndarray) -> np.ndarray:
 def proj_columns(res: Resampling, horizon: int) -> int:
     n_r, n_u, n_y = res.full.channels
     return default_columns(horizon, n_r, n_u, n_y)
+
+
+def lowest_resolved_hz(res: Resampling, horizon: int) -> float:
+    """The lowest frequency a horizon's lag window spans a period of, ``1/((horizon + columns)·ts)`` [Hz]."""
+    return 1.0 / ((horizon + proj_columns(res, horizon)) * res.full.ts)
 
 
 def replicate_fits(res: Resampling, horizon: int, order: int, estimate_d: bool) -> Fit | None:
@@ -470,7 +466,7 @@ def band(res: Resampling, fit: Fit, horizon: int, estimate_d: bool, ts: float,
         lo_p, hi_p = np.fmin(lo_p, dp), np.fmax(hi_p, dp)
     lo_p, hi_p = np.maximum(lo_p, -180.0), np.minimum(hi_p, 180.0)
     half_m, half_p = (hi_m - lo_m) / 2, (hi_p - lo_p) / 2
-    judged = _judged(freqs, mag0, 1.0 / ((horizon + proj_columns(res, horizon)) * ts))
+    judged = _judged(freqs, mag0, lowest_resolved_hz(res, horizon))
     poles = []
     for i in keep:
         pi = _poles(fits.a[i])
@@ -557,10 +553,10 @@ def _identify_window(window: WindowSums, *, order: int | str = "auto", horizon: 
                     if _covers(window, lag_window(n_r, n_u, n_y, c.horizon, config))), default=None)
         score_then = next((c.score for c in structure.candidates if (c.horizon, c.order) == (horizon, order)),
                           math.nan)
-    selection = cross_validate(res, candidates, estimate_d, span, ts, config)
+    selection = cross_validate(res, candidates, estimate_d, span)
     close: list = []
     if horizon is None or order == "auto":
-        (f, n), reason, close = choose(selection)
+        (f, n), reason, close = choose(selection, lambda k: judgeable(res, selection.fits.get(k), k[0], config))
         how = "holdout"
     else:
         f, n = int(horizon), int(order)
