@@ -281,7 +281,7 @@ class Characteristics:
 
 
 def _matrix(value, name: str, rows: int | None = None, cols: int | None = None) -> np.ndarray:
-    arr = np.array(value, dtype=np.float64)
+    arr = value if _frozen_floats(value) else np.array(value, dtype=np.float64)
     if arr.size == 0 and arr.ndim != 2:
         arr = arr.reshape(rows or 0, cols or 0)
     if arr.ndim != 2:
@@ -292,6 +292,14 @@ def _matrix(value, name: str, rows: int | None = None, cols: int | None = None) 
         raise DataShapeError(f"{name}: contains NaN or infinite values")
     arr.setflags(write=False)
     return arr
+
+
+def _frozen_floats(value) -> bool:
+    """Whether ``value`` is a float64 array nothing can change (read-only and owning its data): a model made from
+    another (``replace``: a tracked update, a verdict) keeps its arrays instead of copying them, and with them the
+    JSON text :func:`_matrix_text` made of them."""
+    return (isinstance(value, np.ndarray) and value.dtype == np.float64 and not value.flags.writeable
+            and value.base is None)
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -345,8 +353,10 @@ class Model:
         ts = as_seconds(self.ts, "ts")
         if self.status not in STATUSES:
             raise DataShapeError(f"status must be one of {STATUSES}, got {self.status!r}")
-        sv = np.array(self.singular_values, dtype=np.float64).reshape(-1)
-        sv.setflags(write=False)
+        sv = self.singular_values
+        if not (_frozen_floats(sv) and sv.ndim == 1):
+            sv = np.array(np.ravel(sv), dtype=np.float64)  # a copy owning its data: _frozen_floats
+            sv.setflags(write=False)
         for name, value in (("a", a), ("b", b), ("c", c), ("d", d), ("ts", ts), ("singular_values", sv)):
             object.__setattr__(self, name, value)
 
@@ -405,14 +415,13 @@ class Model:
             out["info"] = out.pop("info")  # after the large parts, as before them
         return out
 
-    def _small_dict(self, context: dict[str, Any]) -> dict[str, Any]:
-        poles = self.poles()
-        out: dict[str, Any] = {
-            "schema": SCHEMA, "method": self.method, "status": self.status, "order": self.order,
-            "ts": self.ts, "a": self.a.tolist(), "b": self.b.tolist(), "c": self.c.tolist(),
-            "d": self.d.tolist(), "poles": [[float(p.real), float(p.imag)] for p in poles],
-            "singular_values": self.singular_values.tolist(), "fit": dict(self.fit),
-        }
+    def _small_dict(self, context: dict[str, Any], *, matrices: bool = True) -> dict[str, Any]:
+        """The object without its large parts; ``matrices=False``: ``null`` in place of the matrices, poles and
+        singular values (:meth:`to_json` puts their cached text there)."""
+        out: dict[str, Any] = {"schema": SCHEMA, "method": self.method, "status": self.status, "order": self.order,
+                               "ts": self.ts}
+        out.update(self._matrix_dict() if matrices else dict.fromkeys(_MATRIX_KEYS))
+        out["fit"] = dict(self.fit)
         out.update({k: v for k, v in context.items() if v is not None})
         if self.message or self.status != "ok":
             out["message"] = self.message
@@ -420,6 +429,11 @@ class Model:
         if self.info:
             out["info"] = self.info
         return out
+
+    def _matrix_dict(self) -> dict[str, Any]:
+        return {"a": self.a.tolist(), "b": self.b.tolist(), "c": self.c.tolist(), "d": self.d.tolist(),
+                "poles": [[float(p.real), float(p.imag)] for p in self.poles()],
+                "singular_values": self.singular_values.tolist()}
 
     def _large_parts(self) -> list[tuple[str, Any]]:
         """``(JSON key, builder)`` of the large immutable parts present (:meth:`to_json` caches their text)."""
@@ -446,11 +460,12 @@ class Model:
         return self
 
     def to_json(self, **context) -> str:
-        """:func:`model_json` of :meth:`to_dict`, the large immutable parts (structure, band, physical)
-        serialised once per object: a tracked model carries its judgement's, so a service publishing
-        every second serialises them once per judgement (the same JSON object; only the key order
-        differs)."""
-        text = model_json(self._small_dict(context))
+        """:func:`model_json` of :meth:`to_dict`, what does not change between a judgement and the updates tracking
+        it serialised once: the large immutable parts (structure, band, physical) once per object, the matrices
+        and poles once per set of arrays (:func:`_matrix_text`: a tracked model shares its judgement's). A service
+        publishing every second so writes them once per judgement (the same JSON object as :meth:`to_dict`'s;
+        only the key order of the large parts differs)."""
+        text = model_json(self._small_dict(context, matrices=False)).replace(_MATRIX_NULLS, _matrix_text(self), 1)
         parts = [f"{json.dumps(name)}: {part}" for name, part in self._part_texts()]
         return f"{text[:-1]}, {', '.join(parts)}}}" if parts else text
 
@@ -487,6 +502,30 @@ class Model:
         except json.JSONDecodeError as exc:
             raise DataShapeError(f"model JSON does not parse: {exc}") from None
         return cls.from_dict(obj)
+
+
+_MATRIX_KEYS = ("a", "b", "c", "d", "poles", "singular_values")
+#: The placeholders as ``json.dumps`` writes them in :meth:`Model.to_json`'s small object (a quote inside a
+#: string value is escaped, so only the object's own keys match).
+_MATRIX_NULLS = ", ".join(f'"{k}": null' for k in _MATRIX_KEYS)
+#: Recent matrices' JSON text by the identity of their arrays, which the entry keeps alive (so an id is never
+#: reused while its entry exists); emptied when full: a service holds about one judgement per stream.
+_MATRIX_TEXTS: dict[int, tuple[tuple[np.ndarray, ...], str]] = {}
+_MATRIX_TEXTS_MAX = 8192
+
+
+def _matrix_text(model: Model) -> str:
+    """``"a": …, "b": …, "c": …, "d": …, "poles": …, "singular_values": …`` of ``model``, made once per set of
+    arrays."""
+    arrays = (model.a, model.b, model.c, model.d, model.singular_values)
+    hit = _MATRIX_TEXTS.get(id(model.a))
+    if hit is not None and all(x is y for x, y in zip(hit[0], arrays)):
+        return hit[1]
+    text = json.dumps(model._matrix_dict(), allow_nan=False)[1:-1]
+    if len(_MATRIX_TEXTS) >= _MATRIX_TEXTS_MAX:
+        _MATRIX_TEXTS.clear()
+    _MATRIX_TEXTS[id(model.a)] = (arrays, text)
+    return text
 
 
 def _cached_json(part: "Structure | Band | Physical | Characteristics") -> str:

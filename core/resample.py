@@ -24,6 +24,8 @@ from servoid.core.sliding import WindowSums
 
 #: Draws of the simultaneous-band simulation (seeded).
 SIMULATION_DRAWS = 2000
+#: Values of one slice of :func:`simultaneous_multiplier`'s draws (256 KiB).
+DRAW_SLICE_VALUES = 32768
 
 
 def group_blocks(samples: list[tuple[int, int]], min_samples: int, max_groups: int) -> tuple[frozenset[int], ...]:
@@ -110,5 +112,14 @@ def simultaneous_multiplier(deviations: np.ndarray, level: float, *, seed: int =
     keep = sd > 0
     if k < 3 or not keep.any():
         return float("inf")
-    draws = _draw_weights(k, seed) @ (deviations[:, keep] / sd[keep])
-    return float(np.quantile(np.max(np.abs(draws), axis=1), level))
+    z = deviations[:, keep] / sd[keep]
+    weights = _draw_weights(k, seed)
+    worst = np.empty(len(weights))
+    # In slices of draws that stay in cache: the whole (draws, M) product is megabytes, and making, taking the
+    # absolute value of and reducing it cost 3x the product itself (a judgement's band: 1.75 -> 0.5 ms, the same
+    # numbers: each draw's row is the same dot products).
+    step = max(1, DRAW_SLICE_VALUES // z.shape[1])
+    for lo in range(0, len(weights), step):
+        draws = weights[lo:lo + step] @ z
+        np.max(np.abs(draws, out=draws), axis=1, out=worst[lo:lo + step])
+    return float(np.quantile(worst, level))

@@ -297,6 +297,9 @@ class StreamCounters:
     rejected_too_many_pieces: int = 0
 
 
+_COUNTER_NAMES = tuple(f.name for f in fields(StreamCounters))
+
+
 @dataclass(frozen=True, slots=True, eq=False)
 class Runs:
     """A batch cut into runs of rows in one block, all valid or all missing, without a clock gap
@@ -981,7 +984,7 @@ class _Stream:
     # --- reporting -----------------------------------------------------------------------------
     def status(self) -> StreamStatus:
         u = self.last_update
-        counters = {f.name: getattr(self.counters, f.name) for f in fields(StreamCounters)}
+        counters = {name: getattr(self.counters, name) for name in _COUNTER_NAMES}
         return StreamStatus(
             self.vehicle, self.actuator, self.rate_hz, self.config.mode, counters,
             None if self.last_t is None else self.last_t / 1e6, self.last_batch_host,

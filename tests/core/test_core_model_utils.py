@@ -192,6 +192,27 @@ def test_json_round_trip_keeps_everything(identified):
     np.testing.assert_allclose([complex(*p) for p in obj["poles"]], m.poles(), rtol=0, atol=0)
 
 
+def test_json_of_a_model_made_from_another_reuses_only_its_own_arrays_text(identified):
+    """A tracked update is the judged model with other info: it keeps the judgement's arrays, and with them their
+    JSON text; a model with other matrices or singular values never takes that text (the object is always
+    :meth:`Model.to_dict`'s)."""
+    m = identified
+    tracked = m.with_(order_selection="tracked", info={**m.info, "samples": 123})
+    assert tracked.a is m.a and tracked.singular_values is m.singular_values  # read-only arrays are not copied
+    assert json.loads(tracked.to_json(vehicle="v")) == json.loads(json.dumps(tracked.to_dict(vehicle="v")))
+    other = m.with_(a=m.a * 0.5, singular_values=m.singular_values + 1.0)
+    assert other.a is not m.a
+    for model in (other, m.with_(singular_values=m.singular_values[::-1].copy())):
+        obj = json.loads(model.to_json())
+        assert obj == json.loads(json.dumps(model.to_dict()))
+        np.testing.assert_array_equal(np.array(obj["a"]), model.a)
+        np.testing.assert_array_equal(obj["singular_values"], model.singular_values)
+    writable = np.array(m.a)  # a caller's writable array is copied: changing it later changes no model
+    copied = m.with_(a=writable)
+    writable[0, 0] += 1.0
+    assert copied.a[0, 0] == m.a[0, 0] and json.loads(copied.to_json())["a"] == m.a.tolist()
+
+
 def test_json_round_trip_of_failed_model():
     m = Model.failed("insufficient_excitation", "r does not reach u", ts=0.005, n_u=2, n_y=2, method="corr")
     back = Model.from_json(m.to_json())
