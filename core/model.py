@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+import weakref
 from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
@@ -508,23 +509,21 @@ _MATRIX_KEYS = ("a", "b", "c", "d", "poles", "singular_values")
 #: The placeholders as ``json.dumps`` writes them in :meth:`Model.to_json`'s small object (a quote inside a
 #: string value is escaped, so only the object's own keys match).
 _MATRIX_NULLS = ", ".join(f'"{k}": null' for k in _MATRIX_KEYS)
-#: Recent matrices' JSON text by the identity of their arrays, which the entry keeps alive (so an id is never
-#: reused while its entry exists); emptied when full: a service holds about one judgement per stream.
-_MATRIX_TEXTS: dict[int, tuple[tuple[np.ndarray, ...], str]] = {}
-_MATRIX_TEXTS_MAX = 8192
+#: The JSON text of the matrices of the models alive, by the identity of their ``A``: an entry holds ``A`` weakly and
+#: goes with it (so an id in the table is always its array's); ``b``, ``c``, ``d`` and the singular values are
+#: checked too, a model may share ``A`` alone.
+_MATRIX_TEXTS: dict[int, tuple[weakref.ref, tuple[np.ndarray, ...], str]] = {}
 
 
 def _matrix_text(model: Model) -> str:
     """``"a": …, "b": …, "c": …, "d": …, "poles": …, "singular_values": …`` of ``model``, made once per set of
     arrays."""
-    arrays = (model.a, model.b, model.c, model.d, model.singular_values)
-    hit = _MATRIX_TEXTS.get(id(model.a))
-    if hit is not None and all(x is y for x, y in zip(hit[0], arrays)):
-        return hit[1]
+    key, others = id(model.a), (model.b, model.c, model.d, model.singular_values)
+    hit = _MATRIX_TEXTS.get(key)
+    if hit is not None and hit[0]() is model.a and all(x is y for x, y in zip(hit[1], others)):
+        return hit[2]
     text = json.dumps(model._matrix_dict(), allow_nan=False)[1:-1]
-    if len(_MATRIX_TEXTS) >= _MATRIX_TEXTS_MAX:
-        _MATRIX_TEXTS.clear()
-    _MATRIX_TEXTS[id(model.a)] = (arrays, text)
+    _MATRIX_TEXTS[key] = (weakref.ref(model.a, lambda _, key=key: _MATRIX_TEXTS.pop(key, None)), others, text)
     return text
 
 

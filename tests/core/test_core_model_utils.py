@@ -211,6 +211,11 @@ def test_json_of_a_model_made_from_another_reuses_only_its_own_arrays_text(ident
     copied = m.with_(a=writable)
     writable[0, 0] += 1.0
     assert copied.a[0, 0] == m.a[0, 0] and json.loads(copied.to_json())["a"] == m.a.tolist()
+    from servoid.core import model as model_module
+
+    before = len(model_module._MATRIX_TEXTS)
+    texts = [m.with_(a=m.a + k).to_json() for k in range(200)]  # 200 models made, published and dropped
+    assert len(set(texts)) == 200 and len(model_module._MATRIX_TEXTS) == before  # the table keeps none of them
 
 
 def test_json_round_trip_of_failed_model():
