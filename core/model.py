@@ -9,7 +9,7 @@ from __future__ import annotations
 import json
 import math
 import weakref
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from typing import Any, Literal
 
 import numpy as np
@@ -360,6 +360,11 @@ class Model:
             sv.setflags(write=False)
         for name, value in (("a", a), ("b", b), ("c", c), ("d", d), ("ts", ts), ("singular_values", sv)):
             object.__setattr__(self, name, value)
+
+    def __reduce__(self):
+        """Pickled (the judge process sends its models back) by its fields and made again by the constructor: the
+        arrays arrive writable, and only read-only ones are shared by the models made from it (:func:`_frozen_floats`)."""
+        return Model, tuple(getattr(self, f.name) for f in fields(Model))
 
     @classmethod
     def failed(cls, status: Status, message: str, *, ts: float, n_u: int, n_y: int, method: str,

@@ -115,9 +115,9 @@ def simultaneous_multiplier(deviations: np.ndarray, level: float, *, seed: int =
     z = deviations[:, keep] / sd[keep]
     weights = _draw_weights(k, seed)
     worst = np.empty(len(weights))
-    # In slices of draws that stay in cache: the whole (draws, M) product is megabytes, and making, taking the
-    # absolute value of and reducing it cost 3x the product itself (a judgement's band: 1.75 -> 0.5 ms, the same
-    # numbers: each draw's row is the same dot products).
+    # In slices of draws that stay in cache: the whole (draws, M) product is megabytes, and on fresh memory making,
+    # taking the absolute value of and reducing it cost up to 3x the product itself (docs/resources.md, "The model's
+    # JSON and the band's multiplier"). The same numbers: each draw's row is the same dot products.
     step = max(1, DRAW_SLICE_VALUES // z.shape[1])
     for lo in range(0, len(weights), step):
         draws = weights[lo:lo + step] @ z

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import pickle
 
 import numpy as np
 import pytest
@@ -199,6 +200,9 @@ def test_json_of_a_model_made_from_another_reuses_only_its_own_arrays_text(ident
     m = identified
     tracked = m.with_(order_selection="tracked", info={**m.info, "samples": 123})
     assert tracked.a is m.a and tracked.singular_values is m.singular_values  # read-only arrays are not copied
+    judged = pickle.loads(pickle.dumps(m))  # as the judge process sends it back: its updates share its arrays too
+    assert not judged.a.flags.writeable and judged.with_(info={}).a is judged.a
+    assert judged.to_json(vehicle="v") == m.to_json(vehicle="v")
     assert json.loads(tracked.to_json(vehicle="v")) == json.loads(json.dumps(tracked.to_dict(vehicle="v")))
     other = m.with_(a=m.a * 0.5, singular_values=m.singular_values + 1.0)
     assert other.a is not m.a
