@@ -363,7 +363,8 @@ class Model:
 
     def __reduce__(self):
         """Pickled (the judge process sends its models back) by its fields and made again by the constructor: the
-        arrays arrive writable, and only read-only ones are shared by the models made from it (:func:`_frozen_floats`)."""
+        arrays arrive writable, and only read-only ones are shared by the models made from it
+        (:func:`_frozen_floats`)."""
         return Model, tuple(getattr(self, f.name) for f in fields(Model))
 
     @classmethod
