@@ -686,6 +686,17 @@ def track(window: WindowSums, judged: Model, baseline: float, *, point: Correlat
                          "prediction_ratio": round(ratio, 3)})
 
 
+def unpinned(unc: Band, config: TrustConfig = DEFAULT_TRUST) -> bool:
+    """Whether the band's response as a whole is too uncertain to use (``relative_se`` over
+    ``config.max_relative_se``; step 5, docs/trust.md §4)."""
+    return not unc.relative_se <= config.max_relative_se
+
+
+def predicts_held_out(model: Model, config: TrustConfig = DEFAULT_TRUST) -> bool:
+    """Whether ``model`` predicts its window's held-out folds better than ``config.min_holdout_fit_pct`` (step 6)."""
+    return model.fit.get("holdout_fit_pct", math.nan) > config.min_holdout_fit_pct
+
+
 def _verdict(model: Model, finding: Finding | None, unc: Band | None, failed: int, replicates: int,
              config: TrustConfig) -> Model:
     """The model's status from the data's judgement, the band and the held-out fit (steps 2, 5, 6)."""
@@ -702,13 +713,13 @@ def _verdict(model: Model, finding: Finding | None, unc: Band | None, failed: in
                               f"(median where the gain is within 40 dB of its peak; usable: <= {config.max_width_db:g} "
                               f"dB and {config.max_width_deg:g}°): too little data or excitation for order {n}; "
                               f"record longer, excite more, or fix a lower --order")
-    if not unc.relative_se <= config.max_relative_se:
+    if unpinned(unc, config):
         return model.rejected("uncertain", f"the response as a whole is known to ±{100 * unc.relative_se:.0f} % "
                               f"(standard error over its size, weighted as its error is measured; usable: <= "
                               f"{100 * config.max_relative_se:g} %): the data do not pin down where the gain is "
                               f"largest (for an integrating loop, the lowest frequencies); excite lower "
                               f"frequencies (a slower square wave or a chirp) or record longer")
-    if not holdout > config.min_holdout_fit_pct:
+    if not predicts_held_out(model, config):
         return model.rejected("uncertain", f"the model predicts held-out data to {holdout:.0f} % (needs > "
                               f"{config.min_holdout_fit_pct:g} %): the data are not consistent with one linear model "
                               f"of this structure")

@@ -83,7 +83,8 @@ import numpy as np
 
 from servoid.core.errors import DataShapeError, ServoIdError
 from servoid.core.model import Model, Structure
-from servoid.core.trust import DEFAULT_TRUST, IdentifyOptions, Predictor, TrustConfig, identify_window, track
+from servoid.core.trust import (DEFAULT_TRUST, IdentifyOptions, Predictor, TrustConfig, identify_window,
+                               predicts_held_out, track, unpinned)
 from servoid.core.wire import BatchHeader, SampleBatch, StreamStatus
 
 from servoid.core.windows import ForgettingWindow, LagWindow, SlidingWindow, Snapshot, sub_blocks
@@ -355,7 +356,7 @@ def is_unsettled(model: Model, trust: TrustConfig) -> bool:
     ``relative_se``; docs/trust.md §4): like a marginal band, a verdict the next window may change, so it is
     judged again at the next update instead of being carried (docs/trust.md §7 has the measurements)."""
     u = model.uncertainty
-    return model.status == "uncertain" and u is not None and not u.relative_se <= trust.max_relative_se
+    return model.status == "uncertain" and u is not None and unpinned(u, trust)
 
 
 def is_marginal(model: Model, trust: TrustConfig) -> bool:
@@ -922,8 +923,8 @@ class _Stream:
             c.structure_searches += 1
             self.searched_full = job.full
             self.since_search, self.search_due = 0, False
-            predicts = model.fit.get("holdout_fit_pct", math.nan) > cfg.trust.min_holdout_fit_pct
-            if model.structure is not None and model.structure.selection == "holdout" and predicts:
+            if (model.structure is not None and model.structure.selection == "holdout"
+                    and predicts_held_out(model, cfg.trust)):
                 self.structure = Structure(model.structure.horizon, model.structure.order, "holdout",
                                            model.structure.candidates,
                                            f"{model.structure.reason} (searched at block {job.block})")
