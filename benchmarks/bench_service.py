@@ -35,6 +35,11 @@ judge's CPU (at niceness 10, it takes what the worker leaves) is also shown apar
 the rest (the worker, its zenoh threads, the hub); memory per stream = (RSS at the end − RSS before the
 first batch) / streams.
 
+Every level carries the speed of the CPUs: :func:`speed_probe` on each before and after it, and one sampler per
+CPU during it (:data:`SPEED_SAMPLER`: the share of the level each CPU ran at its fast speed). This VM's CPUs run
+the same work at one of two speeds 2× apart (docs/resources.md, "The host's two speeds"), which moves a level
+more than most changes do.
+
 ``--breakdown`` measures, in this process and without the bus, what one batch and one model cost
 the service (decode, window sums, tracked / judged / searched models, JSON) on the same fleet.
 
@@ -58,7 +63,7 @@ import sys
 import tempfile
 import time
 from collections import Counter
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -127,6 +132,9 @@ class LevelResult:
     stale_structures: int = 0
     spare_searches: int = 0
     statuses: dict = field(default_factory=dict)
+    probe_before: dict = field(default_factory=dict)  # speed_probe of every CPU before the level and after it
+    probe_after: dict = field(default_factory=dict)
+    speed_during: dict = field(default_factory=dict)  # speed_summary of every CPU during the level
 
     @property
     def no_loss(self) -> bool:
@@ -207,6 +215,81 @@ def stall_probe(cpu: int, seconds: float = 3.0) -> tuple[int, float]:
             "print(len(gaps), max(gaps, default=0.0))" % (cpu, seconds))
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
     return int(out[0]), 1e3 * float(out[1])
+
+
+def speed_probe(cpus) -> dict[str, dict[str, float]]:
+    """How fast each CPU runs right now: the best of three of a fixed pure-Python loop (10⁶ iterations) and of
+    a fixed set of small FFTs (200 × 4 × 2 048 points), pinned to it [ms]. This VM's CPUs each run at one of
+    two speeds that change within seconds and leave no steal time (docs/resources.md, "The host's two
+    speeds"): a level's figures are read with the probes before and after it."""
+    saved = os.sched_getaffinity(0)
+    signal = np.random.default_rng(0).standard_normal((4, 2048))
+
+    def loop():
+        s = 0
+        for i in range(1_000_000):
+            s += i * i
+
+    def ffts():
+        for _ in range(200):
+            np.fft.irfft(np.fft.rfft(signal, axis=-1) * 1.5, 2048, axis=-1)
+
+    def best(work):
+        times = []
+        for _ in range(3):
+            t = time.perf_counter()
+            work()
+            times.append(time.perf_counter() - t)
+        return round(1e3 * min(times), 1)
+
+    out = {}
+    try:
+        for cpu in sorted(cpus):
+            os.sched_setaffinity(0, {cpu})
+            out[str(cpu)] = {"python_ms": best(loop), "fft_ms": best(ffts)}
+    finally:
+        os.sched_setaffinity(0, saved)
+    return out
+
+
+#: A sample of the speed during a level: the CPU time of 10⁵ pure-Python iterations (≈ 3.5 ms on a fast CPU, 7 on
+#: a slow one; CPU time, not wall time, so that sharing the core with the service does not count) every 2 s,
+#: one sampler pinned to each CPU: ≈ 0.3 % of it. An idle CPU comes back slow (docs/resources.md): under load the
+#: samples read the speed the service gets.
+SPEED_SAMPLER = ("import os, sys, time\nos.sched_setaffinity(0, {int(sys.argv[1])})\n"
+                 "def loop():  # in a function, as speed_probe's: local names (module-level ones take 2x longer)\n"
+                 "    s = 0\n    for i in range(100_000):\n        s += i * i\n"
+                 "while True:\n    t = time.thread_time()\n    loop()\n"
+                 "    print(round(1e4 * (time.thread_time() - t), 2), flush=True)\n    time.sleep(2.0)\n")
+
+
+def start_speed_sampler(cpu: int) -> subprocess.Popen:
+    """:data:`SPEED_SAMPLER` on ``cpu``: one line per sample, in ms per 10⁶ iterations (as :func:`speed_probe`)."""
+    return subprocess.Popen([sys.executable, "-c", SPEED_SAMPLER, str(cpu)], stdout=subprocess.PIPE, text=True)
+
+
+def speed_samples(sampler: subprocess.Popen) -> list[float]:
+    sampler.terminate()
+    out, _ = sampler.communicate(timeout=30)
+    return [float(line) for line in out.split()]
+
+
+def speed_summary(samples: list[float], probes: list[dict], cpu: int) -> dict:
+    """The samples' median and the share of them at the CPU's fast speed (within 1.4× of the fastest probe or
+    sample seen this level on that CPU), and the samples themselves (one every 2 s)."""
+    if not samples:
+        return {}
+    fastest = min([*samples, *(p[str(cpu)]["python_ms"] for p in probes if str(cpu) in p)])
+    return {"median_ms": round(float(np.median(samples)), 1),
+            "fast_pct": round(100 * float(np.mean(np.array(samples) <= 1.4 * fastest)), 1), "samples": samples}
+
+
+def speed_text(during: dict) -> str:
+    return ", ".join(f"CPU {c} {v['median_ms']:g} ({v['fast_pct']:g})" for c, v in during.items() if v)
+
+
+def probe_text(probe: dict) -> str:
+    return ", ".join(f"CPU {c} {v['python_ms']:g}/{v['fft_ms']:g}" for c, v in probe.items())
 
 
 def _cpus(text: str) -> set[int]:
@@ -381,6 +464,8 @@ def run_level(layout: str, args, blocks) -> LevelResult:
     update_us = int(round(args.update_s * 1e6))
     check = SampleBatch.decode(payload(b"v", b"a", 7, args.rate, np.arange(batch) * step_us, blocks[0][0]))
     assert check.seq == 7 and len(check) == batch
+    probe_before = speed_probe(range(os.cpu_count()))
+    samplers, speeds = [], {}
     ctx = multiprocessing.get_context("spawn")
     with tempfile.TemporaryDirectory(prefix="bench-serve-") as tmp:
         endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -399,6 +484,7 @@ def run_level(layout: str, args, blocks) -> LevelResult:
             while time.monotonic() < start:
                 time.sleep(0.001)
             cpu0, wait0, judge0 = cpu_seconds(proc.pid), runqueue_wait_s(proc.pid), cpu_seconds(proc.pid, niced=True)
+            samplers = [(cpu, start_speed_sampler(cpu)) for cpu in range(os.cpu_count())]
             warm_at, warm_cpu = start + (args.warmup_s if args.warmup_s is not None else args.window_s + 10), None
             while any(child.is_alive() for child, _ in publishers):
                 if warm_cpu is None and time.monotonic() >= warm_at:
@@ -411,9 +497,13 @@ def run_level(layout: str, args, blocks) -> LevelResult:
             steady_worker = ((cpu_seconds(proc.pid, niced=False) - warm_cpu[2]) / (time.monotonic() - warm_cpu[1])
                              if warm_cpu else float("nan"))
             judge_cpu = cpu_seconds(proc.pid, niced=True) - judge0
+            speeds = {cpu: speed_samples(sampler) for cpu, sampler in samplers}
             time.sleep(max(2.5, 2 * args.update_s))  # last models and the periodic statuses
             rss1 = rss_kib(proc.pid)
         finally:
+            for _, sampler in samplers:
+                if sampler.poll() is None:
+                    sampler.kill()
             for child, _ in publishers:
                 if child.is_alive():
                     child.terminate()
@@ -429,11 +519,14 @@ def run_level(layout: str, args, blocks) -> LevelResult:
     put_ns = {(i, e): t for pub in pubs for i, e, t in pub["put_ns"]}
     lag_max = max(pub["lag_max"] for pub in pubs)
     pub_cpu = sum(pub["cpu_s"] for pub in pubs)
-    return summarise(layout, names, offset_us, ticks, batch, update_us, put_ns, received, elapsed, cpu,
-                     (steady, steady_worker, judge_cpu), wait, lag_max, pub_cpu, (rss0, rss1),
-                     getattr(args, "workers", 0),
-                     int(1e6 * (args.warmup_s if args.warmup_s is not None else args.window_s + 10)), step_us,
-                     args.window_s)
+    result = summarise(layout, names, offset_us, ticks, batch, update_us, put_ns, received, elapsed, cpu,
+                       (steady, steady_worker, judge_cpu), wait, lag_max, pub_cpu, (rss0, rss1),
+                       getattr(args, "workers", 0),
+                       int(1e6 * (args.warmup_s if args.warmup_s is not None else args.window_s + 10)), step_us,
+                       args.window_s)
+    probe_after = speed_probe(range(os.cpu_count()))
+    return replace(result, probe_before=probe_before, probe_after=probe_after,
+                   speed_during={str(c): speed_summary(v, [probe_before, probe_after], c) for c, v in speeds.items()})
 
 
 def summarise(layout, names, offset_us, ticks, batch, update_us, put_ns, received, elapsed, cpu, steady, wait,
@@ -599,6 +692,9 @@ def print_breakdown(out: dict, args) -> None:
             print(f"{labels.get(name, name)} | {row['count']} | {row['median_us']} | {row['mean_us']}")
     print(f"# per stream and update: {out['per_stream_update_us']} µs ({out['per_batch_us']} µs per batch): at most "
           f"{out['streams_per_core_at_100pct']} streams on one core at 100 % (before zenoh, queue and puts)")
+    if "probe_before" in out:
+        print(f"# CPU speed probe, python/fft ms: {probe_text(out['probe_before'])} before, "
+              f"{probe_text(out['probe_after'])} after (docs/resources.md, \"The host's two speeds\")")
 
 
 def add_driver_arguments(p: argparse.ArgumentParser) -> None:
@@ -638,7 +734,9 @@ def main(argv: list[str] | None = None) -> int:
                       else args.breakdown_s + args.window_s + 5)
     options = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
     if args.breakdown:
-        out = breakdown(args, data)
+        here = os.sched_getaffinity(0)
+        before = speed_probe(here)
+        out = breakdown(args, data) | {"probe_before": before, "probe_after": speed_probe(here)}
         print_breakdown(out, args)
         if args.json:
             args.json.write_text(json.dumps({"args": options, "breakdown": out}, indent=2))
@@ -650,11 +748,15 @@ def main(argv: list[str] | None = None) -> int:
     stalls, worst = stall_probe(probe_cpu)
     print(f"# before the run, a busy loop on CPU {probe_cpu} saw {stalls} scheduler stalls > 10 ms in 3 s "
           f"(longest {worst:.0f} ms): latency tails below include such stalls", flush=True)
+    print("# CPU speed probe: the best of three of 10⁶ pure-Python iterations / 200 small FFTs on each CPU, in ms "
+          "(this VM's CPUs run at one of two speeds, ≈ 2× apart: docs/resources.md, \"The host's two speeds\")",
+          flush=True)
     cols = ["layout", "streams", "models (ok %)", "lost", "drops", "p50 ms", "p95 ms", "p99 ms", "max ms",
             "service CPU % (after warm-up)", "worker CPU % (judge)", "worker CPU/stream %", "CPU/batch µs",
             "runq wait %", "pub CPU %", "pub lag ms",
             "RSS MiB", "KiB/stream", "judged/tracked/rejudged/searched", "republished (verdict delay p50/p99 ms)",
-            "judged in time % (final ok %)",
+            "judged in time % (final ok %)", "CPU speed probe ms, python/fft (before → after)",
+            "CPU speed during: median ms (% fast)",
             "result"]
     print(" | ".join(cols), flush=True)
     layouts = (args.layouts.split(",") if args.layouts else
@@ -675,7 +777,9 @@ def main(argv: list[str] | None = None) -> int:
             f"{res.rss_start_mib}→{res.rss_end_mib}", res.rss_per_stream_kib,
             f"{res.judged}/{res.tracked}/{res.rejudged_on_change}/{res.structure_searches}",
             f"{res.republished} ({res.verdict_delay_p50_ms}/{res.verdict_delay_p99_ms})",
-            f"{res.judged_in_time_pct} ({res.final_ok_pct})", verdict]), flush=True)
+            f"{res.judged_in_time_pct} ({res.final_ok_pct})",
+            f"{probe_text(res.probe_before)} → {probe_text(res.probe_after)}",
+            speed_text(res.speed_during), verdict]), flush=True)
     best = max((r.streams for r in results if r.passed), default=0)
     print(f"# sustained with no loss, p99 <= {TARGET_LATENCY_MS:g} ms and >= {TARGET_JUDGED_PCT:g} % of windows "
           f"judged within a window length: {best} streams")
