@@ -17,8 +17,9 @@ zenoh peer on ``--service-cpu`` listening on 127.0.0.1 (scouting off) that does,
 ``--via-hub``: the peer is instead a client of a zenoh router (its own process, on ``--hub-cpu``) to which the
 drivers connect, as a shard of ``servoid serve --workers N`` receives through its hub.
 
-Reported per level: batches received of those put, the peer's CPU (% of one core) and per batch, and
-what is left of the core for everything else, per stream and second.
+Reported per level: batches received of those put, the peer's CPU (% of one core) and per batch, what is
+left of the core for everything else, per stream and second, and the CPUs' speed during the level (as
+``bench_service.py`` samples it: this VM's CPUs run at one of two speeds 2× apart).
 
     python benchmarks/bench_intake.py --streams 112,250,500 --duration 30
     python benchmarks/bench_intake.py --streams 112,250 --duration 20 --via-hub
@@ -39,7 +40,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_service import (add_driver_arguments, cpu_seconds, fleet_blocks, fleet_data, fleet_names,  # noqa: E402
-                           fleet_offsets, free_port, start_publishers)
+                           fleet_offsets, free_port, speed_probe, speed_samples, speed_summary, speed_text,
+                           start_publishers, start_speed_sampler)
 
 MODES = ("count", "intake", "channel")
 
@@ -127,6 +129,7 @@ def run_level(n: int, mode: str, args, blocks) -> dict:
     offset_us = fleet_offsets(n, args)
     ticks = int(round(args.duration * 1000 / args.batch_ms))
     ctx = multiprocessing.get_context("spawn")
+    probe_before = speed_probe(range(os.cpu_count()))
     with tempfile.TemporaryDirectory(prefix="bench-intake-") as tmp:
         endpoint = f"tcp/127.0.0.1:{free_port()}"
         ready, stop = ctx.Event(), ctx.Event()
@@ -145,10 +148,12 @@ def run_level(n: int, mode: str, args, blocks) -> dict:
         while time.monotonic() < start:
             time.sleep(0.001)
         cpu0 = cpu_seconds(peer.pid)
+        samplers = [(c, start_speed_sampler(c)) for c in range(os.cpu_count())]  # the CPUs' speed (bench_service)
         for child, _ in publishers:
             child.join()
         elapsed = time.monotonic() - start
         cpu = cpu_seconds(peer.pid) - cpu0
+        speeds = {c: speed_samples(sampler) for c, sampler in samplers}
         stop.set()
         peer.join(60)
         if router is not None:
@@ -156,6 +161,8 @@ def run_level(n: int, mode: str, args, blocks) -> dict:
         got = json.loads(Path(f"{tmp}/peer.json").read_text())
         pubs = [json.loads(Path(f"{tmp}/pub{p}.json").read_text()) for p in range(args.publishers)]
     put = n * ticks
+    probes = [probe_before, speed_probe(range(os.cpu_count()))]
+    speeds = {str(c): speed_summary(v, probes, c) for c, v in speeds.items()}
     per_stream_left_ms = 1e3 * max(1.0 - cpu / elapsed, 0.0) / n
     return {"streams": n, "mode": mode, "seconds": round(elapsed, 2), "batches_put": put,
             "batches_received": got["callbacks"], "headers_read": got["headers"],
@@ -164,7 +171,8 @@ def run_level(n: int, mode: str, args, blocks) -> dict:
             "cpu_per_batch_us": round(1e6 * cpu / max(got["callbacks"], 1), 1),
             "left_per_stream_ms_per_s": round(per_stream_left_ms, 2),
             "publisher_cpu_pct": round(100 * sum(p["cpu_s"] for p in pubs) / elapsed, 1),
-            "publisher_lag_max_ms": round(1e3 * max(p["lag_max"] for p in pubs), 1)}
+            "publisher_lag_max_ms": round(1e3 * max(p["lag_max"] for p in pubs), 1), "speed_during": speeds,
+            "probe_before": probes[0], "probe_after": probes[1]}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -192,7 +200,7 @@ def main(argv: list[str] | None = None) -> int:
           f"{args.publisher_cpus}; {args.rate:g} Hz streams, {args.batch_ms:g} ms batches, "
           f"{args.duration:g} s per level")
     print("streams | mode | received / put | batches/s | peer CPU % | CPU/batch µs | left per stream ms/s "
-          "| publisher CPU % | publisher lag max ms")
+          "| publisher CPU % | publisher lag max ms | CPU speed during: median ms per 10⁶ iterations (% fast)")
     results = []
     for n in (int(s) for s in args.streams.split(",")):
         for mode in modes:
@@ -200,7 +208,8 @@ def main(argv: list[str] | None = None) -> int:
             results.append(r)
             print(f"{n} | {mode} | {r['batches_received']}/{r['batches_put']} | {r['batches_per_s']} | "
                   f"{r['peer_cpu_pct']} | {r['cpu_per_batch_us']} | {r['left_per_stream_ms_per_s']} | "
-                  f"{r['publisher_cpu_pct']} | {r['publisher_lag_max_ms']}", flush=True)
+                  f"{r['publisher_cpu_pct']} | {r['publisher_lag_max_ms']} | {speed_text(r['speed_during'])}",
+                  flush=True)
     if args.json:
         args.json.write_text(json.dumps({"args": {k: str(v) for k, v in vars(args).items()}, "results": results},
                                         indent=1))

@@ -276,7 +276,9 @@ def speed_samples(sampler: subprocess.Popen) -> list[float]:
 
 def speed_summary(samples: list[float], probes: list[dict], cpu: int) -> dict:
     """The samples' median and the share of them at the CPU's fast speed (within 1.4× of the fastest probe or
-    sample seen this level on that CPU), and the samples themselves (one every 2 s)."""
+    sample seen this level on that CPU), and the samples themselves (one every 2 s). The share is relative: a
+    level whose probes and samples were all slow reads 100 %; the median is the absolute figure (on this host
+    28–37 ms fast, 62–76 ms slow)."""
     if not samples:
         return {}
     fastest = min([*samples, *(p[str(cpu)]["python_ms"] for p in probes if str(cpu) in p)])
