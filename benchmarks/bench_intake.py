@@ -149,11 +149,13 @@ def run_level(n: int, mode: str, args, blocks) -> dict:
             time.sleep(0.001)
         cpu0 = cpu_seconds(peer.pid)
         samplers = [(c, start_speed_sampler(c)) for c in range(os.cpu_count())]  # the CPUs' speed (bench_service)
-        for child, _ in publishers:
-            child.join()
-        elapsed = time.monotonic() - start
-        cpu = cpu_seconds(peer.pid) - cpu0
-        speeds = {c: speed_samples(sampler) for c, sampler in samplers}
+        try:
+            for child, _ in publishers:
+                child.join()
+            elapsed = time.monotonic() - start
+            cpu = cpu_seconds(peer.pid) - cpu0
+        finally:
+            speeds = {c: speed_samples(sampler) for c, sampler in samplers}
         stop.set()
         peer.join(60)
         if router is not None:

@@ -256,11 +256,13 @@ def speed_probe(cpus) -> dict[str, dict[str, float]]:
 #: a slow one; CPU time, not wall time, so that sharing the core with the service does not count) every 2 s,
 #: one sampler pinned to each CPU: ≈ 0.3 % of it. An idle CPU comes back slow (docs/resources.md): under load the
 #: samples read the speed the service gets.
-SPEED_SAMPLER = ("import os, sys, time\nos.sched_setaffinity(0, {int(sys.argv[1])})\n"
+SPEED_SAMPLER = ("import os, sys, time\nos.sched_setaffinity(0, {int(sys.argv[1])})\nparent = os.getppid()\n"
                  "def loop():  # in a function, as speed_probe's: local names (module-level ones take 2x longer)\n"
                  "    s = 0\n    for i in range(100_000):\n        s += i * i\n"
-                 "while True:\n    t = time.thread_time()\n    loop()\n"
-                 "    print(round(1e4 * (time.thread_time() - t), 2), flush=True)\n    time.sleep(2.0)\n")
+                 "while os.getppid() == parent:  # a benchmark that dies leaves no sampler behind\n"
+                 "    t = time.thread_time()\n    loop()\n    try:\n"
+                 "        print(round(1e4 * (time.thread_time() - t), 2), flush=True)\n"
+                 "    except OSError:  # the benchmark has gone: nobody reads\n        break\n    time.sleep(2.0)\n")
 
 
 def start_speed_sampler(cpu: int) -> subprocess.Popen:
