@@ -135,6 +135,7 @@ class LevelResult:
     probe_before: dict = field(default_factory=dict)  # speed_probe of every CPU before the level and after it
     probe_after: dict = field(default_factory=dict)
     speed_during: dict = field(default_factory=dict)  # speed_summary of every CPU during the level
+    service_said: list = field(default_factory=list)  # the service's "judgements behind" lines and its stop line
 
     @property
     def no_loss(self) -> bool:
@@ -520,6 +521,8 @@ def run_level(layout: str, args, blocks) -> LevelResult:
                 proc.kill()
         received = json.loads(Path(f"{tmp}/received.json").read_text())
         pubs = [json.loads(Path(f"{tmp}/pub{p}.json").read_text()) for p in range(args.publishers)]
+        said = [line for line in Path(f"{tmp}/serve.out").read_text(errors="replace").splitlines()
+                if "judgements behind" in line or "stopped:" in line]
     put_ns = {(i, e): t for pub in pubs for i, e, t in pub["put_ns"]}
     lag_max = max(pub["lag_max"] for pub in pubs)
     pub_cpu = sum(pub["cpu_s"] for pub in pubs)
@@ -530,7 +533,8 @@ def run_level(layout: str, args, blocks) -> LevelResult:
                        args.window_s)
     probe_after = speed_probe(range(os.cpu_count()))
     return replace(result, probe_before=probe_before, probe_after=probe_after,
-                   speed_during={str(c): speed_summary(v, [probe_before, probe_after], c) for c, v in speeds.items()})
+                   speed_during={str(c): speed_summary(v, [probe_before, probe_after], c) for c, v in speeds.items()},
+                   service_said=said)
 
 
 def summarise(layout, names, offset_us, ticks, batch, update_us, put_ns, received, elapsed, cpu, steady, wait,

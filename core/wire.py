@@ -328,7 +328,9 @@ class StreamStatus:
     """Health of one stream as the service sees it, published on ``servoid/<vehicle>/<actuator>/status``.
 
     counters : monotonic counts (batches, samples, lost batches, gaps, models, …), flattened into the
-    JSON object; the ``last_*`` times are seconds (``*_host``: UNIX time, others: the vehicle clock).
+    JSON object; the ``last_*`` times are seconds (``*_host``: UNIX time, others: the vehicle clock);
+    judgement_age : updates between the latest model's window and the window its verdict was judged on
+    (``None`` before the first model; since the first model while none has been judged).
     """
 
     vehicle: str
@@ -343,6 +345,7 @@ class StreamStatus:
     model_status: str | None
     model_message: str
     window: Mapping[str, Any] | None
+    judgement_age: int | None = None
 
     def to_dict(self, **extra) -> dict[str, Any]:
         out = {"schema": STATUS_SCHEMA, "vehicle": self.vehicle, "actuator": self.actuator,
@@ -350,7 +353,8 @@ class StreamStatus:
                "last_sample_time": self.last_sample_time, "last_batch_host": self.last_batch_host,
                "last_update_host": self.last_update_host, "last_update_time": self.last_update_time,
                "model_status": self.model_status, "model_message": self.model_message,
-               "window": None if self.window is None else dict(self.window)}
+               "window": None if self.window is None else dict(self.window),
+               "judgement_age_updates": self.judgement_age}
         out.update(extra)
         return out
 

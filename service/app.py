@@ -42,7 +42,7 @@ from servoid.edge.cli import silence_broken_stdout, stop_on_signals, usage_failu
 
 from servoid.service.config import ServeConfig, from_args
 from servoid.service.judge import JudgeProcess
-from servoid.service.pipeline import ModelUpdate, Pipeline
+from servoid.service.pipeline import JudgementLag, ModelUpdate, Pipeline
 from servoid.service.state import ModelStore, StateError
 from servoid.service.workers import run_workers
 
@@ -54,6 +54,18 @@ POLL_IDLE_S = 0.02
 #: Distinct keys counted individually (drops, decode errors); beyond, they are counted as "other".
 MAX_COUNTED_KEYS = 4096
 PROG = "servoid serve"
+#: At most one "judgements behind" line per this long [s]: a service past its judge's capacity says so.
+JUDGE_LAG_LOG_S = 30.0
+
+
+def judgement_lag_line(lag: JudgementLag) -> str | None:
+    """The warning for streams whose models rest on judgements more than a window old, or ``None``."""
+    if not lag.behind:
+        return None
+    return (f"judgements behind: {lag.behind} of {lag.streams} streams publish models resting on a judgement more "
+            f"than {lag.limit} updates old (a window length; the oldest {lag.oldest}): they are tracked or carried, "
+            f"not judged afresh — the judge has more streams than it can judge in time; give this service fewer "
+            f"(shards: --workers N, or services with their own --keys) or a longer --update-s")
 
 
 class _BoundedCounter:
@@ -322,7 +334,9 @@ class Service:
                   f"errors, {self.drops.total} queue drops"
                   + (f" ({self.unprocessed} still queued at the stop)" if self.unprocessed else "")
                   + (f", {self.rejections.total} rejected by limits ({rejected})" if self.rejections.total else "")
-                  + (f", {self.internal_errors} internal errors (see the log)" if self.internal_errors else ""))
+                  + (f", {self.internal_errors} internal errors (see the log)" if self.internal_errors else "")
+                  + (f", {lag.behind} of {lag.streams} streams' judgements more than a window behind (the oldest "
+                     f"{lag.oldest} updates)" if (lag := self.pipeline.judgement_lag()).behind else ""))
 
     # --- zenoh callbacks (short: enqueue or read a table) ----------------------------------------
     def _on_sample(self, sample: zenoh.Sample) -> None:
@@ -350,6 +364,7 @@ class Service:
             ready.set()
         period = self.config.status_period_s
         next_status = last_item = time.monotonic()
+        next_lag = next_status + JUDGE_LAG_LOG_S
         while not stop.is_set():
             item = self._queue.take()
             now = time.monotonic()
@@ -369,6 +384,11 @@ class Service:
                 self._publish_dirty_statuses()
                 self._kind_log.flush(now)
                 next_status = now + period
+            if now >= next_lag:
+                line = judgement_lag_line(self.pipeline.judgement_lag())
+                if line is not None:
+                    log.warning(line)
+                next_lag = now + JUDGE_LAG_LOG_S
         self._publish_dirty_statuses(every=True)  # what streams hold is fed, and their last counts said, at a stop
         for key, _, _ in self._queue.drain():  # arrived but never taken: counted as drops
             self.drops.add(key)

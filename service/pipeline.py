@@ -471,6 +471,18 @@ class _Job:
     future: Future | None
 
 
+@dataclass(frozen=True, slots=True)
+class JudgementLag:
+    """streams : those with a model; behind : those whose model rests on a judgement more than ``limit``
+    updates older (a window length: the window's data all unjudged), or on none for that long; oldest : the
+    largest age [updates] (:meth:`_Stream.judgement_age`)."""
+
+    streams: int
+    behind: int
+    oldest: int
+    limit: int
+
+
 class _Scheduler:
     """Which stream the judge executor takes next (docs/architecture.md, "Judgements"): one judgement at a
     time for the whole pipeline, on the chosen stream's latest window; the most urgent kind first — a
@@ -550,6 +562,7 @@ class _Stream:
         self.closed = False
         self.last_batch_host: float | None = None
         self.last_update: ModelUpdate | None = None
+        self.first_block: int | None = None  # the block of the stream's first model
         self._batch_models = 0
         self._deferred: int | None = None  # the last block this batch closed without a model
         self.held: list[tuple[BatchHeader, bytes, float]] = []  # wire batches continuing the block, not yet fed
@@ -772,6 +785,8 @@ class _Stream:
         info = WindowInfo(snap.start_us / 1e6, (snap.end_us + self.ts_us) / 1e6, snap.samples, snap.segments,
                           snap.effective_samples, self.config.mode)
         self.counters.models += 1
+        if self.first_block is None:
+            self.first_block = block
         update = ModelUpdate(self.vehicle, self.actuator, model, info, block, now)
         self.last_update = update
         return [update]
@@ -983,6 +998,13 @@ class _Stream:
         return replace(model, info={**model.info, "judged_at_block": judged_block})
 
     # --- reporting -----------------------------------------------------------------------------
+    def judgement_age(self) -> int | None:
+        """Updates between the latest model's window and the window its verdict was judged on (all of the
+        stream's models so far while none has been judged; ``None`` before the first)."""
+        if self.last_update is None:
+            return None
+        return self.last_update.block - (self.latest.block if self.latest is not None else self.first_block - 1)
+
     def status(self) -> StreamStatus:
         u = self.last_update
         counters = {name: getattr(self.counters, name) for name in _COUNTER_NAMES}
@@ -991,7 +1013,7 @@ class _Stream:
             None if self.last_t is None else self.last_t / 1e6, self.last_batch_host,
             None if u is None else u.host_time, None if u is None else u.window.end,
             None if u is None else u.model.status, "" if u is None else u.model.message,
-            None if u is None else u.window.to_dict())
+            None if u is None else u.window.to_dict(), self.judgement_age())
 
 
 class Pipeline:
@@ -1121,6 +1143,12 @@ class Pipeline:
 
     def streams(self) -> list[tuple[str, str]]:
         return sorted(self._streams)
+
+    def judgement_lag(self) -> "JudgementLag":
+        """How far the judgements trail the models, over the streams that have published one."""
+        ages = [a for a in (s.judgement_age() for s in self._streams.values()) if a is not None]
+        limit = self.config.window_blocks or self.config.judge_every
+        return JudgementLag(len(ages), sum(a > limit for a in ages), max(ages, default=0), limit)
 
     def status(self, vehicle: str, actuator: str) -> StreamStatus | None:
         stream = self._streams.get((vehicle, actuator))

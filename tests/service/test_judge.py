@@ -15,7 +15,8 @@ import pytest
 
 from servoid.core import Signals
 from servoid.service.judge import NICENESS, STOP_TIMEOUT_S, JudgeProcess
-from servoid.service.pipeline import JUDGING, NO_LONGER_PREDICTS, Pipeline, PipelineConfig
+from servoid.service.app import judgement_lag_line
+from servoid.service.pipeline import JUDGING, NO_LONGER_PREDICTS, JudgementLag, Pipeline, PipelineConfig
 from servoid.sim import simulate_closed_loop
 from servoid.sim.plants.fleet import fleet_plants
 
@@ -262,3 +263,27 @@ def test_a_judge_with_time_to_spare_searches_the_structure_of_tracked_models_and
             busy.finish()
     shared = [pipeline.status(v, "a").counters for v in data]
     assert sum(c["judged"] for c in shared) >= 5 and all(c["spare_searches"] == 0 for c in shared), shared
+
+
+def test_a_judge_that_falls_behind_is_said_per_stream_and_for_the_service_and_one_that_keeps_up_is_not():
+    judge = HeldJudge()
+    pipeline = Pipeline(PipelineConfig(window_s=20.0, update_s=1.0, searches_per_s=None), judge=judge)
+    streams = [to_batches(simulate_closed_loop(fleet_plants()[0], 50_000, np.random.default_rng(seed)).signals,
+                          "uav1", name, 50) for seed, name in ((5, "m1"), (6, "m2"))]
+    assert pipeline.judgement_lag() == JudgementLag(0, 0, 0, 20)
+    for k in range(0, 600, 20):  # 30 s and not one judgement finished: every model rests on none
+        for batches in streams:
+            feed(pipeline, batches[k:k + 20], t0=k * 0.05)
+    status = pipeline.status("uav1", "m1")
+    assert status.judgement_age == 30 and status.to_dict()["judgement_age_updates"] == 30
+    lag = pipeline.judgement_lag()
+    assert lag == JudgementLag(streams=2, behind=2, oldest=30, limit=20)
+    assert "2 of 2 streams" in judgement_lag_line(lag) and "the oldest 30" in judgement_lag_line(lag)
+    for k in range(600, 1000, 20):  # the judge keeps up: each update's judgement ends before the next
+        for batches in streams:
+            feed(pipeline, batches[k:k + 20], t0=k * 0.05)
+        while judge.finish():
+            pipeline.collect(now=k * 0.05 + 0.9)
+    ages = [pipeline.status("uav1", name).judgement_age for name in ("m1", "m2")]
+    assert max(ages) <= 20, ages  # tracked between judgements, a judgement per window length
+    assert pipeline.judgement_lag().behind == 0 and judgement_lag_line(pipeline.judgement_lag()) is None

@@ -125,8 +125,11 @@ def test_workers_shard_the_fleet_behind_one_hub_and_stop_cleanly(workers, client
         # Only its own batches reached a shard: all of them, none of the other shard's.
         batches = int(re.search(r"stopped: (\d+) batches", stop[0]).group(1))
         assert batches == sum(len(streams[v]) for v in VEHICLES if shard[v] == k) == 48, stop[0]
-        # A model every 2 s of each of its two vehicles; nothing lost or refused.
-        assert stop[0].endswith(": stopped: 48 batches, 12 models, 0 decode errors, 0 queue drops"), stop[0]
+        # A model every 2 s of each of its two vehicles; nothing lost or refused (a replay this fast may leave
+        # the judge behind, which the line then says).
+        assert re.search(r": stopped: 48 batches, 12 models, 0 decode errors, 0 queue drops"
+                         r"(, \d+ of 2 streams' judgements more than a window behind \(the oldest \d+ updates\))?$",
+                         stop[0]), stop[0]
     assert "Traceback" not in hub.stderr and "restart" not in hub.stdout
     assert not [pid for pid in shard_pids if alive(pid)]  # the hub waited for its shards
 
