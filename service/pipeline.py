@@ -461,7 +461,8 @@ class _Judged:
 @dataclass(frozen=True, slots=True, eq=False)
 class _Job:
     """A judgement under way: the block and window it judges, whether it searches the structure, whether the
-    window was full, the status published before it, and its result to come."""
+    window was full, the status published before it, its result to come, and the stream's clock epoch (a
+    judgement of the clock before a reset is dropped: :meth:`_Stream.restart_clock`)."""
 
     block: int
     snap: Snapshot
@@ -469,6 +470,7 @@ class _Job:
     full: bool
     last_status: str | None
     future: Future | None
+    epoch: int = 0
 
 
 @dataclass(frozen=True, slots=True)
@@ -562,7 +564,8 @@ class _Stream:
         self.closed = False
         self.last_batch_host: float | None = None
         self.last_update: ModelUpdate | None = None
-        self.first_block: int | None = None  # the block of the stream's first model
+        self.first_block: int | None = None  # the block of the stream's first model (of this clock)
+        self.epoch = 0  # vehicle clock resets so far: block numbers start again at each
         self._batch_models = 0
         self._deferred: int | None = None  # the last block this batch closed without a model
         self.held: list[tuple[BatchHeader, bytes, float]] = []  # wire batches continuing the block, not yet fed
@@ -693,12 +696,22 @@ class _Stream:
         if self.last_t is not None and len(t):
             if t[0] <= self.last_t:
                 c.time_resets += 1
-                self.window.reset()
-                self.block, self.closed, self.pending_break = None, False, True
+                self.restart_clock()
             elif abs(t[0] - self.last_t - self.ts_us) > GAP_TOLERANCE * self.ts_us and not self.pending_break:
                 c.time_gaps += 1
                 self.pending_break = True
         return True
+
+    def restart_clock(self) -> None:
+        """The vehicle clock went back (a flight controller restarted): the window starts afresh, and so do the
+        verdicts — their block numbers belong to the old clock, where a new block may carry the same number. The
+        searched structure is kept (the same actuator) and searched again on the first full window; a judgement
+        under way is dropped when it ends (:attr:`_Job.epoch`)."""
+        self.window.reset()
+        self.block, self.closed, self.pending_break = None, False, True
+        self.epoch += 1
+        self.latest = self.judged = self.last_snap = self.first_block = None
+        self.since_judged, self.last_judged_ok, self.searched_full = 0, False, False
 
     def _clean(self, rows: np.ndarray, t: np.ndarray, steps: np.ndarray, first_block: int) -> bool:
         """One block, no clock gap, no missing value: the batch is one run (what a healthy driver sends)."""
@@ -823,7 +836,7 @@ class _Stream:
     def dispatch(self, now: float) -> None:
         """The scheduler's turn for this stream: judge its latest window, unless it has a verdict already
         (the scheduler offers a stream without a structure only when a search can start)."""
-        if self.last_update is None or self.job is not None or (
+        if self.last_update is None or self.last_snap is None or self.job is not None or (
                 self.latest is not None and self.latest.block >= self.last_update.block):
             return
         self._submit(self.last_snap, self.last_update.block, now)
@@ -834,6 +847,8 @@ class _Stream:
         if self.job is None or not self.job.future.done() or self.last_update is None:
             return None
         self._collect(now)
+        if self.latest is None:  # the judgement was of the clock before a reset
+            return None
         block = self.last_update.block
         # the latest window's own judgement as it came; an older one as it fares on the latest window
         own = self.latest.block == block and self.job is None
@@ -884,7 +899,7 @@ class _Stream:
                 return Model.failed("uncertain", DEFERRED, ts=snap.window.ts, n_u=self.shape[1], n_y=self.shape[2],
                                     method="corr", info={"samples": snap.samples, "segments": snap.segments})
         last_status = None if self.last_update is None else self.last_update.model.status
-        self._start(_Job(block, snap, searching, full, last_status, None))
+        self._start(_Job(block, snap, searching, full, last_status, None, self.epoch))
         return None
 
     def _start(self, job: "_Job") -> None:
@@ -903,6 +918,8 @@ class _Stream:
         """Take the result of a finished judgement (docs/architecture.md, "Judgements")."""
         while self.job is not None and self.job.future.done():
             job, self.job = self.job, None
+            if job.epoch != self.epoch:
+                continue  # a window of the clock before a reset
             try:
                 model = job.future.result()
             except Exception as exc:  # the judge process died or could not take the window: said, not raised
@@ -1001,9 +1018,9 @@ class _Stream:
     def judgement_age(self) -> int | None:
         """Updates between the latest model's window and the window its verdict was judged on (all of the
         stream's models so far while none has been judged; ``None`` before the first)."""
-        if self.last_update is None:
-            return None
-        return self.last_update.block - (self.latest.block if self.latest is not None else self.first_block - 1)
+        if self.latest is not None:
+            return self.last_update.block - self.latest.block
+        return None if self.first_block is None else self.last_update.block - self.first_block + 1
 
     def status(self) -> StreamStatus:
         u = self.last_update

@@ -287,3 +287,34 @@ def test_a_judge_that_falls_behind_is_said_per_stream_and_for_the_service_and_on
     ages = [pipeline.status("uav1", name).judgement_age for name in ("m1", "m2")]
     assert max(ages) <= 20, ages  # tracked between judgements, a judgement per window length
     assert pipeline.judgement_lag().behind == 0 and judgement_lag_line(pipeline.judgement_lag()) is None
+
+
+def test_after_a_vehicle_clock_reset_the_stream_is_judged_afresh_and_no_verdict_of_the_old_clock_is_published():
+    judge = HeldJudge()
+    pipeline = Pipeline(PipelineConfig(window_s=20.0, update_s=1.0, searches_per_s=None), judge=judge)
+    data = simulate_closed_loop(fleet_plants()[0], 90_000, np.random.default_rng(8)).signals
+    cut = 50_000  # a 50 s flight, then the flight controller restarts: its clock starts at 0 again
+    part = lambda a, b: Signals(r=data.r[a:b], u=data.u[a:b], y=data.y[a:b], ts=data.ts)  # noqa: E731
+    before = to_batches(part(0, cut), "uav1", "roll", 50)
+    after = to_batches(part(cut, len(data.r)), "uav1", "roll", 50, seq0=len(before))
+    for k in range(0, len(before), 20):
+        feed(pipeline, before[k:k + 20], t0=k * 0.05)
+        if k + 400 < len(before):  # the last 20 s: a judgement (one per window length) still under way at the reset
+            while judge.finish():
+                pipeline.collect(now=k * 0.05 + 0.9)
+    judged_before = pipeline.status("uav1", "roll").counters["judged"]
+    assert judged_before >= 5 and judge.held
+    published = []
+    for k in range(0, len(after), 20):
+        t0 = (len(before) + k) * 0.05
+        published += feed(pipeline, after[k:k + 20], t0=t0)
+        while judge.finish():
+            published += pipeline.collect(now=t0 + 0.9)
+    status = pipeline.status("uav1", "roll")
+    assert status.counters["time_resets"] == 1
+    assert status.counters["judged"] - judged_before >= 10  # judged afresh on the new clock, not waiting for it
+    # No model of the new clock rests on a verdict numbered on the old one (a block "after" its own window).
+    late = [(u.block, u.model.info["judged_at_block"]) for u in published if "judged_at_block" in u.model.info
+            and u.model.info["judged_at_block"] > u.block]
+    assert not late, late[:5]
+    assert status.model_status == "ok" and 0 <= status.judgement_age <= 20
