@@ -135,7 +135,7 @@ class LevelResult:
     probe_before: dict = field(default_factory=dict)  # speed_probe of every CPU before the level and after it
     probe_after: dict = field(default_factory=dict)
     speed_during: dict = field(default_factory=dict)  # speed_summary of every CPU during the level
-    service_said: list = field(default_factory=list)  # the service's "judgements behind" lines and its stop line
+    service_said: list = field(default_factory=list)  # the service's "the judge is behind" lines and its stop line
 
     @property
     def no_loss(self) -> bool:
@@ -522,7 +522,7 @@ def run_level(layout: str, args, blocks) -> LevelResult:
         received = json.loads(Path(f"{tmp}/received.json").read_text())
         pubs = [json.loads(Path(f"{tmp}/pub{p}.json").read_text()) for p in range(args.publishers)]
         said = [line for line in Path(f"{tmp}/serve.out").read_text(errors="replace").splitlines()
-                if "judgements behind" in line or "stopped:" in line]
+                if "the judge is behind" in line or "stopped:" in line]
     put_ns = {(i, e): t for pub in pubs for i, e, t in pub["put_ns"]}
     lag_max = max(pub["lag_max"] for pub in pubs)
     pub_cpu = sum(pub["cpu_s"] for pub in pubs)

@@ -54,7 +54,7 @@ POLL_IDLE_S = 0.02
 #: Distinct keys counted individually (drops, decode errors); beyond, they are counted as "other".
 MAX_COUNTED_KEYS = 4096
 PROG = "servoid serve"
-#: At most one "judgements behind" line per this long [s]: a service past its judge's capacity says so.
+#: At most one "the judge is behind" line per this long [s]: a service past its judge's capacity says so.
 JUDGE_LAG_LOG_S = 30.0
 
 
@@ -62,10 +62,9 @@ def judgement_lag_line(lag: JudgementLag) -> str | None:
     """The warning for streams whose models rest on judgements more than a window old, or ``None``."""
     if not lag.behind:
         return None
-    return (f"judgements behind: {lag.behind} of {lag.streams} streams publish models resting on a judgement more "
-            f"than {lag.limit} updates old (a window length; the oldest {lag.oldest}): they are tracked or carried, "
-            f"not judged afresh — the judge has more streams than it can judge in time; give this service fewer "
-            f"(shards: --workers N, or services with their own --keys) or a longer --update-s")
+    return (f"the judge is behind: {lag.summary}, a window being {lag.limit} updates: their models are tracked or "
+            f"carried, not judged afresh — the judge has more streams than it can judge in time; give this service "
+            f"fewer (shards: --workers N, or services with their own --keys) or a longer --update-s")
 
 
 class _BoundedCounter:
@@ -335,8 +334,7 @@ class Service:
                   + (f" ({self.unprocessed} still queued at the stop)" if self.unprocessed else "")
                   + (f", {self.rejections.total} rejected by limits ({rejected})" if self.rejections.total else "")
                   + (f", {self.internal_errors} internal errors (see the log)" if self.internal_errors else "")
-                  + (f", {lag.behind} of {lag.streams} streams' judgements more than a window behind (the oldest "
-                     f"{lag.oldest} updates)" if (lag := self.pipeline.judgement_lag()).behind else ""))
+                  + (f", {lag.summary}" if (lag := self.pipeline.judgement_lag()).behind else ""))
 
     # --- zenoh callbacks (short: enqueue or read a table) ----------------------------------------
     def _on_sample(self, sample: zenoh.Sample) -> None:

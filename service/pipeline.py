@@ -484,6 +484,11 @@ class JudgementLag:
     oldest: int
     limit: int
 
+    @property
+    def summary(self) -> str:
+        return (f"{self.behind} of {self.streams} streams' judgements more than a window behind (the oldest "
+                f"{self.oldest} updates)")
+
 
 class _Scheduler:
     """Which stream the judge executor takes next (docs/architecture.md, "Judgements"): one judgement at a
