@@ -40,7 +40,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_service import (add_driver_arguments, cpu_seconds, fleet_blocks, fleet_data, fleet_names,  # noqa: E402
-                           fleet_offsets, free_port, speed_probe, speed_samples, speed_summary, speed_text,
+                           fleet_offsets, free_port, put_mode, speed_probe, speed_samples, speed_summary, speed_text,
                            start_publishers, start_speed_sampler)
 
 MODES = ("count", "intake", "channel")
@@ -61,10 +61,13 @@ def hub(endpoint: str, cpu: int, ready, stop) -> None:
         stop.wait()
 
 
-def floor_peer(endpoint: str, mode: str, cpu: int, out_path: str, ready, stop, client: bool = False) -> None:
+def floor_peer(endpoint: str, mode: str, cpu: int, out_path: str, ready, stop, client: bool = False,
+               zenoh_runtime: str | None = None) -> None:
     """Child process: a zenoh peer that receives every batch and does only what ``mode`` says."""
     from servoid.edge.process import die_with_parent
 
+    if zenoh_runtime is not None:  # read by zenoh when its first session opens
+        os.environ["ZENOH_RUNTIME"] = zenoh_runtime
     die_with_parent()
     import zenoh
 
@@ -140,7 +143,7 @@ def run_level(n: int, mode: str, args, blocks) -> dict:
             router.start()
             hub_ready.wait(60)
         peer = ctx.Process(target=floor_peer, args=(endpoint, mode, args.service_cpu, f"{tmp}/peer.json", ready, stop,
-                                                    args.via_hub))
+                                                    args.via_hub, args.zenoh_runtime))
         peer.start()
         ready.wait(60)
         start = time.monotonic() + 5.0 + n / 200
@@ -198,9 +201,10 @@ def main(argv: list[str] | None = None) -> int:
     blocks = fleet_blocks(fleet_data(args.rate, args.duration), batch)
     print(f"# bench_intake: peer on CPU {args.service_cpu}"
           + (f" (a client of a router on CPU {args.hub_cpu})" if args.via_hub else "")
+          + (f", ZENOH_RUNTIME={args.zenoh_runtime}" if args.zenoh_runtime is not None else "")
           + f", {args.publishers} publisher(s) on CPU(s) "
           f"{args.publisher_cpus}; {args.rate:g} Hz streams, {args.batch_ms:g} ms batches, "
-          f"{args.duration:g} s per level")
+          f"{put_mode(args)} puts, {args.duration:g} s per level")
     print("streams | mode | received / put | batches/s | peer CPU % | CPU/batch µs | left per stream ms/s "
           "| publisher CPU % | publisher lag max ms | CPU speed during: median ms per 10⁶ iterations (% fast)")
     results = []

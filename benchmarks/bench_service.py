@@ -14,7 +14,9 @@ Setup (all on 127.0.0.1, scouting off):
   structure search, tracking);
 * ``--publishers P`` processes (pinned to ``--publisher-cpus``) play the drivers in real time:
   every ``--batch-ms`` one batch per stream (``rate · batch`` samples, BLOCK, seq attachment), the
-  streams' puts spread over the period as independent drivers would (``--burst``: all at once);
+  streams' puts spread over the period as independent drivers would (``--burst``: all at once;
+  ``--vehicle-puts``: one driver per vehicle putting its actuators' batches one after the other, the
+  vehicles spread over the period, as a vehicle's driver does when its actuators share a clock);
 * stream ``i`` runs its vehicle clock with an offset of ``(i mod P)`` batches (``P`` batches per
   update), so block ends — and identifications — are spread over the update period the way
   independent vehicles are; ``--aligned`` puts every block end on the same tick (worst case).
@@ -301,6 +303,10 @@ def _cpus(text: str) -> set[int]:
     return {int(c) for c in str(text).split(",")}
 
 
+def put_mode(args) -> str:
+    return "burst" if args.burst else "per-vehicle" if getattr(args, "vehicle_puts", False) else "spread"
+
+
 def start_service(args, endpoint: str, workdir: Path) -> subprocess.Popen:
     workers = getattr(args, "workers", 0)
     cmd = [sys.executable, "-m", "servoid.cli", "serve", "--listen", endpoint, "--id", "bench",
@@ -313,6 +319,8 @@ def start_service(args, endpoint: str, workdir: Path) -> subprocess.Popen:
     if args.state_dir:
         cmd += ["--state-dir", str(workdir / "state")]
     env = {**os.environ, "CI": "1", "TELEMETRY_ENABLED": "false"}
+    if getattr(args, "zenoh_runtime", None) is not None:
+        env["ZENOH_RUNTIME"] = args.zenoh_runtime
     out = open(workdir / "serve.out", "w")
     cpus = {args.service_cpu} if not workers else _cpus(getattr(args, "service_cpus", "0,1"))
     proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env,
@@ -395,7 +403,9 @@ def publish(endpoint: str, names: list, indices: list[int], blocks: list[list[by
     """Child process: play the drivers of streams ``indices`` in real time; write put times and lag."""
     die_with_parent()
     os.sched_setaffinity(0, cpus)
-    rate, n_all = args_d["rate"], len(names)
+    rate = args_d["rate"]
+    vehicles = sorted({v for v, _ in names})
+    vehicle_index = {v: k for k, v in enumerate(vehicles)}
     batch = int(round(rate * args_d["batch_ms"] / 1000))
     step_us = int(round(1e6 / rate))
     ticks = int(round(args_d["duration"] * 1000 / args_d["batch_ms"]))
@@ -412,7 +422,7 @@ def publish(endpoint: str, names: list, indices: list[int], blocks: list[list[by
     for k in range(ticks):
         t_rel = step_us * np.arange(k * batch, (k + 1) * batch, dtype=np.int64)
         for j, (i, (vehicle, actuator), pub) in enumerate(zip(indices, wire, pubs)):
-            due = start + k * period + (0.0 if args_d["burst"] else i * period / n_all)
+            due = start + k * period + put_phase(i, names, vehicle_index, args_d) * period
             while (now := time.monotonic()) < due:
                 time.sleep(min(due - now, 0.002))
             lag_max = max(lag_max, now - due)
@@ -429,6 +439,22 @@ def publish(endpoint: str, names: list, indices: list[int], blocks: list[list[by
     Path(out_path).write_text(json.dumps({"put_ns": put_ns, "lag_max": lag_max, "cpu_s": cpu}))
 
 
+def put_phase(i: int, names, vehicle_index: dict[str, int], args_d: dict) -> float:
+    """When stream ``i``'s batch is put, as a fraction of the batch period."""
+    if args_d["burst"]:
+        return 0.0
+    if args_d.get("vehicle_puts"):
+        return vehicle_index[names[i][0]] / len(vehicle_index)
+    return i / len(names)
+
+
+def publisher_streams(names, publishers: int) -> list[list[int]]:
+    """The streams of each publisher process: whole vehicles in turn (a vehicle has one driver)."""
+    vehicles = sorted({v for v, _ in names})
+    owner = {v: k % publishers for k, v in enumerate(vehicles)}
+    return [[i for i, (v, _) in enumerate(names) if owner[v] == p] for p in range(publishers)]
+
+
 def fleet_offsets(n: int, args) -> list[int]:
     """Each stream's first sample time [µs]: the streams' batches spread over an update period (``--aligned``: all
     at 0)."""
@@ -440,12 +466,12 @@ def fleet_offsets(n: int, args) -> list[int]:
 def start_publishers(ctx, endpoint: str, names, blocks, args, start: float, offset_us: list[int], tmp: str) -> list:
     """``--publishers`` processes putting the fleet's batches from ``start`` (each writes ``tmp/pub<k>.json``), their
     sessions open: ``[(process, ready event), …]``."""
-    args_d = {k: getattr(args, k) for k in ("rate", "batch_ms", "duration", "update_s", "burst")}
+    args_d = {k: getattr(args, k, False) for k in ("rate", "batch_ms", "duration", "update_s", "burst", "vehicle_puts")}
     cpus = sorted(_cpus(args.publisher_cpus))
     publishers = []
-    for p in range(args.publishers):
+    for p, indices in enumerate(publisher_streams(names, args.publishers)):
         ev = ctx.Event()
-        child = ctx.Process(target=publish, args=(endpoint, names, list(range(p, len(names), args.publishers)), blocks,
+        child = ctx.Process(target=publish, args=(endpoint, names, indices, blocks,
                                                   args_d, start, offset_us, {cpus[p % len(cpus)]},
                                                   f"{tmp}/pub{p}.json", ev))
         child.start()
@@ -609,7 +635,7 @@ def header(args) -> str:
             f"# {where}, {getattr(args, 'publishers', 1)} publisher(s) on CPU(s) "
             f"{getattr(args, 'publisher_cpus', args.publisher_cpu)}; {args.rate:g} Hz streams, "
             f"{args.batch_ms:g} ms batches, window {args.window_s:g} s, update {args.update_s:g} s, "
-            f"{'aligned' if args.aligned else 'staggered'} block ends, {'burst' if args.burst else 'spread'} puts, "
+            f"{'aligned' if args.aligned else 'staggered'} block ends, {put_mode(args)} puts, "
             f"{args.duration:g} s per level, judgements {getattr(args, 'judge', None) or 'process (default)'}"
             f"{', recording to .rrd' if args.rrd else ''}{', state dir' if args.state_dir else ''}")
 
@@ -711,6 +737,10 @@ def add_driver_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch-ms", type=float, default=50.0, help="batch period of a driver [50]")
     p.add_argument("--publishers", type=int, default=1, help="publisher processes [1]")
     p.add_argument("--publisher-cpus", default="1", help="CPUs of the publishers, one each in turn [1]")
+    p.add_argument("--vehicle-puts", action="store_true", help="a vehicle's actuators put their batches together "
+                   "(one driver per vehicle), the vehicles spread over the period")
+    p.add_argument("--zenoh-runtime", metavar="RON", help="ZENOH_RUNTIME of the receiving process(es) "
+                   "(zenoh's threads; default: the service's own)")
 
 
 def main(argv: list[str] | None = None) -> int:
