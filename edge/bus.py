@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 import socket
 from pathlib import Path
@@ -20,6 +21,13 @@ from servoid.core.errors import UsageError
 from servoid.edge.net import is_loopback, loopback_zenoh_endpoint
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+#: zenoh's threads in a servoid process, unless the environment's ``ZENOH_RUNTIME`` names others: its receive,
+#: transmit, accept and network runtimes handed over to the application runtime, one worker thread for all.
+#: Receiving 500 streams' batches costs one core 28 % instead of 35 % with zenoh's default threads (two receive
+#: workers and one each for the others), 20–21 % instead of 24–26 % when each vehicle's batches come together
+#: (docs/resources.md, "zenoh's threads").
+ZENOH_RUNTIME = "(rx: (handover: app), acc: (handover: app), tx: (handover: app), net: (handover: app))"
 
 
 class BusConfigError(UsageError):
@@ -58,6 +66,13 @@ def make_config(*, mode: str = "client", connect: list[str] | tuple[str, ...] = 
     if json.loads(config.get_json("scouting/multicast/enabled")) is not False:
         raise BusConfigError("could not disable zenoh multicast scouting")
     return config
+
+
+def open_session(config: zenoh.Config) -> zenoh.Session:
+    """``zenoh.open(config)`` with :data:`ZENOH_RUNTIME`'s threads unless the environment sets its own (zenoh reads
+    the variable once, when the process's first session opens)."""
+    os.environ.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME)
+    return zenoh.open(config)
 
 
 def endpoints(config: zenoh.Config, what: str) -> list[str]:

@@ -37,7 +37,7 @@ import zenoh
 from servoid.core.errors import DataShapeError, UsageError
 from servoid.core.wire import (MODEL_KEYS, SAMPLES_KEYS, DecodeError, StreamStatus, liveliness_key,
                                model_key, parse_stream_key, peek, samples_key, status_key)
-from servoid.edge.bus import endpoints, make_config
+from servoid.edge.bus import endpoints, make_config, open_session
 from servoid.edge.cli import silence_broken_stdout, stop_on_signals, usage_failure
 
 from servoid.service.config import ServeConfig, from_args
@@ -244,7 +244,7 @@ class Service:
             notice.cancel()
             if seconds > 2.0:
                 self._say(f"compiled the fit kernels in {seconds:.0f} s (numba caches them for later runs)")
-        self.session = s = zenoh.open(zconf)
+        self.session = s = open_session(zconf)
         self._declared = [
             *(s.declare_subscriber(keys, self._on_sample, allowed_origin=zenoh.Locality.REMOTE)
               for keys in cfg.subscriptions),

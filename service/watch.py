@@ -24,7 +24,7 @@ from servoid.core.errors import DataShapeError, UsageError
 from servoid.core.lti import PoleSummary, pole_summary
 from servoid.core.model import Estimate, Model
 from servoid.core.wire import MODEL_KEYS, STATUS_KEYS, parse_stream_key
-from servoid.edge.bus import add_bus_arguments, config_from_args
+from servoid.edge.bus import add_bus_arguments, config_from_args, open_session
 from servoid.edge.cli import CommandParser, stop_on_signals, usage_failure
 
 PROG = "servoid watch"
@@ -220,7 +220,7 @@ def _draw(out: TextIO, text: str) -> None:
 
 
 def run_watch(config: WatchConfig, stop: threading.Event, *, out: TextIO = sys.stdout) -> int:
-    with zenoh.open(config.zenoh) as session:
+    with open_session(config.zenoh) as session:
         board = _Board()
         if config.once:
             _fetch(session, config.keys, config.timeout_s, board)

@@ -29,7 +29,7 @@ from typing import TextIO
 
 import zenoh
 
-from servoid.edge.bus import endpoints, make_config
+from servoid.edge.bus import endpoints, make_config, open_session
 from servoid.edge.process import die_with_parent
 
 from servoid.service.config import ServeConfig
@@ -94,7 +94,7 @@ class Workers:
         cfg = self.config
         zconf = make_config(mode="router", listen=[*cfg.listen, "tcp/127.0.0.1:0"], connect=cfg.connect,
                             config_file=cfg.zenoh_config)
-        self.session = zenoh.open(zconf)
+        self.session = open_session(zconf)
         listening = endpoints(zconf, "listen")
         self._say(f"hub: zenoh router listening on {', '.join(listening[:-1]) or 'nothing'} for drivers and clients, "
                   f"{listening[-1]} for {cfg.workers} shard(s) (multicast scouting off)")

@@ -144,11 +144,9 @@ class _Processes:
 
 
 def _client(endpoint: str):
-    import zenoh
+    from servoid.edge.bus import make_config, open_session
 
-    from servoid.edge.bus import make_config
-
-    return zenoh.open(make_config(connect=[endpoint]))
+    return open_session(make_config(connect=[endpoint]))
 
 
 def _wait_for_service(endpoint: str, service: subprocess.Popen, procs: _Processes, say):

@@ -32,7 +32,7 @@ THIRD_PARTY = {
     "servoid": {"numpy", "zenoh", "matplotlib", "tqdm"},
 }
 #: The only modules allowed an import-time write to os.environ (each says why in its docstring).
-ENVIRONMENT_SETTERS = {"servoid.edge.mavlink", "servoid.edge.recording", "servoid.edge.blas"}
+ENVIRONMENT_SETTERS = {"servoid.edge.mavlink", "servoid.edge.recording", "servoid.edge.blas", "servoid.edge.bus"}
 
 
 def package_of(module: str) -> str:

@@ -42,7 +42,7 @@ from servoid.core.wire import check_name, link_status_key, liveliness_key, sampl
 from servoid.edge.bus import add_bus_arguments
 from servoid.edge.cli import CommandParser, stop_on_signals, usage_failure
 from servoid.edge.bus import config_from_args as zenoh_config_from_args
-from servoid.edge.bus import endpoints
+from servoid.edge.bus import endpoints, open_session
 from servoid.edge.dronecan import SOCKETCAND_DEFAULT_PORT, CanBusConfig, open_node
 from servoid.edge.net import loopback_host
 
@@ -267,7 +267,7 @@ def run(config: DriveConfig, mapping: Mapping, zconfig: zenoh.Config, stop: thre
     link = _Link(config.bus, open_node(config.bus, None, catch_handler_exceptions=False), err)
     try:
         tap = NodeTap(link.node, decoder)
-        with zenoh.open(zconfig) as session:
+        with open_session(zconfig) as session:
             publisher = BusPublisher(session, config.driver_id)
             try:
                 _announce(config, mapping, zconfig, out)

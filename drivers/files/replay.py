@@ -33,7 +33,7 @@ import zenoh
 
 from servoid.core.errors import DataFileError, DataShapeError, UsageError
 from servoid.core.wire import check_name
-from servoid.edge.bus import add_bus_arguments, config_from_args
+from servoid.edge.bus import add_bus_arguments, config_from_args, open_session
 from servoid.edge.cli import CommandParser, configure, stop_on_signals, usage_failure
 
 from servoid.drivers.files.dataflash import open_dataflash
@@ -159,7 +159,7 @@ def _run(config: ReplayConfig, replay, *, describe: list[str]) -> int:
     stop = threading.Event()
     with stop_on_signals(stop):
         try:
-            session = zenoh.open(config.zenoh_config)
+            session = open_session(config.zenoh_config)
         except zenoh.ZError as exc:
             return _failure(f"cannot open the zenoh session ({exc})", 1)
         with session:

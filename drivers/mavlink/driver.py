@@ -46,7 +46,7 @@ import zenoh
 
 from servoid.core.errors import DataShapeError, UsageError
 from servoid.core.wire import SampleBatch, check_name
-from servoid.edge.bus import add_bus_arguments, config_from_args
+from servoid.edge.bus import add_bus_arguments, config_from_args, open_session
 from servoid.edge.cli import CommandParser, configure, stop_on_signals, usage_failure
 from servoid.edge.mavlink import connect, mavlink, mavutil, parse_signing_key
 from servoid.edge.mavlink_frames import DatagramParse, bad_data_kind, parse_datagram
@@ -435,7 +435,7 @@ def _run(config: DriverConfig, decoder: LinkDecoder, driver_id: str, stop: threa
     try:
         print(_describe_input(config, decoder), flush=True)
         try:
-            session = zenoh.open(config.zenoh_config)
+            session = open_session(config.zenoh_config)
         except zenoh.ZError as exc:
             return _error(f"cannot open the zenoh session ({exc})", 1)
         with session:

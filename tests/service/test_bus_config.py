@@ -5,6 +5,7 @@ names none, a listening port 0 resolved so that what is printed is what the sess
 from __future__ import annotations
 
 import json
+import os
 import re
 import subprocess
 import sys
@@ -12,7 +13,7 @@ import sys
 import numpy as np
 import pytest
 import zenoh
-from service_helpers import TIMEOUT_S, get_models, publish, to_batches, wait_for
+from service_helpers import TIMEOUT_S, ServeProcess, get_models, publish, to_batches, wait_for
 from servoid.edge.bus import DEFAULT_ENDPOINT, BusConfigError, endpoints, make_config
 from servoid.sim import plant, simulate_closed_loop
 
@@ -75,6 +76,37 @@ def test_serve_prints_the_port_it_really_listens_on(tmp_path):
     finally:
         proc.terminate()
         assert proc.wait(timeout=TIMEOUT_S) == 0
+
+
+def zenoh_threads(pid: int) -> list[str]:
+    """The names of a process's zenoh runtime threads (``<runtime>-<k>``: ``rx-0``, ``app-1``, …)."""
+    names = []
+    for task in os.listdir(f"/proc/{pid}/task"):
+        with open(f"/proc/{pid}/task/{task}/comm") as f:
+            names.append(f.read().strip())
+    return sorted(n for n in names if re.fullmatch(r"(app|rx|tx|acc|net)-\d+", n))
+
+
+def test_serve_runs_zenoh_on_the_application_runtime_unless_the_environment_says_otherwise(tmp_path):
+    """servoid's runtime (docs/resources.md, "zenoh's threads"): no receive, transmit, accept or network threads
+    of their own, and a model still comes; a ``ZENOH_RUNTIME`` of the user's (here zenoh's defaults) is kept."""
+    serve = ServeProcess(tmp_path, ["--window-s", "10", "--update-s", "10"], env={"ZENOH_RUNTIME": None})
+    zenoh_default = ServeProcess(tmp_path, ["--window-s", "10", "--update-s", "10"], name="default",
+                                 env={"ZENOH_RUNTIME": "()"})
+    try:
+        serve.wait_ready(), zenoh_default.wait_ready()
+        session = zenoh.open(make_config(mode="client", connect=[serve.endpoint]))
+        try:
+            data = simulate_closed_loop(plant("servo"), 2001, np.random.default_rng(0)).signals
+            publish(session, to_batches(data, "uav1", "roll", 100))
+            wait_for(lambda: "servoid/uav1/roll/model" in get_models(session), what="a model")
+        finally:
+            session.close()
+        ours, theirs = zenoh_threads(serve.proc.pid), zenoh_threads(zenoh_default.proc.pid)
+        assert ours and all(n.startswith("app-") for n in ours), ours
+        assert {"acc-0", "net-0"} <= set(theirs), theirs  # rx and tx threads start with a first link
+    finally:
+        assert serve.stop() == 0 and zenoh_default.stop() == 0
 
 
 def test_serve_with_a_wildcard_file_exits_2_with_one_line(tmp_path):
