@@ -49,14 +49,12 @@ MODES = ("count", "intake", "channel")
 def hub(endpoint: str, cpu: int, ready, stop) -> None:
     """Child process (``--via-hub``): a zenoh router the drivers and the peer connect to, as ``servoid serve
     --workers N``'s hub is to its shards."""
-    import zenoh
-
-    from servoid.edge.bus import make_config
+    from servoid.edge.bus import make_config, open_session
     from servoid.edge.process import die_with_parent
 
     die_with_parent()
     os.sched_setaffinity(0, {cpu})
-    with zenoh.open(make_config(mode="router", listen=[endpoint])):
+    with open_session(make_config(mode="router", listen=[endpoint])):
         ready.set()
         stop.wait()
 
@@ -72,7 +70,7 @@ def floor_peer(endpoint: str, mode: str, cpu: int, out_path: str, ready, stop, c
     import zenoh
 
     from servoid.core.wire import peek
-    from servoid.edge.bus import make_config
+    from servoid.edge.bus import make_config, open_session
 
     from servoid.service.app import POLL_ACTIVE_S
 
@@ -111,7 +109,7 @@ def floor_peer(endpoint: str, mode: str, cpu: int, out_path: str, ready, stop, c
             read(str(sample.key_expr), sample.payload.to_bytes())
 
     config = make_config(mode="client", connect=[endpoint]) if client else make_config(mode="peer", listen=[endpoint])
-    with zenoh.open(config) as session:
+    with open_session(config) as session:
         handler = {"count": on_count, "intake": on_intake, "channel": zenoh.handlers.FifoChannel(1 << 16)}[mode]
         sub = session.declare_subscriber("servoid/*/*/samples", handler)
         thread = threading.Thread(target=channel_worker if mode == "channel" else worker, daemon=True)

@@ -73,7 +73,7 @@ import zenoh
 
 from servoid.core.wire import (ENCODING, MAGIC, MODEL_KEYS, STATUS_KEYS, VERSION, SampleBatch, model_key, samples_key,
                                status_key)
-from servoid.edge.bus import make_config
+from servoid.edge.bus import make_config, open_session
 from servoid.edge.process import die_with_parent
 from servoid.service.pipeline import DEFERRED, JUDGING
 from servoid.sim import simulate_closed_loop
@@ -338,7 +338,7 @@ def receive(endpoint: str, out_path: str, ready, stop) -> None:
     die_with_parent()  # a benchmark stopped by a signal leaves no receiver behind
     models: list[tuple[int, str, bytes]] = []
     statuses: dict[str, dict] = {}
-    with zenoh.open(make_config(mode="client", connect=[endpoint])) as session:
+    with open_session(make_config(mode="client", connect=[endpoint])) as session:
         subs = [session.declare_subscriber(
                     MODEL_KEYS,
                     lambda smp: models.append((time.monotonic_ns(), str(smp.key_expr), smp.payload.to_bytes()))),
@@ -359,8 +359,9 @@ def receive(endpoint: str, out_path: str, ready, stop) -> None:
 
 
 def open_publishers(endpoint: str, names) -> tuple:
-    """A client session and one BLOCK publisher per ``(vehicle, actuator)``, once the service subscribes."""
-    session = zenoh.open(make_config(mode="client", connect=[endpoint]))
+    """A client session (a servoid driver's: :func:`servoid.edge.bus.open_session`) and one BLOCK publisher per
+    ``(vehicle, actuator)``, once the service subscribes."""
+    session = open_session(make_config(mode="client", connect=[endpoint]))
     pubs = [session.declare_publisher(samples_key(v, a), encoding=zenoh.Encoding(ENCODING),
                                       congestion_control=zenoh.CongestionControl.BLOCK) for v, a in names]
     while not all(p.matching_status.matching for p in pubs):
