@@ -75,6 +75,12 @@ def open_session(config: zenoh.Config) -> zenoh.Session:
     return zenoh.open(config)
 
 
+def threads_said() -> str:
+    """What a start-up line says of zenoh's threads in this process (after :func:`open_session`)."""
+    value = os.environ.get("ZENOH_RUNTIME")
+    return "zenoh on one thread" if value == ZENOH_RUNTIME else f"zenoh threads ZENOH_RUNTIME={value!r}"
+
+
 def endpoints(config: zenoh.Config, what: str) -> list[str]:
     """The ``listen`` or ``connect`` endpoints of a config built by :func:`make_config`."""
     return [str(e) for e in json.loads(config.get_json(f"{what}/endpoints")) or []]

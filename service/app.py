@@ -37,7 +37,7 @@ import zenoh
 from servoid.core.errors import DataShapeError, UsageError
 from servoid.core.wire import (MODEL_KEYS, SAMPLES_KEYS, DecodeError, StreamStatus, liveliness_key,
                                model_key, parse_stream_key, peek, samples_key, status_key)
-from servoid.edge.bus import endpoints, make_config, open_session
+from servoid.edge.bus import endpoints, make_config, open_session, threads_said
 from servoid.edge.cli import silence_broken_stdout, stop_on_signals, usage_failure
 
 from servoid.service.config import ServeConfig, from_args
@@ -254,7 +254,8 @@ class Service:
         mode = json.loads(zconf.get_json("mode"))
         listening, connecting = endpoints(zconf, "listen"), endpoints(zconf, "connect")
         self._say(f"zenoh {mode} listening on {', '.join(listening) or 'nothing'}"
-                  + (f", connecting to {', '.join(connecting)}" if connecting else "") + " (multicast scouting off)")
+                  + (f", connecting to {', '.join(connecting)}" if connecting else "")
+                  + f" (multicast scouting off, {threads_said()})")
         shard = "" if cfg.shard is None else f", shard {cfg.shard[0]}/{cfg.shard[1]} (vehicles by their last character)"
         self._say(f"samples from {cfg.keys}{shard} (…/samples); models on servoid/<vehicle>/<actuator>/model "
                   f"(put + get), health on …/status; liveliness {liveliness_key('service', cfg.service_id)}")

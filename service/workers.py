@@ -29,7 +29,7 @@ from typing import TextIO
 
 import zenoh
 
-from servoid.edge.bus import endpoints, make_config, open_session
+from servoid.edge.bus import endpoints, make_config, open_session, threads_said
 from servoid.edge.process import die_with_parent
 
 from servoid.service.config import ServeConfig
@@ -97,7 +97,7 @@ class Workers:
         self.session = open_session(zconf)
         listening = endpoints(zconf, "listen")
         self._say(f"hub: zenoh router listening on {', '.join(listening[:-1]) or 'nothing'} for drivers and clients, "
-                  f"{listening[-1]} for {cfg.workers} shard(s) (multicast scouting off)")
+                  f"{listening[-1]} for {cfg.workers} shard(s) (multicast scouting off, {threads_said()})")
         return listening[-1]
 
     def start(self, hub: str) -> None:

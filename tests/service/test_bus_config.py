@@ -105,6 +105,8 @@ def test_serve_runs_zenoh_on_the_application_runtime_unless_the_environment_says
         ours, theirs = zenoh_threads(serve.proc.pid), zenoh_threads(zenoh_default.proc.pid)
         assert ours and all(n.startswith("app-") for n in ours), ours
         assert {"acc-0", "net-0"} <= set(theirs), theirs  # rx and tx threads start with a first link
+        assert "(multicast scouting off, zenoh on one thread)" in serve.stdout
+        assert "zenoh threads ZENOH_RUNTIME='()'" in zenoh_default.stdout
     finally:
         assert serve.stop() == 0 and zenoh_default.stop() == 0
 
