@@ -24,8 +24,9 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
 #: zenoh's threads in a servoid process, unless the environment's ``ZENOH_RUNTIME`` names others: its receive,
 #: transmit, accept and network runtimes handed over to the application runtime, one worker thread for all.
-#: Receiving 500 streams' batches costs one core 28 % instead of 35 % with zenoh's default threads (two receive
-#: workers and one each for the others), 20–21 % instead of 24–26 % when each vehicle's batches come together
+#: Receiving 500 streams' batches costs a core of its own 28 % instead of 35 % with zenoh's default threads (two
+#: receive workers and one each for the others), 20–21 % instead of 24–26 % when each vehicle's batches come
+#: together; on a core kept busy by a lower-priority process the difference is within the runs' spread
 #: (docs/resources.md, "zenoh's threads").
 ZENOH_RUNTIME = "(rx: (handover: app), acc: (handover: app), tx: (handover: app), net: (handover: app))"
 
