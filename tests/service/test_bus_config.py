@@ -55,6 +55,17 @@ def test_per_mode_endpoint_lists_take_the_roles_entry(tmp_path):
     assert re.fullmatch(r"tcp/127\.0\.0\.1:\d+", listen) and not listen.endswith(":0")
 
 
+def a_model_comes_from(endpoint: str) -> None:
+    """Publish 2 001 samples of the servo loop to the service at ``endpoint`` as ``uav1/roll``; wait for its model."""
+    session = zenoh.open(make_config(mode="client", connect=[endpoint]))
+    try:
+        data = simulate_closed_loop(plant("servo"), 2001, np.random.default_rng(0)).signals
+        publish(session, to_batches(data, "uav1", "roll", 100))
+        wait_for(lambda: "servoid/uav1/roll/model" in get_models(session), what=f"a model from {endpoint}")
+    finally:
+        session.close()
+
+
 def test_serve_prints_the_port_it_really_listens_on(tmp_path):
     """A config file with port 0: the start-up line names a real port, and a client reaches it there."""
     path = write(tmp_path, '{ listen: { endpoints: ["tcp/127.0.0.1:0"] } }')
@@ -66,13 +77,7 @@ def test_serve_prints_the_port_it_really_listens_on(tmp_path):
         line = wait_for(lambda: re.search(r"listening on (tcp/127\.0\.0\.1:(\d+))", out.read_text()),
                         what="the listening line")
         assert line.group(2) != "0"
-        session = zenoh.open(make_config(mode="client", connect=[line.group(1)]))
-        try:
-            data = simulate_closed_loop(plant("servo"), 2001, np.random.default_rng(0)).signals
-            publish(session, to_batches(data, "uav1", "roll", 100))
-            wait_for(lambda: "servoid/uav1/roll/model" in get_models(session), what="a model over that port")
-        finally:
-            session.close()
+        a_model_comes_from(line.group(1))
     finally:
         proc.terminate()
         assert proc.wait(timeout=TIMEOUT_S) == 0
@@ -95,13 +100,7 @@ def test_serve_runs_zenoh_on_the_application_runtime_unless_the_environment_says
                                  env={"ZENOH_RUNTIME": "()"})
     try:
         serve.wait_ready(), zenoh_default.wait_ready()
-        session = zenoh.open(make_config(mode="client", connect=[serve.endpoint]))
-        try:
-            data = simulate_closed_loop(plant("servo"), 2001, np.random.default_rng(0)).signals
-            publish(session, to_batches(data, "uav1", "roll", 100))
-            wait_for(lambda: "servoid/uav1/roll/model" in get_models(session), what="a model")
-        finally:
-            session.close()
+        a_model_comes_from(serve.endpoint)
         ours, theirs = zenoh_threads(serve.proc.pid), zenoh_threads(zenoh_default.proc.pid)
         assert ours and all(n.startswith("app-") for n in ours), ours
         assert {"acc-0", "net-0"} <= set(theirs), theirs  # rx and tx threads start with a first link
