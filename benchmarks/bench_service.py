@@ -405,8 +405,7 @@ def publish(endpoint: str, names: list, indices: list[int], blocks: list[list[by
     die_with_parent()
     os.sched_setaffinity(0, cpus)
     rate = args_d["rate"]
-    vehicles = sorted({v for v, _ in names})
-    vehicle_index = {v: k for k, v in enumerate(vehicles)}
+    phases = put_phases(names, args_d)
     batch = int(round(rate * args_d["batch_ms"] / 1000))
     step_us = int(round(1e6 / rate))
     ticks = int(round(args_d["duration"] * 1000 / args_d["batch_ms"]))
@@ -423,7 +422,7 @@ def publish(endpoint: str, names: list, indices: list[int], blocks: list[list[by
     for k in range(ticks):
         t_rel = step_us * np.arange(k * batch, (k + 1) * batch, dtype=np.int64)
         for j, (i, (vehicle, actuator), pub) in enumerate(zip(indices, wire, pubs)):
-            due = start + k * period + put_phase(i, names, vehicle_index, args_d) * period
+            due = start + k * period + phases[i] * period
             while (now := time.monotonic()) < due:
                 time.sleep(min(due - now, 0.002))
             lag_max = max(lag_max, now - due)
@@ -440,19 +439,24 @@ def publish(endpoint: str, names: list, indices: list[int], blocks: list[list[by
     Path(out_path).write_text(json.dumps({"put_ns": put_ns, "lag_max": lag_max, "cpu_s": cpu}))
 
 
-def put_phase(i: int, names, vehicle_index: dict[str, int], args_d: dict) -> float:
-    """When stream ``i``'s batch is put, as a fraction of the batch period."""
+def vehicle_numbers(names) -> dict[str, int]:
+    """Each vehicle of the fleet ``names`` numbered in order: ``{vehicle: k}``."""
+    return {v: k for k, v in enumerate(sorted({v for v, _ in names}))}
+
+
+def put_phases(names, args_d: dict) -> list[float]:
+    """When each stream's batch is put, as a fraction of the batch period."""
     if args_d["burst"]:
-        return 0.0
-    if args_d.get("vehicle_puts"):
-        return vehicle_index[names[i][0]] / len(vehicle_index)
-    return i / len(names)
+        return [0.0] * len(names)
+    if args_d["vehicle_puts"]:
+        number = vehicle_numbers(names)
+        return [number[v] / len(number) for v, _ in names]
+    return [i / len(names) for i in range(len(names))]
 
 
 def publisher_streams(names, publishers: int) -> list[list[int]]:
     """The streams of each publisher process: whole vehicles in turn (a vehicle has one driver)."""
-    vehicles = sorted({v for v, _ in names})
-    owner = {v: k % publishers for k, v in enumerate(vehicles)}
+    owner = {v: k % publishers for v, k in vehicle_numbers(names).items()}
     return [[i for i, (v, _) in enumerate(names) if owner[v] == p] for p in range(publishers)]
 
 
@@ -467,7 +471,7 @@ def fleet_offsets(n: int, args) -> list[int]:
 def start_publishers(ctx, endpoint: str, names, blocks, args, start: float, offset_us: list[int], tmp: str) -> list:
     """``--publishers`` processes putting the fleet's batches from ``start`` (each writes ``tmp/pub<k>.json``), their
     sessions open: ``[(process, ready event), …]``."""
-    args_d = {k: getattr(args, k, False) for k in ("rate", "batch_ms", "duration", "update_s", "burst", "vehicle_puts")}
+    args_d = {k: getattr(args, k) for k in ("rate", "batch_ms", "duration", "update_s", "burst", "vehicle_puts")}
     cpus = sorted(_cpus(args.publisher_cpus))
     publishers = []
     for p, indices in enumerate(publisher_streams(names, args.publishers)):
