@@ -60,7 +60,7 @@ def hub(endpoint: str, cpu: int, ready, stop) -> None:
 
 
 def floor_peer(endpoint: str, mode: str, cpu: int, out_path: str, ready, stop, client: bool = False,
-               zenoh_runtime: str | None = None) -> None:
+               zenoh_runtime: str | None = None, bundles: bool = False) -> None:
     """Child process: a zenoh peer that receives every batch and does only what ``mode`` says."""
     from servoid.edge.process import die_with_parent
 
@@ -69,7 +69,7 @@ def floor_peer(endpoint: str, mode: str, cpu: int, out_path: str, ready, stop, c
     die_with_parent()
     import zenoh
 
-    from servoid.core.wire import peek
+    from servoid.core.wire import bundle_parts, peek
     from servoid.edge.bus import make_config, open_session
 
     from servoid.service.app import POLL_ACTIVE_S
@@ -87,6 +87,10 @@ def floor_peer(endpoint: str, mode: str, cpu: int, out_path: str, ready, stop, c
         queue.append((str(sample.key_expr), sample.payload.to_bytes()))
 
     def read(key: str, payload: bytes) -> None:
+        if bundles:  # as servoid serve reads a vehicle's bundle: its batches one by one, each named by the vehicle
+            vehicle = key.split("/")[1]
+            received[1] += sum(peek(part).vehicle == vehicle for part in bundle_parts(payload))
+            return
         header = peek(payload)
         received[1] += key == f"servoid/{header.vehicle}/{header.actuator}/samples"
 
@@ -111,7 +115,7 @@ def floor_peer(endpoint: str, mode: str, cpu: int, out_path: str, ready, stop, c
     config = make_config(mode="client", connect=[endpoint]) if client else make_config(mode="peer", listen=[endpoint])
     with open_session(config) as session:
         handler = {"count": on_count, "intake": on_intake, "channel": zenoh.handlers.FifoChannel(1 << 16)}[mode]
-        sub = session.declare_subscriber("servoid/*/*/samples", handler)
+        sub = session.declare_subscriber("servoid/*/@all/samples" if bundles else "servoid/*/*/samples", handler)
         thread = threading.Thread(target=channel_worker if mode == "channel" else worker, daemon=True)
         if mode != "count":
             thread.start()
@@ -141,7 +145,7 @@ def run_level(n: int, mode: str, args, blocks) -> dict:
             router.start()
             hub_ready.wait(60)
         peer = ctx.Process(target=floor_peer, args=(endpoint, mode, args.service_cpu, f"{tmp}/peer.json", ready, stop,
-                                                    args.via_hub, args.zenoh_runtime))
+                                                    args.via_hub, args.zenoh_runtime, args.bundle))
         peer.start()
         ready.wait(60)
         start = time.monotonic() + 5.0 + n / 200
@@ -164,14 +168,16 @@ def run_level(n: int, mode: str, args, blocks) -> dict:
         got = json.loads(Path(f"{tmp}/peer.json").read_text())
         pubs = [json.loads(Path(f"{tmp}/pub{p}.json").read_text()) for p in range(args.publishers)]
     put = n * ticks
+    per_sample = n / len({v for v, _ in names}) if args.bundle else 1  # batches per zenoh sample
+    batches = got["headers"] if mode != "count" else round(got["callbacks"] * per_sample)
     probes = [probe_before, speed_probe(range(os.cpu_count()))]
     speeds = {str(c): speed_summary(v, probes, c) for c, v in speeds.items()}
     per_stream_left_ms = 1e3 * max(1.0 - cpu / elapsed, 0.0) / n
     return {"streams": n, "mode": mode, "seconds": round(elapsed, 2), "batches_put": put,
-            "batches_received": got["callbacks"], "headers_read": got["headers"],
-            "batches_per_s": round(got["callbacks"] / elapsed, 1),
+            "samples_received": got["callbacks"], "batches_received": batches, "headers_read": got["headers"],
+            "batches_per_s": round(batches / elapsed, 1),
             "peer_cpu_pct": round(100 * cpu / elapsed, 1),
-            "cpu_per_batch_us": round(1e6 * cpu / max(got["callbacks"], 1), 1),
+            "cpu_per_batch_us": round(1e6 * cpu / max(batches, 1), 1),
             "left_per_stream_ms_per_s": round(per_stream_left_ms, 2),
             "publisher_cpu_pct": round(100 * sum(p["cpu_s"] for p in pubs) / elapsed, 1),
             "publisher_lag_max_ms": round(1e3 * max(p["lag_max"] for p in pubs), 1), "speed_during": speeds,

@@ -71,8 +71,8 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from servoid.core.wire import (ENCODING, MAGIC, MODEL_KEYS, STATUS_KEYS, VERSION, SampleBatch, model_key, samples_key,
-                               status_key)
+from servoid.core.wire import (BUNDLE_ENCODING, BUNDLE_HEADER, BUNDLE_MAGIC, ENCODING, MAGIC, MODEL_KEYS, STATUS_KEYS,
+                               VERSION, SampleBatch, bundle_key, model_key, samples_key, status_key)
 from servoid.edge.bus import make_config, open_session
 from servoid.edge.process import die_with_parent
 from servoid.service.pipeline import DEFERRED, JUDGING
@@ -304,7 +304,9 @@ def _cpus(text: str) -> set[int]:
 
 
 def put_mode(args) -> str:
-    return "burst" if args.burst else "per-vehicle" if getattr(args, "vehicle_puts", False) else "spread"
+    if args.burst:
+        return "burst"
+    return "bundled per-vehicle" if args.bundle else "per-vehicle" if args.vehicle_puts else "spread"
 
 
 def start_service(args, endpoint: str, workdir: Path) -> subprocess.Popen:
@@ -358,12 +360,14 @@ def receive(endpoint: str, out_path: str, ready, stop) -> None:
     Path(out_path).write_text(json.dumps({"models": ends, "statuses": statuses}))
 
 
-def open_publishers(endpoint: str, names) -> tuple:
+def open_publishers(endpoint: str, names, *, bundles: bool = False) -> tuple:
     """A client session (a servoid driver's: :func:`servoid.edge.bus.open_session`) and one BLOCK publisher per
-    ``(vehicle, actuator)``, once the service subscribes."""
+    ``(vehicle, actuator)`` (``bundles``: per vehicle, on its bundle key, in order), once the service subscribes."""
     session = open_session(make_config(mode="client", connect=[endpoint]))
-    pubs = [session.declare_publisher(samples_key(v, a), encoding=zenoh.Encoding(ENCODING),
-                                      congestion_control=zenoh.CongestionControl.BLOCK) for v, a in names]
+    keys = list(dict.fromkeys(bundle_key(v) for v, _ in names)) if bundles else [samples_key(v, a) for v, a in names]
+    encoding = zenoh.Encoding(BUNDLE_ENCODING if bundles else ENCODING)
+    pubs = [session.declare_publisher(key, encoding=encoding, congestion_control=zenoh.CongestionControl.BLOCK)
+            for key in keys]
     while not all(p.matching_status.matching for p in pubs):
         time.sleep(0.01)
     return session, pubs
@@ -411,8 +415,14 @@ def publish(endpoint: str, names: list, indices: list[int], blocks: list[list[by
     ticks = int(round(args_d["duration"] * 1000 / args_d["batch_ms"]))
     update_us = int(round(args_d["update_s"] * 1e6))
     period = args_d["batch_ms"] / 1000
-    session, pubs = open_publishers(endpoint, [names[i] for i in indices])
+    bundles = args_d["bundle"]
+    session, pubs = open_publishers(endpoint, [names[i] for i in indices], bundles=bundles)
     wire = [(names[i][0].encode(), names[i][1].encode()) for i in indices]
+    # the puts of one tick: (the first stream's index, its publisher, the streams' positions in ``indices``)
+    groups: dict[str, list[int]] = {}
+    for j, i in enumerate(indices):
+        groups.setdefault(names[i][0] if bundles else str(i), []).append(j)
+    puts = [(indices[js[0]], pub, js) for js, pub in zip(groups.values(), pubs)]
     ready.set()
     put_ns: list[tuple[int, int, int]] = []
     lag_max = 0.0
@@ -421,17 +431,25 @@ def publish(endpoint: str, names: list, indices: list[int], blocks: list[list[by
         time.sleep(0.001)
     for k in range(ticks):
         t_rel = step_us * np.arange(k * batch, (k + 1) * batch, dtype=np.int64)
-        for j, (i, (vehicle, actuator), pub) in enumerate(zip(indices, wire, pubs)):
-            due = start + k * period + phases[i] * period
+        for first, pub, js in puts:
+            due = start + k * period + phases[first] * period
             while (now := time.monotonic()) < due:
                 time.sleep(min(due - now, 0.002))
             lag_max = max(lag_max, now - due)
-            t = offset_us[i] + t_rel
-            loop = blocks[int(names[i][1][1:]) % len(blocks)]
-            pub.put(payload(vehicle, actuator, k, rate, t, loop[k % len(loop)]), attachment=f"seq={k}".encode())
-            end_us = int(t[-1]) + step_us
-            if end_us % update_us == 0:
-                put_ns.append((i, end_us, time.monotonic_ns()))
+            bodies, ends = [], []
+            for j in js:
+                i = indices[j]
+                t = offset_us[i] + t_rel
+                loop = blocks[int(names[i][1][1:]) % len(blocks)]
+                bodies.append(payload(*wire[j], k, rate, t, loop[k % len(loop)]))
+                ends.append((i, int(t[-1]) + step_us))
+            if bundles:
+                pub.put(BUNDLE_HEADER.pack(BUNDLE_MAGIC, VERSION, len(bodies)) + b"".join(bodies))
+            else:
+                pub.put(bodies[0], attachment=f"seq={k}".encode())
+            for i, end_us in ends:
+                if end_us % update_us == 0:
+                    put_ns.append((i, end_us, time.monotonic_ns()))
     cpu = time.process_time() - cpu0
     for p in pubs:
         p.undeclare()
@@ -448,7 +466,7 @@ def put_phases(names, args_d: dict) -> list[float]:
     """When each stream's batch is put, as a fraction of the batch period."""
     if args_d["burst"]:
         return [0.0] * len(names)
-    if args_d["vehicle_puts"]:
+    if args_d["vehicle_puts"] or args_d["bundle"]:
         number = vehicle_numbers(names)
         return [number[v] / len(number) for v, _ in names]
     return [i / len(names) for i in range(len(names))]
@@ -471,7 +489,8 @@ def fleet_offsets(n: int, args) -> list[int]:
 def start_publishers(ctx, endpoint: str, names, blocks, args, start: float, offset_us: list[int], tmp: str) -> list:
     """``--publishers`` processes putting the fleet's batches from ``start`` (each writes ``tmp/pub<k>.json``), their
     sessions open: ``[(process, ready event), …]``."""
-    args_d = {k: getattr(args, k) for k in ("rate", "batch_ms", "duration", "update_s", "burst", "vehicle_puts")}
+    args_d = {k: getattr(args, k) for k in ("rate", "batch_ms", "duration", "update_s", "burst", "vehicle_puts",
+                                            "bundle")}
     cpus = sorted(_cpus(args.publisher_cpus))
     publishers = []
     for p, indices in enumerate(publisher_streams(names, args.publishers)):
@@ -744,6 +763,8 @@ def add_driver_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--publisher-cpus", default="1", help="CPUs of the publishers, one each in turn [1]")
     p.add_argument("--vehicle-puts", action="store_true", help="a vehicle's actuators put their batches together "
                    "(one driver per vehicle), the vehicles spread over the period")
+    p.add_argument("--bundle", action="store_true", help="a vehicle's batches of a tick in one sample on its bundle "
+                   "key (a driver's --bundle; implies --vehicle-puts' spread)")
     p.add_argument("--zenoh-runtime", metavar="RON", help="ZENOH_RUNTIME of the receiving process(es) "
                    "(zenoh's threads; default: the service's own)")
 

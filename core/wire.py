@@ -26,6 +26,19 @@ Sample batch encoding ``application/x-servoid-samplebatch;v=1`` — little-endia
     44     …     vehicle, actuator (UTF-8)
     …      8·n   t_us (uint64) — vehicle clock [µs]
     …      8·n·(n_r+n_u+n_y)  values (float64), row-major [r | u | y]; NaN = missing
+
+Vehicle bundle ``application/x-servoid-samplebundle;v=1`` on ``servoid/<vehicle>/@all/samples`` — one zenoh sample
+carrying sample batches of one vehicle's actuators (a driver's ``--bundle``: one put per vehicle and read instead of
+one per actuator; docs/resources.md, "Vehicle bundles")::
+
+    offset size  field
+    0      4     magic b"SVBN"
+    4      2     version (uint16) = 1
+    6      2     count (uint16), 1 … MAX_BUNDLE
+    8      …     ``count`` sample batches back to back, each as above (its header gives its length)
+
+``@all`` is a verbatim chunk: ``servoid/**`` and ``servoid/*/*/samples`` never match it, so a subscriber to the
+per-actuator keys neither sees bundles nor counts them twice.
 """
 
 from __future__ import annotations
@@ -53,6 +66,13 @@ MAX_CHANNELS = 64
 #: would make a sampling period of 1e308 µs, and every time computed from it overflow).
 MIN_RATE_HZ, MAX_RATE_HZ = 1e-3, 1e6
 _NAME = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
+BUNDLE_ENCODING = "application/x-servoid-samplebundle;v=1"
+BUNDLE_MAGIC = b"SVBN"
+BUNDLE_HEADER = struct.Struct("<4sHH")
+#: Batches one bundle may carry (a vehicle's actuators, each with a few batches of one read).
+MAX_BUNDLE = 4096
+#: The key chunk of a vehicle's bundles, in place of an actuator's name.
+BUNDLE_CHUNK = "@all"
 
 
 #: What the service subscribes to (intersected with its ``--keys``) and answers ``get`` on.
@@ -106,6 +126,33 @@ def model_key(vehicle: str, actuator: str) -> str:
 
 def status_key(vehicle: str, actuator: str) -> str:
     return f"servoid/{check_name(vehicle, 'vehicle')}/{check_name(actuator, 'actuator')}/status"
+
+
+def bundle_key(vehicle: str) -> str:
+    return f"servoid/{check_name(vehicle, 'vehicle')}/{BUNDLE_CHUNK}/samples"
+
+
+def bundle_vehicle(key: str) -> str | None:
+    """The vehicle of a bundle key ``servoid/<vehicle>/@all/samples``; ``None`` for any other key."""
+    parts = key.split("/")
+    if len(parts) != 4 or parts[0] != "servoid" or parts[2] != BUNDLE_CHUNK or parts[3] != "samples":
+        return None
+    return parts[1] if _NAME.match(parts[1]) else None
+
+
+def bundle_subscriptions(expressions) -> tuple[str, ...]:
+    """The bundle keys to subscribe to beside per-actuator sample expressions ``servoid/<V>/…``: the vehicle chunk
+    ``<V>`` kept (a shard's ``$*<c>``, a named vehicle), anything else (``**``, a key outside ``servoid/``)
+    widened to every vehicle, ``servoid/*/@all/samples``. The receiver filters the batches inside by the
+    original expressions (a bundle may carry actuators they leave out)."""
+    out: list[str] = []
+    for expr in expressions:
+        parts = str(expr).split("/")
+        vehicle = parts[1] if len(parts) > 2 and parts[0] == "servoid" and parts[1] != "**" else "*"
+        key = f"servoid/{vehicle}/{BUNDLE_CHUNK}/samples"
+        if key not in out:
+            out.append(key)
+    return tuple(out)
 
 
 def link_status_key(vehicle: str) -> str:
@@ -318,6 +365,44 @@ def peek(data: bytes) -> BatchHeader:
     first = _U64.unpack_from(buf, pos)[0] if n else None
     last = _U64.unpack_from(buf, pos + 8 * (n - 1))[0] if n else None
     return BatchHeader(vehicle, actuator, seg, seq, rate, n, (n_r, n_u, n_y), first, last, pos)
+
+
+def encode_bundle(batches) -> bytes:
+    """One vehicle bundle of ``batches`` (encoded :class:`SampleBatch` or their bytes), in the order given."""
+    parts = [b if isinstance(b, (bytes, bytearray)) else b.encode() for b in batches]
+    if not 1 <= len(parts) <= MAX_BUNDLE:
+        raise DataShapeError(f"a bundle carries 1 … {MAX_BUNDLE} batches, got {len(parts)}")
+    return b"".join([BUNDLE_HEADER.pack(BUNDLE_MAGIC, VERSION, len(parts)), *parts])
+
+
+def bundle_parts(data: bytes) -> list[bytes]:
+    """The encoded batches of a vehicle bundle, each to be read with :func:`peek`; a bundle whose framing is broken
+    (magic, version, count, a batch running past its end, bytes left over) raises :class:`DecodeError`. Only the
+    framing is read here: each part's own checks are :func:`peek`'s."""
+    if len(data) < BUNDLE_HEADER.size:
+        raise DecodeError(f"sample bundle truncated: {len(data)} bytes < header {BUNDLE_HEADER.size}")
+    magic, version, count = BUNDLE_HEADER.unpack_from(data)
+    if magic != BUNDLE_MAGIC:
+        raise DecodeError(f"not a sample bundle (magic {magic!r})")
+    if version != VERSION:
+        raise DecodeError(f"unsupported sample bundle version {version} (this build reads {VERSION})")
+    if not 1 <= count <= MAX_BUNDLE:
+        raise DecodeError(f"sample bundle count {count} outside 1 … {MAX_BUNDLE}")
+    parts, pos = [], BUNDLE_HEADER.size
+    for k in range(count):
+        if len(data) - pos < HEADER.size:
+            raise DecodeError(f"sample bundle truncated in batch {k + 1} of {count}")
+        _, _, _, n, n_r, n_u, n_y, lv, la, _, _, _ = HEADER.unpack_from(data, pos)
+        if n > MAX_SAMPLES or not all(1 <= c <= MAX_CHANNELS for c in (n_r, n_u, n_y)):
+            raise DecodeError(f"sample bundle: batch {k + 1} too large or empty: n={n}, channels=({n_r}, {n_u}, {n_y})")
+        end = pos + HEADER.size + lv + la + 8 * n * (1 + n_r + n_u + n_y)
+        if end > len(data):
+            raise DecodeError(f"sample bundle truncated in batch {k + 1} of {count}")
+        parts.append(data[pos:end])
+        pos = end
+    if pos != len(data):
+        raise DecodeError(f"sample bundle has {len(data) - pos} bytes after its {count} batches")
+    return parts
 
 
 # --- status payloads ---------------------------------------------------------------------------------

@@ -35,8 +35,9 @@ from typing import TextIO
 import zenoh
 
 from servoid.core.errors import DataShapeError, UsageError
-from servoid.core.wire import (MODEL_KEYS, SAMPLES_KEYS, DecodeError, StreamStatus, liveliness_key,
-                               model_key, parse_stream_key, peek, samples_key, status_key)
+from servoid.core.wire import (BUNDLE_CHUNK, MODEL_KEYS, SAMPLES_KEYS, DecodeError, StreamStatus, bundle_key,
+                               bundle_parts, bundle_subscriptions, bundle_vehicle, liveliness_key, model_key,
+                               parse_stream_key, peek, samples_key, status_key)
 from servoid.edge.bus import endpoints, make_config, open_session, threads_said
 from servoid.edge.cli import silence_broken_stdout, stop_on_signals, usage_failure
 
@@ -47,6 +48,7 @@ from servoid.service.state import ModelStore, StateError
 from servoid.service.workers import run_workers
 
 log = logging.getLogger(__name__)
+_BUNDLE_END = f"/{BUNDLE_CHUNK}/samples"
 
 #: Worker sleep when the queue is empty: while batches flow / after a quiet second [s].
 POLL_ACTIVE_S = 0.001
@@ -191,8 +193,10 @@ class Service:
         self.config = config
         self.out, self.err = out, err
         # A shard subscribes to its own expressions; a --keys narrower than everything then filters them.
-        self._keys = None if config.shard is None or config.keys in ("servoid/**", SAMPLES_KEYS) else zenoh.KeyExpr(
-            config.keys)
+        everything = config.keys in ("servoid/**", SAMPLES_KEYS)
+        self._keys = None if config.shard is None or everything else zenoh.KeyExpr(config.keys)
+        # A vehicle's bundle may carry actuators outside --keys: its batches are filtered one by one.
+        self._bundle_keys = None if everything else zenoh.KeyExpr(config.keys)
         self.judge = JudgeProcess() if config.judge == "process" else None
         self.pipeline = Pipeline(config.pipeline, judge=self.judge)
         self._queue = _BatchQueue(config.queue_size, config.queue_bytes)
@@ -247,7 +251,7 @@ class Service:
         self.session = s = open_session(zconf)
         self._declared = [
             *(s.declare_subscriber(keys, self._on_sample, allowed_origin=zenoh.Locality.REMOTE)
-              for keys in cfg.subscriptions),
+              for keys in (*cfg.subscriptions, *bundle_subscriptions(cfg.subscriptions))),
             s.declare_queryable(MODEL_KEYS, self._on_query, complete=False),
             s.liveliness().declare_token(liveliness_key("service", cfg.service_id)),
         ]
@@ -257,7 +261,8 @@ class Service:
                   + (f", connecting to {', '.join(connecting)}" if connecting else "")
                   + f" (multicast scouting off, {threads_said()})")
         shard = "" if cfg.shard is None else f", shard {cfg.shard[0]}/{cfg.shard[1]} (vehicles by their last character)"
-        self._say(f"samples from {cfg.keys}{shard} (…/samples); models on servoid/<vehicle>/<actuator>/model "
+        self._say(f"samples from {cfg.keys}{shard} (…/samples, and vehicles' bundles on servoid/<vehicle>/"
+                  f"{BUNDLE_CHUNK}/samples); models on servoid/<vehicle>/<actuator>/model "
                   f"(put + get), health on …/status; liveliness {liveliness_key('service', cfg.service_id)}")
         self._say(_describe_pipeline(cfg))
         if self.judge is not None:
@@ -310,7 +315,7 @@ class Service:
         self._say(f"recording: rerun to {' and '.join(where)}")
 
     def __exit__(self, *exc) -> None:
-        subscribers = len(self.config.subscriptions)
+        subscribers = len(self.config.subscriptions) + len(bundle_subscriptions(self.config.subscriptions))
         for decl in self._declared[:subscribers]:  # the subscribers first: no new batches while shutting down
             decl.undeclare()
         if self.recorder is not None:
@@ -340,7 +345,8 @@ class Service:
     # --- zenoh callbacks (short: enqueue or read a table) ----------------------------------------
     def _on_sample(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
-        if not key.endswith("/samples") or (self._keys is not None and not self._keys.intersects(sample.key_expr)):
+        if not key.endswith("/samples") or (self._keys is not None and not key.endswith(_BUNDLE_END)
+                                            and not self._keys.intersects(sample.key_expr)):
             return
         size = len(sample.payload)
         if size > self.config.max_payload_bytes:  # refused before it is copied or queued
@@ -402,13 +408,33 @@ class Service:
         self._kind_log.add(f"internal error ({type(exc).__name__})", where)
 
     def _handle(self, key: str, payload: bytes, received: float) -> None:
+        vehicle = bundle_vehicle(key) if key.endswith(_BUNDLE_END) else None
+        if vehicle is None:
+            self._handle_batch(key, payload, received)
+            return
         try:
-            header = peek(payload)
-            if key != f"servoid/{header.vehicle}/{header.actuator}/samples":  # names checked by peek
-                raise DecodeError(f"batch names {header.vehicle}/{header.actuator} but arrived on {key}")
+            parts = bundle_parts(payload)
         except DecodeError as exc:
             self._count_decode_error(key, exc)
             return
+        for part in parts:
+            self._handle_batch(key, part, received, vehicle)
+
+    def _handle_batch(self, key: str, payload: bytes, received: float, bundled: str | None = None) -> None:
+        """One batch that arrived on ``key``, alone or in the bundle of vehicle ``bundled``."""
+        try:
+            header = peek(payload)
+            if bundled is None and key != f"servoid/{header.vehicle}/{header.actuator}/samples":  # names: by peek
+                raise DecodeError(f"batch names {header.vehicle}/{header.actuator} but arrived on {key}")
+            if bundled is not None and header.vehicle != bundled:
+                raise DecodeError(f"batch names {header.vehicle}/{header.actuator} but arrived in {key}")
+        except DecodeError as exc:
+            self._count_decode_error(key, exc)
+            return
+        if bundled is not None:
+            key = samples_key(header.vehicle, header.actuator)
+            if self._bundle_keys is not None and not self._bundle_keys.intersects(zenoh.KeyExpr(key)):
+                return  # not a stream of this service: a bundle is subscribed to by its vehicle alone
         self.batches += 1
         fed = self.pipeline.offer(header, payload, now=received)
         if fed:
@@ -450,6 +476,13 @@ class Service:
             self._record(lambda rec, u=update: rec.on_model(u))
 
     def _count_decode_error(self, key: str, exc: DecodeError) -> None:
+        vehicle = bundle_vehicle(key)
+        if vehicle is not None:  # a bundle, or a batch inside one: counted for the vehicle's streams
+            self.decode_errors.add((vehicle, BUNDLE_CHUNK))
+            self._dirty.update(s for s in self.pipeline.streams() if s[0] == vehicle)
+            self._kind_log.add("undecodable", key)
+            log.debug("decode error on %s: %s", key, exc)
+            return
         try:
             vehicle, actuator, _ = parse_stream_key(key)
         except DataShapeError:  # a key no stream can have: counted, not attributed
@@ -485,9 +518,13 @@ class Service:
     def _publish_status(self, status: StreamStatus) -> None:
         stream = (status.vehicle, status.actuator)
         last, worst = self._latency_ms.get(stream, (None, None))
-        body = status.to_dict(decode_errors=self.decode_errors.get(stream),
-                              queue_drops=self.drops.get(samples_key(*stream)),
-                              too_large=self.rejections.get(("too_large", samples_key(*stream))),
+        # a bundle of the stream's vehicle that was lost or unreadable may have held one of its batches: counted too
+        bundle = bundle_key(status.vehicle)
+        body = status.to_dict(decode_errors=self.decode_errors.get(stream) + self.decode_errors.get(
+                                  (status.vehicle, BUNDLE_CHUNK)),
+                              queue_drops=self.drops.get(samples_key(*stream)) + self.drops.get(bundle),
+                              too_large=self.rejections.get(("too_large", samples_key(*stream)))
+                              + self.rejections.get(("too_large", bundle)),
                               latency_ms=last, latency_max_ms=worst, service=self.config.service_id,
                               time=time.time())
         self._publisher(status_key(*stream), reliable=False).put(json.dumps(body))

@@ -37,7 +37,7 @@ import can
 import zenoh
 from dronecan.driver.common import DriverError
 from servoid.core.errors import DataShapeError, UsageError
-from servoid.core.wire import check_name, link_status_key, liveliness_key, samples_key
+from servoid.core.wire import bundle_key, check_name, link_status_key, liveliness_key, samples_key
 
 from servoid.edge.bus import add_bus_arguments
 from servoid.edge.cli import CommandParser, stop_on_signals, usage_failure
@@ -49,7 +49,7 @@ from servoid.edge.net import loopback_host
 from servoid.drivers.can.decode import CanLinkDecoder, build_streams
 from servoid.drivers.can.node import NodeTap
 from servoid.drivers.mapping import Mapping, load_mapping
-from servoid.drivers.publish import BusPublisher
+from servoid.drivers.publish import BusPublisher, add_publish_arguments
 
 PROG = "servoid drive can"
 STATUS_PERIOD_S = 1.0
@@ -68,6 +68,7 @@ class DriveConfig:
     bus: CanBusConfig
     driver_id: str
     duration_s: float | None = None
+    bundle: bool = False
 
 
 @dataclass(frozen=True, slots=True)
@@ -104,7 +105,8 @@ def _announce(config: DriveConfig, mapping: Mapping, zconfig: zenoh.Config, out)
     for line in _describe_mapping(mapping):
         print(f"{PROG}:   {line}", file=out, flush=True)
     connected = endpoints(zconfig, "connect")
-    keys = [samples_key(a.vehicle, a.name) for a in mapping.actuators]
+    keys = ([bundle_key(v) for v in sorted({a.vehicle for a in mapping.actuators})] if config.bundle
+            else [samples_key(a.vehicle, a.name) for a in mapping.actuators])
     keys += [link_status_key(v) for v in sorted({a.vehicle for a in mapping.actuators})]
     print(f"{PROG}: publishing {', '.join(keys)} and liveliness {liveliness_key('driver', config.driver_id)} "
           f"on zenoh {', '.join(connected)}", file=out, flush=True)
@@ -216,8 +218,7 @@ def _loop(tap: NodeTap, link: _Link, publisher: BusPublisher, stop: threading.Ev
             try:
                 tap.spin(SPIN_SLICE_S)
             except DriverError as exc:
-                for batch in tap.take() + tap.decoder.gap():
-                    publisher.publish(batch)
+                publisher.publish_all(tap.take() + tap.decoder.gap())
                 link.lost(exc)
                 _publish_status(tap, link, publisher)
         else:
@@ -228,8 +229,7 @@ def _loop(tap: NodeTap, link: _Link, publisher: BusPublisher, stop: threading.Ev
                       file=out, flush=True)
             else:
                 link.wait(stop, SPIN_SLICE_S * 5)
-        for batch in tap.take():
-            publisher.publish(batch)
+        publisher.publish_all(tap.take())
         now = time.monotonic()
         if now >= status_due:
             _publish_status(tap, link, publisher)
@@ -268,14 +268,13 @@ def run(config: DriveConfig, mapping: Mapping, zconfig: zenoh.Config, stop: thre
     try:
         tap = NodeTap(link.node, decoder)
         with open_session(zconfig) as session:
-            publisher = BusPublisher(session, config.driver_id)
+            publisher = BusPublisher(session, config.driver_id, bundle=config.bundle)
             try:
                 _announce(config, mapping, zconfig, out)
                 try:
                     _loop(tap, link, publisher, stop, config.duration_s, out)
                 finally:
-                    for batch in tap.finish():
-                        publisher.publish(batch)
+                    publisher.publish_all(tap.finish())
                     statuses = _publish_status(tap, link, publisher)
             finally:
                 publisher.close()
@@ -299,6 +298,7 @@ def _parser() -> argparse.ArgumentParser:
                    help=f"socketcand port (default {SOCKETCAND_DEFAULT_PORT})")
     p.add_argument("--driver-id", help="liveliness id (default can-<channel>)")
     p.add_argument("--duration", type=float, help="stop after this many seconds (default: run until stopped)")
+    add_publish_arguments(p)
     add_bus_arguments(p)
     return p
 
@@ -317,7 +317,8 @@ def config_from_args(args: argparse.Namespace) -> DriveConfig:
         driver_id = check_name(args.driver_id or default_driver_id(args.channel), "--driver-id")
     except DataShapeError as exc:
         raise UsageError(str(exc)) from None
-    return DriveConfig(CanBusConfig(args.interface, args.channel, host, args.port), driver_id, args.duration)
+    return DriveConfig(CanBusConfig(args.interface, args.channel, host, args.port), driver_id, args.duration,
+                       args.bundle)
 
 
 def _quiet_libraries() -> None:

@@ -247,10 +247,9 @@ def replay_can_log(path: Path, mapping: Mapping, publisher, *, speed: float | No
     sent = {"batches": 0, "samples": 0}
 
     def publish(batches: list[SampleBatch]) -> None:
-        for batch in batches:
-            publisher.publish(batch)
-            sent["batches"] += 1
-            sent["samples"] += len(batch)
+        publisher.publish_all(batches)
+        sent["batches"] += len(batches)
+        sent["samples"] += sum(len(batch) for batch in batches)
 
     def publish_status() -> dict[str, dict]:
         statuses = {v: tap.status(v) for v in decoder.vehicles}
@@ -293,6 +292,10 @@ class CollectingPublisher:
 
     def publish(self, batch: SampleBatch) -> None:
         self.batches.setdefault((batch.vehicle, batch.actuator), []).append(batch)
+
+    def publish_all(self, batches) -> None:
+        for batch in batches:
+            self.publish(batch)
 
     def publish_link_status(self, status: LinkStatus, **extra) -> None:
         self.link_status.setdefault(status.vehicle, []).append(status.to_dict(**extra))

@@ -210,10 +210,10 @@ def publish_field_log(log: FieldLog, publisher, *, speed: float | None, stop: th
     sent = [0, 0]  # batches, samples
 
     def publish(batches) -> None:
-        for batch in batches:
-            publisher.publish(batch)
-            sent[0] += 1
-            sent[1] += len(batch)
+        batches = list(batches)
+        publisher.publish_all(batches)
+        sent[0] += len(batches)
+        sent[1] += sum(len(batch) for batch in batches)
 
     next_status, stopped = None, False
     for tick in decoder.ticks():

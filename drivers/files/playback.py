@@ -65,16 +65,14 @@ def publish_records(records: Iterable[TlogRecord], decoder: LinkDecoder, publish
         if speed is not None:
             stop.wait(max(0.0, wall0 + (tick.t_us - seen.first_us) / 1e6 / speed - time.monotonic()))
         stopped = stop.is_set()
-        for b in tick.batches:
-            publisher.publish(b)
+        publisher.publish_all(tick.batches)
         last_t = tick.t_us
         if next_status is None or tick.t_us >= next_status:
             publish_status(publisher, decoder, tick.t_us, source=source)
             next_status = tick.t_us + STATUS_EVERY_US
         if stopped:
             break
-    for b in decoder.finish():
-        publisher.publish(b)
+    publisher.publish_all(decoder.finish())
     last_t = max(last_t, seen.last_us)
     publish_status(publisher, decoder, last_t, source=source, final=True)
     return ReplayReport(seen.count, (last_t - seen.first_us) / 1e6 if seen.count else 0.0,

@@ -44,7 +44,7 @@ from servoid.drivers.mapping import load_mapping
 from servoid.drivers.mavlink.decode import build_streams
 from servoid.drivers.mavlink.link import LinkDecoder
 from servoid.drivers.files.playback import ReplayReport, publish_records
-from servoid.drivers.publish import BusPublisher, describe_publishing
+from servoid.drivers.publish import BusPublisher, add_publish_arguments, describe_publishing
 
 PROG = "servoid replay"
 MAVLINK_SUFFIXES = (".tlog", ".mavlink")
@@ -62,6 +62,7 @@ class ReplayConfig:
     speed: float | None
     zenoh_config: zenoh.Config = field(compare=False, repr=False)
     driver_id: str
+    bundle: bool = False
 
     @classmethod
     def from_args(cls, argv: list[str] | None) -> "ReplayConfig":
@@ -74,6 +75,7 @@ class ReplayConfig:
         pace.add_argument("--speed", type=float, default=1.0, help="multiple of real time [1]")
         pace.add_argument("--as-fast-as-possible", action="store_true", help="do not wait between records")
         p.add_argument("--driver-id", default=None, help="liveliness id [replay-<file stem>]")
+        add_publish_arguments(p)
         add_bus_arguments(p)
         args = p.parse_args(argv)
         if not args.as_fast_as_possible and not (math.isfinite(args.speed) and args.speed > 0):
@@ -84,7 +86,8 @@ class ReplayConfig:
             zconf = config_from_args(args)
         except DataShapeError as exc:
             raise UsageError(str(exc)) from None
-        return cls(args.file, args.mapping, None if args.as_fast_as_possible else args.speed, zconf, driver_id)
+        return cls(args.file, args.mapping, None if args.as_fast_as_possible else args.speed, zconf, driver_id,
+                   args.bundle)
 
 
 def _sanitise(name: str) -> str:
@@ -114,7 +117,7 @@ def main(argv: list[str] | None = None) -> int:
         return _failure(str(exc), 2)
     return _run(config, lambda publisher, stop: _replay_tlog(config, decoder, records, scan, publisher, stop),
                 describe=describe_publishing(PROG, (s.mapping for s in decoder.streams), config.zenoh_config,
-                                             config.driver_id))
+                                             config.driver_id, bundle=config.bundle))
 
 
 def _replay_tlog(config, decoder, records, scan, publisher, stop) -> ReplayReport:
@@ -150,7 +153,7 @@ def _replay_field_log(config: ReplayConfig, open_log) -> int:
         return publish_field_log(log, publisher, speed=config.speed, stop=stop)
 
     return _run(config, replay, describe=describe_publishing(PROG, mapping.actuators, config.zenoh_config,
-                                                             config.driver_id))
+                                                             config.driver_id, bundle=config.bundle))
 
 
 def _run(config: ReplayConfig, replay, *, describe: list[str]) -> int:
@@ -163,7 +166,7 @@ def _run(config: ReplayConfig, replay, *, describe: list[str]) -> int:
         except zenoh.ZError as exc:
             return _failure(f"cannot open the zenoh session ({exc})", 1)
         with session:
-            publisher = BusPublisher(session, config.driver_id)
+            publisher = BusPublisher(session, config.driver_id, bundle=config.bundle)
             try:
                 print(f"{PROG}: replaying {config.file} ({config.file.stat().st_size} bytes), {pace}", flush=True)
                 for line in describe:

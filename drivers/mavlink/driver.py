@@ -55,7 +55,7 @@ from servoid.edge.net import loopback_host_port, loopback_udp
 from servoid.drivers.mapping import load_mapping
 from servoid.drivers.mavlink.decode import build_streams
 from servoid.drivers.mavlink.link import HEARTBEAT_TIMEOUT_S, LinkDecoder
-from servoid.drivers.publish import BusPublisher, describe_publishing
+from servoid.drivers.publish import BusPublisher, add_publish_arguments, describe_publishing
 from servoid.drivers.files.playback import ReplayReport, publish_records, publish_status
 from servoid.drivers.files.tlog import TlogError, TlogScan, new_parser, read_records
 
@@ -144,6 +144,7 @@ class DriverConfig:
     duration_s: float | None = None
     baud: int = 115200
     heartbeat_timeout_s: float = HEARTBEAT_TIMEOUT_S
+    bundle: bool = False
 
     @classmethod
     def from_args(cls, argv: list[str] | None) -> "DriverConfig":
@@ -161,6 +162,7 @@ class DriverConfig:
         p.add_argument("--baud", type=int, default=115200, help="serial baud rate [115200]")
         p.add_argument("--heartbeat-timeout", type=float, default=HEARTBEAT_TIMEOUT_S,
                        help=f"link loss after this long without a vehicle HEARTBEAT [{HEARTBEAT_TIMEOUT_S:g} s]")
+        add_publish_arguments(p)
         add_bus_arguments(p)
         args = p.parse_args(argv)
         key = parse_signing_key(args.signing_key)
@@ -178,7 +180,7 @@ class DriverConfig:
         except DataShapeError as exc:
             raise UsageError(str(exc)) from None
         return cls(parse_connection(args.connect), args.mapping, zconf, key, args.require_signing,
-                   args.driver_id, args.duration, args.baud, args.heartbeat_timeout)
+                   args.driver_id, args.duration, args.baud, args.heartbeat_timeout, args.bundle)
 
 
 def default_driver_id(decoder: LinkDecoder) -> str:
@@ -358,12 +360,10 @@ def run_live(link: LiveLink, decoder: LinkDecoder, publisher: BusPublisher, stop
     next_tick, next_status, next_heartbeat = now + TICK_S, now + STATUS_EVERY_S, now
     while not stop.is_set() and (duration_s is None or time.monotonic() - start < duration_s):
         link.wait(max(0.0, min(next_tick, next_status, next_heartbeat) - time.time()))
-        for b in link.read(decoder):
-            publisher.publish(b)
+        publisher.publish_all(link.read(decoder))
         now = time.time()
         if now >= next_tick:
-            for b in decoder.tick(int(now * 1e6)):
-                publisher.publish(b)
+            publisher.publish_all(decoder.tick(int(now * 1e6)))
             next_tick = now + TICK_S
         if now >= next_status:
             publish_status(publisher, decoder, int(now * 1e6), source="live")
@@ -371,8 +371,7 @@ def run_live(link: LiveLink, decoder: LinkDecoder, publisher: BusPublisher, stop
         if now >= next_heartbeat:
             link.send_heartbeat()
             next_heartbeat = now + HEARTBEAT_EVERY_S
-    for b in link.read(decoder) + decoder.finish():
-        publisher.publish(b)
+    publisher.publish_all(link.read(decoder) + decoder.finish())
     end_us = _now_us()
     publish_status(publisher, decoder, end_us, source="live", final=True)
     return LiveReport(time.monotonic() - start, publisher.batches, publisher.samples, end_us)
@@ -439,10 +438,10 @@ def _run(config: DriverConfig, decoder: LinkDecoder, driver_id: str, stop: threa
         except zenoh.ZError as exc:
             return _error(f"cannot open the zenoh session ({exc})", 1)
         with session:
-            publisher = BusPublisher(session, driver_id)
+            publisher = BusPublisher(session, driver_id, bundle=config.bundle)
             try:
                 for line in describe_publishing(PROG, (s.mapping for s in decoder.streams), config.zenoh_config,
-                                                driver_id):
+                                                driver_id, bundle=config.bundle):
                     print(line, flush=True)
                 print(f"{PROG}: ready (pid {os.getpid()})", flush=True)
                 report = _drive(config, decoder, link, publisher, stop)
