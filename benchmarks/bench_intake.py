@@ -153,12 +153,14 @@ def run_level(n: int, mode: str, args, blocks) -> dict:
         while time.monotonic() < start:
             time.sleep(0.001)
         cpu0 = cpu_seconds(peer.pid)
+        hub0 = cpu_seconds(router.pid) if router is not None else 0.0
         samplers = [(c, start_speed_sampler(c)) for c in range(os.cpu_count())]  # the CPUs' speed (bench_service)
         try:
             for child, _ in publishers:
                 child.join()
             elapsed = time.monotonic() - start
             cpu = cpu_seconds(peer.pid) - cpu0
+            hub_cpu = cpu_seconds(router.pid) - hub0 if router is not None else None
         finally:
             speeds = {c: speed_samples(sampler) for c, sampler in samplers}
         stop.set()
@@ -180,6 +182,7 @@ def run_level(n: int, mode: str, args, blocks) -> dict:
             "cpu_per_batch_us": round(1e6 * cpu / max(batches, 1), 1),
             "left_per_stream_ms_per_s": round(per_stream_left_ms, 2),
             "publisher_cpu_pct": round(100 * sum(p["cpu_s"] for p in pubs) / elapsed, 1),
+            "hub_cpu_pct": None if hub_cpu is None else round(100 * hub_cpu / elapsed, 1),
             "publisher_lag_max_ms": round(1e3 * max(p["lag_max"] for p in pubs), 1), "speed_during": speeds,
             "probe_before": probes[0], "probe_after": probes[1]}
 
@@ -210,7 +213,8 @@ def main(argv: list[str] | None = None) -> int:
           f"{args.publisher_cpus}; {args.rate:g} Hz streams, {args.batch_ms:g} ms batches, "
           f"{put_mode(args)} puts, {args.duration:g} s per level")
     print("streams | mode | received / put | batches/s | peer CPU % | CPU/batch µs | left per stream ms/s "
-          "| publisher CPU % | publisher lag max ms | CPU speed during: median ms per 10⁶ iterations (% fast)")
+          "| publisher CPU % | publisher lag max ms" + (" | hub CPU %" if args.via_hub else "")
+          + " | CPU speed during: median ms per 10⁶ iterations (% fast)")
     results = []
     for n in (int(s) for s in args.streams.split(",")):
         for mode in modes:
@@ -218,7 +222,8 @@ def main(argv: list[str] | None = None) -> int:
             results.append(r)
             print(f"{n} | {mode} | {r['batches_received']}/{r['batches_put']} | {r['batches_per_s']} | "
                   f"{r['peer_cpu_pct']} | {r['cpu_per_batch_us']} | {r['left_per_stream_ms_per_s']} | "
-                  f"{r['publisher_cpu_pct']} | {r['publisher_lag_max_ms']} | {speed_text(r['speed_during'])}",
+                  f"{r['publisher_cpu_pct']} | {r['publisher_lag_max_ms']} | "
+                  + (f"{r['hub_cpu_pct']} | " if args.via_hub else "") + speed_text(r['speed_during']),
                   flush=True)
     if args.json:
         args.json.write_text(json.dumps({"args": {k: str(v) for k, v in vars(args).items()}, "results": results},

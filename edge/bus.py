@@ -29,6 +29,13 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 #: together; on a core kept busy by a lower-priority process the difference is within the runs' spread
 #: (docs/resources.md, "zenoh's threads").
 ZENOH_RUNTIME = "(rx: (handover: app), acc: (handover: app), tx: (handover: app), net: (handover: app))"
+#: A router's (``servoid serve --workers``' hub): zenoh's own threads. A router forwards every batch, and on one
+#: thread it stalls: 500 streams through a one-thread router, BLOCK puts, left the drivers 3.7–9.4 s behind and
+#: batches undelivered in 3 of 4 runs, through the same router on zenoh's threads 0 of 4 (docs/resources.md,
+#: "Vehicle bundles").
+ROUTER_RUNTIME = "()"
+#: The environment's own ``ZENOH_RUNTIME`` (the user's), as this process found it.
+_USER_RUNTIME = os.environ.get("ZENOH_RUNTIME")
 
 
 class BusConfigError(UsageError):
@@ -70,16 +77,28 @@ def make_config(*, mode: str = "client", connect: list[str] | tuple[str, ...] = 
 
 
 def open_session(config: zenoh.Config) -> zenoh.Session:
-    """``zenoh.open(config)`` with :data:`ZENOH_RUNTIME`'s threads unless the environment sets its own (zenoh reads
-    the variable once, when the process's first session opens)."""
-    os.environ.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME)
+    """``zenoh.open(config)`` with :data:`ZENOH_RUNTIME`'s threads (a router: :data:`ROUTER_RUNTIME`'s) unless the
+    environment sets its own (zenoh reads the variable once, when the process's first session opens)."""
+    router = json.loads(config.get_json("mode")) == "router"
+    os.environ.setdefault("ZENOH_RUNTIME", ROUTER_RUNTIME if router else ZENOH_RUNTIME)
     return zenoh.open(config)
 
 
 def threads_said() -> str:
     """What a start-up line says of zenoh's threads in this process (after :func:`open_session`)."""
     value = os.environ.get("ZENOH_RUNTIME")
-    return "zenoh on one thread" if value == ZENOH_RUNTIME else f"zenoh threads ZENOH_RUNTIME={value!r}"
+    if value == _USER_RUNTIME:
+        return f"zenoh threads ZENOH_RUNTIME={value!r}"
+    return "zenoh on one thread" if value == ZENOH_RUNTIME else "zenoh on its own threads (a router)"
+
+
+def child_environment() -> dict[str, str]:
+    """This process's environment for a servoid process it starts: the user's ``ZENOH_RUNTIME`` (or none), not the
+    one :func:`open_session` chose here (a hub's shards run on one thread, the hub on zenoh's)."""
+    env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
+    if _USER_RUNTIME is not None:
+        env["ZENOH_RUNTIME"] = _USER_RUNTIME
+    return env
 
 
 def endpoints(config: zenoh.Config, what: str) -> list[str]:

@@ -479,7 +479,7 @@ class Service:
         vehicle = bundle_vehicle(key)
         if vehicle is not None:  # a bundle, or a batch inside one: counted for the vehicle's streams
             self.decode_errors.add((vehicle, BUNDLE_CHUNK))
-            self._dirty.update(s for s in self.pipeline.streams() if s[0] == vehicle)
+            self._dirty.update(self.pipeline.streams_of(vehicle))
             self._kind_log.add("undecodable", key)
             log.debug("decode error on %s: %s", key, exc)
             return

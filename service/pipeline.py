@@ -1063,6 +1063,7 @@ class Pipeline:
         self.search_budget = SearchBudget(config.searches_per_s, max(2.0 * (config.searches_per_s or 0.0), 4.0))
         self._streams: dict[tuple[str, str], _Stream] = {}
         self._budgets: dict[tuple[str, str], int] = {}
+        self._actuators: dict[str, set[str]] = {}  # each vehicle's streams (streams_of)
         self.rejected_batches = 0
         self.refusals: dict[str, int] = dict.fromkeys(STREAM_REFUSALS, 0)
         self.stream_resets = 0
@@ -1090,6 +1091,7 @@ class Pipeline:
         if stream is not None and not stream.accepts(batch):
             self.stream_resets += 1  # channels or rate changed: a different stream under the same name
             del self._streams[key], self._budgets[key]
+            self._actuators[key[0]].discard(key[1])
             self.search_budget.served(key)
             stream = None
         if stream is None:
@@ -1161,10 +1163,15 @@ class Pipeline:
         if self.bytes_budgeted + budget > self.config.limits.total_bytes:
             return None, "service_full"
         self._streams[key], self._budgets[key] = stream, budget
+        self._actuators.setdefault(key[0], set()).add(key[1])
         return stream, ""
 
     def streams(self) -> list[tuple[str, str]]:
         return sorted(self._streams)
+
+    def streams_of(self, vehicle: str) -> list[tuple[str, str]]:
+        """The streams of one vehicle (a vehicle's bundle counts for each: docs/contracts.md, "Vehicle bundles")."""
+        return [(vehicle, a) for a in sorted(self._actuators.get(vehicle, ()))]
 
     def judgement_lag(self) -> "JudgementLag":
         """How far the judgements trail the models, over the streams that have published one."""

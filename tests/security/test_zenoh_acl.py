@@ -28,7 +28,7 @@ from service_helpers import (
     to_batches,
     wait_for,
 )
-from servoid.core.wire import SampleBatch, samples_key
+from servoid.core.wire import SampleBatch, bundle_key, encode_bundle, samples_key
 from servoid.edge.bus import make_config
 from servoid.sim import plant, simulate_closed_loop
 
@@ -195,7 +195,7 @@ def test_driver_may_only_publish_samples_and_client_only_read_models(bus):
 
 
 def test_a_driver_may_publish_only_under_its_own_vehicle(bus):
-    """``driver-uav1`` cannot put on uav2's keys: no reset of uav2's stream (another shape and rate
+    """``driver-uav1`` cannot put on uav2's keys, alone or bundled: no reset of uav2's stream (another shape and rate
     would make a new stream under that name), no batch of it counted by the service."""
     hub = bus.hub("hub.json5")
     uav1 = bus.open("driver.json5")
@@ -214,15 +214,22 @@ def test_a_driver_may_publish_only_under_its_own_vehicle(bus):
                             rng.standard_normal((100, 2)), rng.standard_normal((100, 2)))
     for _ in range(5):
         uav1.put(samples_key("uav2", "roll"), forged.encode())
-    publish(uav1, stream("uav1", "roll", seed=4))  # barrier: after the forged puts on the same link
+        uav1.put(bundle_key("uav2"), encode_bundle([forged]))  # uav2's bundle key: denied like its stream keys
+    uav1.put(bundle_key("uav1"), encode_bundle([forged]))  # its own bundle key: delivered, the batch refused
+    # barrier: uav1's own stream, bundled, after the forged puts on the same link
+    pub = uav1.declare_publisher(bundle_key("uav1"), congestion_control=zenoh.CongestionControl.BLOCK)
+    wait_for(lambda: pub.matching_status.matching, what="the service's subscriber on uav1's bundles")
+    for batch in stream("uav1", "roll", seed=4):
+        pub.put(encode_bundle([batch]))
     wait_for(lambda: get_models(client, "servoid/uav1/roll/model").get("servoid/uav1/roll/model", {})
              .get("window", {}).get("end") == pytest.approx(50.0), what="uav1's own 50 s model")
 
     after = get_models(client, "servoid/uav2/roll/model")["servoid/uav2/roll/model"]
     assert after == before  # uav2's stream was not reset nor touched
     assert hub.stop() == 0
-    # exactly the two legitimate streams (20 + 20 batches); the 5 forged puts never arrived
-    assert re.search(r"stopped: 40 batches, 4 models, 0 decode errors", hub.stdout), hub.stdout
+    # exactly the two legitimate streams (20 + 20 batches); the 10 forged puts never arrived, the forged batch
+    # inside uav1's own bundle is one decode error
+    assert re.search(r"stopped: 40 batches, 4 models, 1 decode errors", hub.stdout), hub.stdout
 
 
 @pytest.mark.parametrize("login", [{"transport/auth/usrpwd/password": "wrong"},

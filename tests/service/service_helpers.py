@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -87,6 +88,15 @@ def children_of(pid: int) -> list[int]:
         if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
             out.append(int(entry))
     return out
+
+
+def zenoh_threads(pid: int) -> list[str]:
+    """The names of a process's zenoh runtime threads (``<runtime>-<k>``: ``rx-0``, ``app-1``, …)."""
+    names = []
+    for task in os.listdir(f"/proc/{pid}/task"):
+        with open(f"/proc/{pid}/task/{task}/comm") as f:
+            names.append(f.read().strip())
+    return sorted(n for n in names if re.fullmatch(r"(app|rx|tx|acc|net)-\d+", n))
 
 
 def alive(pid: int) -> bool:

@@ -5,7 +5,6 @@ names none, a listening port 0 resolved so that what is printed is what the sess
 from __future__ import annotations
 
 import json
-import os
 import re
 import subprocess
 import sys
@@ -13,7 +12,7 @@ import sys
 import numpy as np
 import pytest
 import zenoh
-from service_helpers import TIMEOUT_S, ServeProcess, get_models, publish, to_batches, wait_for
+from service_helpers import TIMEOUT_S, ServeProcess, get_models, publish, to_batches, wait_for, zenoh_threads
 from servoid.edge.bus import DEFAULT_ENDPOINT, BusConfigError, endpoints, make_config
 from servoid.sim import plant, simulate_closed_loop
 
@@ -81,15 +80,6 @@ def test_serve_prints_the_port_it_really_listens_on(tmp_path):
     finally:
         proc.terminate()
         assert proc.wait(timeout=TIMEOUT_S) == 0
-
-
-def zenoh_threads(pid: int) -> list[str]:
-    """The names of a process's zenoh runtime threads (``<runtime>-<k>``: ``rx-0``, ``app-1``, …)."""
-    names = []
-    for task in os.listdir(f"/proc/{pid}/task"):
-        with open(f"/proc/{pid}/task/{task}/comm") as f:
-            names.append(f.read().strip())
-    return sorted(n for n in names if re.fullmatch(r"(app|rx|tx|acc|net)-\d+", n))
 
 
 def test_serve_runs_zenoh_on_the_application_runtime_unless_the_environment_says_otherwise(tmp_path):

@@ -15,7 +15,8 @@ import pytest
 
 from servoid.core.wire import shard_of
 from servoid.sim import plant, simulate_closed_loop
-from service_helpers import TIMEOUT_S, ServeProcess, alive, children_of, get_models, publish, to_batches, wait_for
+from service_helpers import (TIMEOUT_S, ServeProcess, alive, children_of, get_models, publish, to_batches, wait_for,
+                             zenoh_threads)
 
 pytestmark = pytest.mark.bus
 
@@ -71,6 +72,7 @@ def test_workers_shard_the_fleet_behind_one_hub_and_stop_cleanly(workers, client
     hub, shard_pids = workers(["--id", SERVICE_ID, "--window-s", "10", "--update-s", "2", "--state-dir", str(state)])
     out = hub.stdout
     assert f"servoid serve: hub: zenoh router listening on {hub.endpoint} for drivers and clients" in out
+    assert "(multicast scouting off, zenoh on its own threads (a router))" in out
     assert "servoid serve: ready (service id wk: 2 shards, wk-0, wk-1)" in out.splitlines()
     assert len(shard_pids) == SHARDS, shard_pids
     for k in range(SHARDS):
@@ -86,6 +88,12 @@ def test_workers_shard_the_fleet_behind_one_hub_and_stop_cleanly(workers, client
                                                                                 if r.ok is not None}
 
     wait_for(tokens, what="both shards' liveliness tokens through the hub")
+    # The hub forwards every batch on zenoh's own threads (one thread stalls a router under load), its shards run
+    # zenoh on one (docs/resources.md, "Vehicle bundles"): the threads' names, from /proc.
+    assert {"acc-0", "net-0"} <= set(zenoh_threads(hub.proc.pid))
+    for pid in shard_pids:
+        names = zenoh_threads(pid)
+        assert names and all(name.startswith("app-") for name in names), names
 
     streams = {v: servo_batches(v, seed) for seed, v in enumerate(VEHICLES)}
     shard = {v: shard_of(v, SHARDS) for v in VEHICLES}
