@@ -224,7 +224,7 @@ def replay_can_log(path: Path, mapping: Mapping, publisher, *, speed: float | No
     ----------
     path : a log ``can.LogReader`` reads (candump ``.log``, ``.asc``, ``.blf``, …).
     mapping : DroneCAN selectors per actuator (:func:`~servoid.drivers.mapping.load_mapping`).
-    publisher : has ``publish(batch)`` and ``publish_link_status(status)``
+    publisher : has ``publish_all(batches)`` and ``publish_link_status(status)``
         (:class:`~servoid.drivers.publish.BusPublisher`); link status goes out every second and at the end.
     speed : ``None`` as fast as possible, else that multiple of the recorded rate.
     stop : set it to end the replay early (what was decoded is still published).
