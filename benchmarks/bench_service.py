@@ -71,8 +71,8 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from servoid.core.wire import (BUNDLE_ENCODING, BUNDLE_HEADER, BUNDLE_MAGIC, ENCODING, MAGIC, MODEL_KEYS, STATUS_KEYS,
-                               VERSION, SampleBatch, bundle_key, model_key, samples_key, status_key)
+from servoid.core.wire import (BUNDLE_ENCODING, ENCODING, MAGIC, MODEL_KEYS, STATUS_KEYS, VERSION, SampleBatch,
+                               bundle_key, encode_bundle, model_key, samples_key, status_key)
 from servoid.edge.bus import make_config, open_session
 from servoid.edge.process import die_with_parent
 from servoid.service.pipeline import DEFERRED, JUDGING
@@ -444,7 +444,7 @@ def publish(endpoint: str, names: list, indices: list[int], blocks: list[list[by
                 bodies.append(payload(*wire[j], k, rate, t, loop[k % len(loop)]))
                 ends.append((i, int(t[-1]) + step_us))
             if bundles:
-                pub.put(BUNDLE_HEADER.pack(BUNDLE_MAGIC, VERSION, len(bodies)) + b"".join(bodies))
+                pub.put(encode_bundle(bodies))
             else:
                 pub.put(bodies[0], attachment=f"seq={k}".encode())
             for i, end_us in ends:
