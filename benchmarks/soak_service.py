@@ -54,7 +54,7 @@ from bench_service import (
     stall_probe,
     start_service,
 )
-from servoid.core.wire import MODEL_KEYS, STATUS_KEYS, SampleBatch, model_key, status_key
+from servoid.core.wire import MODEL_KEYS, STATUS_KEYS, SampleBatch, encode_bundle, model_key, status_key
 
 from servoid.edge.bus import make_config
 
@@ -163,8 +163,10 @@ def run(args, data) -> dict:
         stop_sampling = threading.Event()
         try:
             ready.wait(60)
-            session, pubs = open_publishers(endpoint, names)
+            session, pubs = open_publishers(endpoint, names, bundles=args.bundle)
             wire_names = [(v.encode(), a.encode()) for v, a in names]
+            # one put per stream at its own instant, or (--bundle) per vehicle, the vehicles spread over the period
+            groups = [list(range(k, min(k + 8, n))) for k in range(0, n, 8)] if args.bundle else [[i] for i in range(n)]
             get_keys = [model_key(*names[0])] + ([model_key(*names[-1])] if n > 1 else [])
             cpu0, wait0, lag_max = cpu_seconds(proc.pid), runqueue_wait_s(proc.pid), 0.0
             start = time.monotonic() + 0.2
@@ -176,21 +178,27 @@ def run(args, data) -> dict:
                 if k % 20 == 0 and proc.poll() is not None:
                     died_at = time.monotonic() - start
                     break
-                for i, ((vehicle, actuator), pub) in enumerate(zip(wire_names, pubs)):
-                    due = start + k * period + i * period / n
+                for g, (group, pub) in enumerate(zip(groups, pubs)):
+                    due = start + k * period + g * period / len(groups)
                     while (now := time.monotonic()) < due:
                         time.sleep(min(due - now, 0.002))
                     lag_max = max(lag_max, now - due)
-                    puts = args.flood_factor if (i == 0 and flood_from <= k < flood_to) else 1
-                    for _ in range(puts):
-                        s = seq[i]
-                        t = offset_us[i] + step_us * np.arange(s * batch, (s + 1) * batch, dtype=np.int64)
-                        blocks = loops[(i % 8) % len(loops)]
-                        pub.put(payload(vehicle, actuator, s, args.rate, t, blocks[s % len(blocks)]),
-                                attachment=f"seq={s}".encode())
-                        seq[i] = s + 1
-                        end_us = int(t[-1]) + step_us
-                        if end_us % update_us == 0:
+                    bodies, ends = [], []
+                    for i in group:
+                        puts = args.flood_factor if (i == 0 and flood_from <= k < flood_to) else 1
+                        for _ in range(puts):
+                            s = seq[i]
+                            t = offset_us[i] + step_us * np.arange(s * batch, (s + 1) * batch, dtype=np.int64)
+                            blocks = loops[(i % 8) % len(loops)]
+                            bodies.append((s, payload(*wire_names[i], s, args.rate, t, blocks[s % len(blocks)])))
+                            seq[i] = s + 1
+                            ends.append((i, int(t[-1]) + step_us))
+                    if args.bundle:
+                        pub.put(encode_bundle([body for _, body in bodies]))
+                    for (s, body), (i, end_us) in zip(bodies, ends):
+                        if not args.bundle:
+                            pub.put(body, attachment=f"seq={s}".encode())
+                        if end_us % update_us == 0:  # the window's last batch is out: latency counts from here
                             put_ns[(i, end_us)] = time.monotonic_ns()
             elapsed = time.monotonic() - start
             time.sleep(max(2.5, 2 * args.update_s))  # last models and the periodic statuses
@@ -331,9 +339,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--workers", type=int, default=0, help="shards (servoid serve --workers N) [0]")
     p.add_argument("--service-cpus", default="0,1", help="CPUs of the hub and shards with --workers [0,1]")
     p.add_argument("--publisher-cpu", type=int, default=1)
+    p.add_argument("--bundle", action="store_true", help="each vehicle's batches (8 streams) as one sample on its "
+                   "bundle key (a driver's --bundle), the vehicles spread over the period")
     p.add_argument("--quiet", action="store_true", help="no per-sample lines on stderr")
     p.add_argument("--json", type=Path, help="write every figure (and the RSS samples) to this file")
     args = p.parse_args(argv)
+    if args.bundle and args.flood:
+        p.error("--bundle and --flood: choose one (a flood is one stream's, a bundle a vehicle's)")
     args.rrd = args.state_dir = args.aligned = args.burst = False  # for bench_service's helpers
     args.duration = args.minutes * 60
     os.sched_setaffinity(0, {args.publisher_cpu})
