@@ -306,7 +306,9 @@ def _cpus(text: str) -> set[int]:
 def put_mode(args) -> str:
     if args.burst:
         return "burst"
-    return "bundled per-vehicle" if args.bundle else "per-vehicle" if args.vehicle_puts else "spread"
+    if getattr(args, "bundle", False):  # soak_service.py has --bundle but no --vehicle-puts
+        return "bundled per-vehicle"
+    return "per-vehicle" if getattr(args, "vehicle_puts", False) else "spread"
 
 
 def start_service(args, endpoint: str, workdir: Path) -> subprocess.Popen:
