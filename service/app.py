@@ -193,10 +193,10 @@ class Service:
         self.config = config
         self.out, self.err = out, err
         # A shard subscribes to its own expressions; a --keys narrower than everything then filters them.
-        everything = config.keys in ("servoid/**", SAMPLES_KEYS)
-        self._keys = None if config.shard is None or everything else zenoh.KeyExpr(config.keys)
-        # A vehicle's bundle may carry actuators outside --keys: its batches are filtered one by one.
-        self._bundle_keys = None if everything else zenoh.KeyExpr(config.keys)
+        # --keys narrower than everything filters a vehicle's bundle batch by batch (a bundle is subscribed to by its
+        # vehicle alone), and a shard's batches (a shard subscribes to its own expressions)
+        self._bundle_keys = None if config.keys in ("servoid/**", SAMPLES_KEYS) else zenoh.KeyExpr(config.keys)
+        self._keys = None if config.shard is None else self._bundle_keys
         self.judge = JudgeProcess() if config.judge == "process" else None
         self.pipeline = Pipeline(config.pipeline, judge=self.judge)
         self._queue = _BatchQueue(config.queue_size, config.queue_bytes)
@@ -208,6 +208,7 @@ class Service:
         self.store: ModelStore | None = None
         self.recorder = None
         self.session: zenoh.Session | None = None
+        self._subscribers: list = []
         self._declared: list = []
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._dirty: set[tuple[str, str]] = set()  # streams whose status changed since they last put one
@@ -249,9 +250,9 @@ class Service:
             if seconds > 2.0:
                 self._say(f"compiled the fit kernels in {seconds:.0f} s (numba caches them for later runs)")
         self.session = s = open_session(zconf)
+        self._subscribers = [s.declare_subscriber(keys, self._on_sample, allowed_origin=zenoh.Locality.REMOTE)
+                             for keys in (*cfg.subscriptions, *bundle_subscriptions(cfg.subscriptions))]
         self._declared = [
-            *(s.declare_subscriber(keys, self._on_sample, allowed_origin=zenoh.Locality.REMOTE)
-              for keys in (*cfg.subscriptions, *bundle_subscriptions(cfg.subscriptions))),
             s.declare_queryable(MODEL_KEYS, self._on_query, complete=False),
             s.liveliness().declare_token(liveliness_key("service", cfg.service_id)),
         ]
@@ -315,15 +316,14 @@ class Service:
         self._say(f"recording: rerun to {' and '.join(where)}")
 
     def __exit__(self, *exc) -> None:
-        subscribers = len(self.config.subscriptions) + len(bundle_subscriptions(self.config.subscriptions))
-        for decl in self._declared[:subscribers]:  # the subscribers first: no new batches while shutting down
-            decl.undeclare()
+        for sub in self._subscribers:  # first: no new batches while shutting down
+            sub.undeclare()
         if self.recorder is not None:
             try:
                 self.recorder.close()
             except Exception as error:  # a viewer gone away must not turn a clean stop into a crash
                 self._complain(f"error: flushing the recording failed: {error}")
-        for decl in self._declared[subscribers:]:
+        for decl in self._declared:
             decl.undeclare()
         for pub in self._publishers.values():
             pub.undeclare()
@@ -426,14 +426,14 @@ class Service:
             header = peek(payload)
             if bundled is None and key != f"servoid/{header.vehicle}/{header.actuator}/samples":  # names: by peek
                 raise DecodeError(f"batch names {header.vehicle}/{header.actuator} but arrived on {key}")
-            if bundled is not None and header.vehicle != bundled:
+            elif bundled is not None and header.vehicle != bundled:
                 raise DecodeError(f"batch names {header.vehicle}/{header.actuator} but arrived in {key}")
         except DecodeError as exc:
             self._count_decode_error(key, exc)
             return
         if bundled is not None:
             key = samples_key(header.vehicle, header.actuator)
-            if self._bundle_keys is not None and not self._bundle_keys.intersects(zenoh.KeyExpr(key)):
+            if self._bundle_keys is not None and not self._bundle_keys.intersects(key):
                 return  # not a stream of this service: a bundle is subscribed to by its vehicle alone
         self.batches += 1
         fed = self.pipeline.offer(header, payload, now=received)
