@@ -34,8 +34,8 @@ ZENOH_RUNTIME = "(rx: (handover: app), acc: (handover: app), tx: (handover: app)
 #: batches undelivered in 3 of 4 runs, through the same router on zenoh's threads 0 of 4 (docs/resources.md,
 #: "Vehicle bundles").
 ROUTER_RUNTIME = "()"
-#: The environment's own ``ZENOH_RUNTIME`` (the user's), as this process found it.
-_USER_RUNTIME = os.environ.get("ZENOH_RUNTIME")
+#: What :func:`open_session` gave zenoh in this process: ``(value, whose)``, whose = "user" or "servoid".
+_in_force: tuple[str, str] | None = None
 
 
 class BusConfigError(UsageError):
@@ -78,27 +78,30 @@ def make_config(*, mode: str = "client", connect: list[str] | tuple[str, ...] = 
 
 def open_session(config: zenoh.Config) -> zenoh.Session:
     """``zenoh.open(config)`` with :data:`ZENOH_RUNTIME`'s threads (a router: :data:`ROUTER_RUNTIME`'s) unless the
-    environment sets its own (zenoh reads the variable once, when the process's first session opens)."""
-    router = json.loads(config.get_json("mode")) == "router"
-    os.environ.setdefault("ZENOH_RUNTIME", ROUTER_RUNTIME if router else ZENOH_RUNTIME)
-    return zenoh.open(config)
+    environment sets its own. zenoh reads the variable once, when the process's first session opens; servoid's
+    choice is in the environment for that moment only, so that processes started from this one (a hub's shards)
+    make their own."""
+    global _in_force
+    user = os.environ.get("ZENOH_RUNTIME")
+    if user is not None or _in_force is not None:
+        _in_force = _in_force or (user, "user")
+        return zenoh.open(config)
+    chosen = ROUTER_RUNTIME if json.loads(config.get_json("mode")) == "router" else ZENOH_RUNTIME
+    os.environ["ZENOH_RUNTIME"] = chosen
+    try:
+        session = zenoh.open(config)
+    finally:
+        del os.environ["ZENOH_RUNTIME"]
+    _in_force = (chosen, "servoid")
+    return session
 
 
 def threads_said() -> str:
     """What a start-up line says of zenoh's threads in this process (after :func:`open_session`)."""
-    value = os.environ.get("ZENOH_RUNTIME")
-    if value == _USER_RUNTIME:
+    value, whose = _in_force or (None, "user")
+    if whose == "user":
         return f"zenoh threads ZENOH_RUNTIME={value!r}"
     return "zenoh on one thread" if value == ZENOH_RUNTIME else "zenoh on its own threads (a router)"
-
-
-def child_environment() -> dict[str, str]:
-    """This process's environment for a servoid process it starts: the user's ``ZENOH_RUNTIME`` (or none), not the
-    one :func:`open_session` chose here (a hub's shards run on one thread, the hub on zenoh's)."""
-    env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
-    if _USER_RUNTIME is not None:
-        env["ZENOH_RUNTIME"] = _USER_RUNTIME
-    return env
 
 
 def endpoints(config: zenoh.Config, what: str) -> list[str]:

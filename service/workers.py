@@ -17,6 +17,7 @@ A child that exits on its own is reported and started again (at most once per
 
 from __future__ import annotations
 
+import os
 import signal
 import subprocess
 import sys
@@ -28,7 +29,7 @@ from typing import TextIO
 
 import zenoh
 
-from servoid.edge.bus import child_environment, endpoints, make_config, open_session, threads_said
+from servoid.edge.bus import endpoints, make_config, open_session, threads_said
 from servoid.edge.process import die_with_parent
 
 from servoid.service.config import ServeConfig
@@ -106,7 +107,7 @@ class Workers:
             self._spawn(child)
 
     def _spawn(self, child: _Child) -> None:
-        env = {**child_environment(), "PYTHONUNBUFFERED": "1"}
+        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
         child.process = subprocess.Popen(child.argv, stdout=subprocess.PIPE, stderr=None, text=True, env=env,
                                          start_new_session=True,  # the terminal's ^C reaches this process only
                                          preexec_fn=die_with_parent)

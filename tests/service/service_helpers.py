@@ -112,15 +112,11 @@ class ServeProcess:
 
     def __init__(self, tmp_path: Path, args: list[str], name: str = "serve",
                  env: dict[str, str | None] | None = None):
-        """``env``: variables set for the service over this process's (``None``: unset). This process's own
-        zenoh sessions (tests of the service in-process) chose a ``ZENOH_RUNTIME`` here: not passed on, as a
-        hub does not pass its own to its shards (``child_environment``)."""
-        from servoid.edge.bus import child_environment
-
+        """``env``: variables set for the service over this process's (``None``: unset)."""
         self.port = free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self.out_path, self.err_path = tmp_path / f"{name}.out", tmp_path / f"{name}.err"
-        env = {k: v for k, v in {**child_environment(), "CI": "1", "TELEMETRY_ENABLED": "false", **(env or {})}.items()
+        env = {k: v for k, v in {**os.environ, "CI": "1", "TELEMETRY_ENABLED": "false", **(env or {})}.items()
                if v is not None}
         with open(self.out_path, "wb") as out, open(self.err_path, "wb") as err:
             self.proc = subprocess.Popen([sys.executable, "-m", "servoid.cli", "serve", "--listen", self.endpoint,
