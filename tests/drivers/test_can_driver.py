@@ -29,7 +29,7 @@ import pytest
 import zenoh
 
 from servoid.core import Model, Signals, frequency_response_error, identify
-from servoid.core.wire import SampleBatch
+from servoid.core.wire import SampleBatch, bundle_parts
 from servoid.drivers.can.decode import build_streams
 from servoid.drivers.can.driver import DriveConfig, main, run
 from servoid.drivers.files.canlog import replay_can_log
@@ -105,11 +105,22 @@ class ZenohHub:
         self._lock = threading.Lock()
         self._batches: dict[tuple[str, str], list[SampleBatch]] = {}
         self._statuses: dict[str, list[dict]] = {}
+        self.bundles = 0
         self._subs = [self.session.declare_subscriber("servoid/*/*/samples", self._on_batch),
+                      self.session.declare_subscriber("servoid/*/@all/samples", self._on_bundle),
                       self.session.declare_subscriber("servoid/*/link/status", self._on_status)]
 
     def _on_batch(self, sample) -> None:
-        batch = SampleBatch.decode(sample.payload.to_bytes())
+        self._keep(SampleBatch.decode(sample.payload.to_bytes()))
+
+    def _on_bundle(self, sample) -> None:
+        parts = bundle_parts(sample.payload.to_bytes())
+        with self._lock:
+            self.bundles += 1
+        for part in parts:
+            self._keep(SampleBatch.decode(part))
+
+    def _keep(self, batch: SampleBatch) -> None:
         with self._lock:
             self._batches.setdefault((batch.vehicle, batch.actuator), []).append(batch)
 
@@ -366,7 +377,8 @@ def _hostile_frames() -> list[can.Message]:
     ]
 
 
-def drive_virtual(zenoh_hub: ZenohHub, vehicle: str, ticks: int, *, hostile: bool = False) -> tuple[dict, dict]:
+def drive_virtual(zenoh_hub: ZenohHub, vehicle: str, ticks: int, *, hostile: bool = False,
+                  bundle: bool = False) -> tuple[dict, dict]:
     """The driver (a thread) and the emulator on one private virtual channel; returns samples, final status."""
     bus = CanBusConfig("virtual", f"servoid-drive-{uuid.uuid4().hex[:8]}")
     mapping = parse_mapping(mapping_toml(vehicle), f"{vehicle}.toml")
@@ -374,7 +386,8 @@ def drive_virtual(zenoh_hub: ZenohHub, vehicle: str, ticks: int, *, hostile: boo
 
     def drive() -> None:
         try:
-            run(DriveConfig(bus, f"can-{vehicle}"), mapping, make_config(connect=[zenoh_hub.endpoint]), stop, out=out)
+            run(DriveConfig(bus, f"can-{vehicle}", bundle=bundle), mapping, make_config(connect=[zenoh_hub.endpoint]),
+                stop, out=out)
         except BaseException as exc:  # reported by the test thread
             failure.append(exc)
             out.ready.set()
@@ -412,6 +425,15 @@ def test_virtual_bus_gives_the_hub_windows(zenoh_hub, hub_run):
     assert_loop_samples(arrays, VIRTUAL_TICKS)
     for name in ("r", "u", "y"):
         np.testing.assert_array_equal(arrays[name], hub_run.live[name][:VIRTUAL_TICKS], err_msg=name)
+    assert status["transfers"] == 3 * VIRTUAL_TICKS and status["bad_packets_total"] == 0
+
+
+def test_bundled_driver_gives_the_same_samples_in_vehicle_bundles(zenoh_hub, hub_run):
+    before = zenoh_hub.bundles
+    arrays, status = drive_virtual(zenoh_hub, "bundled", VIRTUAL_TICKS, bundle=True)
+    for name in ("r", "u", "y"):
+        np.testing.assert_array_equal(arrays[name], hub_run.live[name][:VIRTUAL_TICKS], err_msg=name)
+    assert zenoh_hub.bundles > before  # the samples came in bundles (the per-actuator key carries none of them)
     assert status["transfers"] == 3 * VIRTUAL_TICKS and status["bad_packets_total"] == 0
 
 
