@@ -17,6 +17,9 @@ zenoh peer on ``--service-cpu`` listening on 127.0.0.1 (scouting off) that does,
 ``--via-hub``: the peer is instead a client of a zenoh router (its own process, on ``--hub-cpu``) to which the
 drivers connect, as a shard of ``servoid serve --workers N`` receives through its hub.
 
+``--relay``: a second subscriber to every batch (a recorder, say), a zenoh client of the peer on ``--relay-cpu``
+that counts what it gets: the peer, on the threads ``servoid serve`` gives a peer, then forwards every batch too.
+
 Reported per level: batches received of those put, the peer's CPU (% of one core) and per batch, what is
 left of the core for everything else, per stream and second, and the CPUs' speed during the level (as
 ``bench_service.py`` samples it: this VM's CPUs run at one of two speeds 2× apart).
@@ -148,6 +151,13 @@ def run_level(n: int, mode: str, args, blocks) -> dict:
                                                     args.via_hub, args.zenoh_runtime, args.bundle))
         peer.start()
         ready.wait(60)
+        relay = None
+        if args.relay:  # counts what the peer forwards to it (a client of the peer)
+            relay_ready = ctx.Event()
+            relay = ctx.Process(target=floor_peer, args=(endpoint, "count", args.relay_cpu, f"{tmp}/relay.json",
+                                                         relay_ready, stop, True, None, args.bundle))
+            relay.start()
+            relay_ready.wait(60)
         start = time.monotonic() + 5.0 + n / 200
         publishers = start_publishers(ctx, endpoint, names, blocks, args, start, offset_us, tmp)
         while time.monotonic() < start:
@@ -165,9 +175,11 @@ def run_level(n: int, mode: str, args, blocks) -> dict:
             speeds = {c: speed_samples(sampler) for c, sampler in samplers}
         stop.set()
         peer.join(60)
-        if router is not None:
-            router.join(10)
+        for child in (router, relay):
+            if child is not None:
+                child.join(10)
         got = json.loads(Path(f"{tmp}/peer.json").read_text())
+        relayed = json.loads(Path(f"{tmp}/relay.json").read_text())["callbacks"] if relay is not None else None
         pubs = [json.loads(Path(f"{tmp}/pub{p}.json").read_text()) for p in range(args.publishers)]
     put = n * ticks
     per_sample = n / len({v for v, _ in names}) if args.bundle else 1  # batches per zenoh sample
@@ -183,6 +195,7 @@ def run_level(n: int, mode: str, args, blocks) -> dict:
             "left_per_stream_ms_per_s": round(per_stream_left_ms, 2),
             "publisher_cpu_pct": round(100 * sum(p["cpu_s"] for p in pubs) / elapsed, 1),
             "hub_cpu_pct": None if hub_cpu is None else round(100 * hub_cpu / elapsed, 1),
+            "batches_relayed": None if relayed is None else round(relayed * per_sample),
             "publisher_lag_max_ms": round(1e3 * max(p["lag_max"] for p in pubs), 1), "speed_during": speeds,
             "probe_before": probes[0], "probe_after": probes[1]}
 
@@ -197,6 +210,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--via-hub", action="store_true", help="the peer is a client of a zenoh router the drivers "
                    "connect to, as a shard of servoid serve --workers N is")
     p.add_argument("--hub-cpu", type=int, default=1, help="CPU of the router with --via-hub [1]")
+    p.add_argument("--relay", action="store_true", help="a second subscriber, a client of the peer: the peer "
+                   "forwards every batch to it")
+    p.add_argument("--relay-cpu", type=int, default=1, help="CPU of the --relay subscriber [1]")
     add_driver_arguments(p)
     p.add_argument("--json", type=Path, help="write every figure to this file")
     p.set_defaults(update_s=1.0, burst=False, aligned=False)  # the drivers spread their puts as bench_service's do
@@ -208,12 +224,14 @@ def main(argv: list[str] | None = None) -> int:
     blocks = fleet_blocks(fleet_data(args.rate, args.duration), batch)
     print(f"# bench_intake: peer on CPU {args.service_cpu}"
           + (f" (a client of a router on CPU {args.hub_cpu})" if args.via_hub else "")
+          + (f", forwarding to a client on CPU {args.relay_cpu}" if args.relay else "")
           + (f", ZENOH_RUNTIME={args.zenoh_runtime}" if args.zenoh_runtime is not None else "")
           + f", {args.publishers} publisher(s) on CPU(s) "
           f"{args.publisher_cpus}; {args.rate:g} Hz streams, {args.batch_ms:g} ms batches, "
           f"{put_mode(args)} puts, {args.duration:g} s per level")
     print("streams | mode | received / put | batches/s | peer CPU % | CPU/batch µs | left per stream ms/s "
           "| publisher CPU % | publisher lag max ms" + (" | hub CPU %" if args.via_hub else "")
+          + (" | relayed" if args.relay else "")
           + " | CPU speed during: median ms per 10⁶ iterations (% fast)")
     results = []
     for n in (int(s) for s in args.streams.split(",")):
@@ -223,7 +241,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{n} | {mode} | {r['batches_received']}/{r['batches_put']} | {r['batches_per_s']} | "
                   f"{r['peer_cpu_pct']} | {r['cpu_per_batch_us']} | {r['left_per_stream_ms_per_s']} | "
                   f"{r['publisher_cpu_pct']} | {r['publisher_lag_max_ms']} | "
-                  + (f"{r['hub_cpu_pct']} | " if args.via_hub else "") + speed_text(r['speed_during']),
+                  + (f"{r['hub_cpu_pct']} | " if args.via_hub else "")
+                  + (f"{r['batches_relayed']}/{r['batches_put']} | " if args.relay else "")
+                  + speed_text(r['speed_during']),
                   flush=True)
     if args.json:
         args.json.write_text(json.dumps({"args": {k: str(v) for k, v in vars(args).items()}, "results": results},

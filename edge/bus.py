@@ -23,12 +23,14 @@ from servoid.edge.net import is_loopback, loopback_zenoh_endpoint
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
 #: zenoh's threads in a servoid process, unless the environment's ``ZENOH_RUNTIME`` names others: its receive,
-#: transmit, accept and network runtimes handed over to the application runtime, one worker thread for all.
-#: Receiving 500 streams' batches costs a core of its own 28 % instead of 35 % with zenoh's default threads (two
-#: receive workers and one each for the others), 20–21 % instead of 24–26 % when each vehicle's batches come
-#: together; on a core kept busy by a lower-priority process the difference is within the runs' spread
-#: (docs/resources.md, "zenoh's threads").
-ZENOH_RUNTIME = "(rx: (handover: app), acc: (handover: app), tx: (handover: app), net: (handover: app))"
+#: accept and network runtimes handed over to the application runtime, one worker thread for them, and the transmit
+#: runtime its own thread. Receiving 500 streams' batches costs a core of its own 28 % instead of 35 % with zenoh's
+#: default threads (two receive workers and one each for the others), 20–21 % instead of 24–26 % when each vehicle's
+#: batches come together (docs/resources.md, "zenoh's threads"). Transmit keeps its thread because a peer that
+#: forwards samples to a client of its own (a recorder of the samples beside ``servoid serve``) stalls with it on
+#: the one: 500 streams so left the drivers 3.8–9.7 s behind and up to 99 % of the batches undelivered, with its own
+#: thread none, at the cost of the one thread without forwarding (docs/resources.md, "A peer that forwards").
+ZENOH_RUNTIME = "(rx: (handover: app), acc: (handover: app), net: (handover: app))"
 #: A router's (``servoid serve --workers``' hub): zenoh's own threads. A router forwards every batch, and on one
 #: thread it stalls: 500 streams through a one-thread router, BLOCK puts, left the drivers 3.7–9.4 s behind and
 #: batches undelivered in 3 of 4 runs, through the same router on zenoh's threads 0 of 4 (docs/resources.md,
@@ -101,7 +103,9 @@ def threads_said() -> str:
     value, whose = _in_force or (None, "user")
     if whose == "user":
         return f"zenoh threads ZENOH_RUNTIME={value!r}"
-    return "zenoh on one thread" if value == ZENOH_RUNTIME else "zenoh on its own threads (a router)"
+    if value == ZENOH_RUNTIME:
+        return "zenoh on one thread and one to transmit"
+    return "zenoh on its own threads (a router)"
 
 
 def endpoints(config: zenoh.Config, what: str) -> list[str]:
