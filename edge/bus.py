@@ -22,15 +22,19 @@ from servoid.edge.net import is_loopback, loopback_zenoh_endpoint
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
-#: zenoh's threads in a servoid process, unless the environment's ``ZENOH_RUNTIME`` names others: its receive,
-#: accept and network runtimes handed over to the application runtime, one worker thread for them, and the transmit
-#: runtime its own thread. Receiving 500 streams' batches costs a core of its own 28 % instead of 35 % with zenoh's
-#: default threads (two receive workers and one each for the others), 20–21 % instead of 24–26 % when each vehicle's
-#: batches come together (docs/resources.md, "zenoh's threads"). Transmit keeps its thread because a peer that
-#: forwards samples to a client of its own (a recorder of the samples beside ``servoid serve``) stalls with it on
-#: the one: 500 streams so left the drivers 3.8–9.7 s behind and up to 99 % of the batches undelivered, with its own
-#: thread none, at the cost of the one thread without forwarding (docs/resources.md, "A peer that forwards").
-ZENOH_RUNTIME = "(rx: (handover: app), acc: (handover: app), net: (handover: app))"
+#: zenoh's threads in a servoid process that nobody connects to (a client: ``serve --workers``' shards, drivers),
+#: unless the environment's ``ZENOH_RUNTIME`` names others: its receive, transmit, accept and network runtimes handed
+#: over to the application runtime, one worker thread for all. Receiving 500 streams' batches costs a core of its own
+#: 28 % instead of 35 % with zenoh's default threads (two receive workers and one each for the others), 20–21 %
+#: instead of 24–26 % when each vehicle's batches come together (docs/resources.md, "zenoh's threads").
+ZENOH_RUNTIME = "(rx: (handover: app), acc: (handover: app), tx: (handover: app), net: (handover: app))"
+#: A session that listens (``servoid serve``'s): the same, with receiving on a thread of its own. Whoever connects
+#: to it may subscribe to what others put through it (a recorder of the samples), and forwarding on the one thread
+#: stalls: 500 streams so left the drivers 3.8–9.7 s behind and up to 99 % of the batches undelivered in 6 of 6 runs,
+#: with a receive thread in none of 4. Transmit on its own thread forwarded as well, but a saturated one-core
+#: service then put 2 of 6 levels' models 0.6–0.7 s late at p99, where receive on its own did not in 2 and the one
+#: thread did not in 4 (docs/resources.md, "A peer that forwards").
+LISTENER_RUNTIME = "(tx: (handover: app), acc: (handover: app), net: (handover: app))"
 #: A router's (``servoid serve --workers``' hub): zenoh's own threads. A router forwards every batch, and on one
 #: thread it stalls: 500 streams through a one-thread router, BLOCK puts, left the drivers 3.7–9.4 s behind and
 #: batches undelivered in 3 of 4 runs, through the same router on zenoh's threads 0 of 4 (docs/resources.md,
@@ -79,16 +83,17 @@ def make_config(*, mode: str = "client", connect: list[str] | tuple[str, ...] = 
 
 
 def open_session(config: zenoh.Config) -> zenoh.Session:
-    """``zenoh.open(config)`` with :data:`ZENOH_RUNTIME`'s threads (a router: :data:`ROUTER_RUNTIME`'s) unless the
-    environment sets its own. zenoh reads the variable once, when the process's first session opens; servoid's
-    choice is in the environment for that moment only, so that processes started from this one (a hub's shards)
-    make their own."""
+    """``zenoh.open(config)`` with :data:`ZENOH_RUNTIME`'s threads (a session that listens: :data:`LISTENER_RUNTIME`'s,
+    a router: :data:`ROUTER_RUNTIME`'s) unless the environment sets its own. zenoh reads the variable once, when the
+    process's first session opens; servoid's choice is in the environment for that moment only, so that processes
+    started from this one (a hub's shards) make their own."""
     global _in_force
     user = os.environ.get("ZENOH_RUNTIME")
     if user is not None or _in_force is not None:
         _in_force = _in_force or (user, "user")
         return zenoh.open(config)
-    chosen = ROUTER_RUNTIME if json.loads(config.get_json("mode")) == "router" else ZENOH_RUNTIME
+    chosen = (ROUTER_RUNTIME if json.loads(config.get_json("mode")) == "router"
+              else LISTENER_RUNTIME if endpoints(config, "listen") else ZENOH_RUNTIME)
     os.environ["ZENOH_RUNTIME"] = chosen
     try:
         session = zenoh.open(config)
@@ -103,9 +108,8 @@ def threads_said() -> str:
     value, whose = _in_force or (None, "user")
     if whose == "user":
         return f"zenoh threads ZENOH_RUNTIME={value!r}"
-    if value == ZENOH_RUNTIME:
-        return "zenoh on one thread and one to transmit"
-    return "zenoh on its own threads (a router)"
+    return {ZENOH_RUNTIME: "zenoh on one thread", LISTENER_RUNTIME: "zenoh on one thread and one to receive"}.get(
+        value, "zenoh on its own threads (a router)")
 
 
 def endpoints(config: zenoh.Config, what: str) -> list[str]:

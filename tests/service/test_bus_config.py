@@ -83,9 +83,9 @@ def test_serve_prints_the_port_it_really_listens_on(tmp_path):
 
 
 def test_serve_runs_zenoh_on_the_application_runtime_unless_the_environment_says_otherwise(tmp_path):
-    """servoid's runtime (docs/resources.md, "zenoh's threads"): no receive, accept or network threads of their own
-    (transmit keeps its own: "A peer that forwards"), and a model still comes; a ``ZENOH_RUNTIME`` of the user's (here
-    zenoh's defaults) is kept."""
+    """servoid's runtime for a service that listens (docs/resources.md, "zenoh's threads" and "A peer that forwards"):
+    no transmit, accept or network threads of their own, one to receive, and a model still comes; a ``ZENOH_RUNTIME``
+    of the user's (here zenoh's defaults) is kept."""
     serve = ServeProcess(tmp_path, ["--window-s", "10", "--update-s", "10"], env={"ZENOH_RUNTIME": None})
     zenoh_default = ServeProcess(tmp_path, ["--window-s", "10", "--update-s", "10"], name="default",
                                  env={"ZENOH_RUNTIME": "()"})
@@ -93,10 +93,10 @@ def test_serve_runs_zenoh_on_the_application_runtime_unless_the_environment_says
         serve.wait_ready(), zenoh_default.wait_ready()
         a_model_comes_from(serve.endpoint)
         ours, theirs = zenoh_threads(serve.proc.pid), zenoh_threads(zenoh_default.proc.pid)
-        assert ours and all(n.startswith(("app-", "tx-")) for n in ours), ours
-        assert "tx-0" in ours, ours  # the model went out on the transmit runtime's thread
+        assert ours and all(n.startswith(("app-", "rx-")) for n in ours), ours
+        assert "rx-0" in ours, ours  # the batches came in on the receive runtime's thread
         assert {"acc-0", "net-0"} <= set(theirs), theirs  # rx and tx threads start with a first link
-        assert "(multicast scouting off, zenoh on one thread and one to transmit)" in serve.stdout
+        assert "(multicast scouting off, zenoh on one thread and one to receive)" in serve.stdout
         assert "zenoh threads ZENOH_RUNTIME='()'" in zenoh_default.stdout
     finally:
         assert serve.stop() == 0 and zenoh_default.stop() == 0

@@ -89,11 +89,12 @@ def test_workers_shard_the_fleet_behind_one_hub_and_stop_cleanly(workers, client
 
     wait_for(tokens, what="both shards' liveliness tokens through the hub")
     # The hub forwards every batch on zenoh's own threads (one thread stalls a router under load), its shards run
-    # zenoh on one and one to transmit (docs/resources.md, "Vehicle bundles"): the threads' names, from /proc.
+    # zenoh on one, clients that nobody connects to (docs/resources.md, "Vehicle bundles" and "A peer that forwards"):
+    # the threads' names, from /proc.
     assert {"acc-0", "net-0"} <= set(zenoh_threads(hub.proc.pid))
     for pid in shard_pids:
         names = zenoh_threads(pid)
-        assert names and all(name.startswith(("app-", "tx-")) for name in names), names
+        assert names and all(name.startswith("app-") for name in names), names
 
     streams = {v: servo_batches(v, seed) for seed, v in enumerate(VEHICLES)}
     shard = {v: shard_of(v, SHARDS) for v in VEHICLES}
