@@ -32,8 +32,8 @@ ZENOH_RUNTIME = "(rx: (handover: app), acc: (handover: app), tx: (handover: app)
 #: to it may subscribe to what others put through it (a recorder of the samples), and forwarding on the one thread
 #: stalls: 500 streams so left the drivers 3.8–9.7 s behind and up to 99 % of the batches undelivered in 6 of 6 runs,
 #: with a receive thread in none of 4. Transmit on its own thread forwarded as well, but a saturated one-core
-#: service then put 2 of 6 levels' models 0.6–0.7 s late at p99, where receive on its own did not in 2 and the one
-#: thread did not in 4 (docs/resources.md, "A peer that forwards").
+#: service then put 2 of 6 levels' models 0.6–0.7 s late at p99, where receive on its own did not in 4 and the one
+#: thread did not in 6 (docs/resources.md, "A peer that forwards").
 LISTENER_RUNTIME = "(tx: (handover: app), acc: (handover: app), net: (handover: app))"
 #: A router's (``servoid serve --workers``' hub): zenoh's own threads. A router forwards every batch, and on one
 #: thread it stalls: 500 streams through a one-thread router, BLOCK puts, left the drivers 3.7–9.4 s behind and
