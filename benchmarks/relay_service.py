@@ -16,8 +16,6 @@ from __future__ import annotations
 import argparse
 import json
 import multiprocessing
-import os
-import subprocess
 import sys
 import tempfile
 import time
@@ -26,7 +24,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_intake import floor_peer  # noqa: E402
 from bench_service import (add_driver_arguments, fleet_blocks, fleet_data, fleet_names, fleet_offsets,  # noqa: E402
-                           free_port, start_publishers)
+                           free_port, start_publishers, start_service)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -36,27 +34,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--service-cpu", type=int, default=0, help="CPU of the service [0]")
     p.add_argument("--relay-cpu", type=int, default=1, help="CPU of the recorder [1]")
     add_driver_arguments(p)
-    p.set_defaults(update_s=1.0, burst=False, aligned=False)  # the drivers spread their puts as bench_service's do
+    # the service's defaults and the drivers' spread puts, as bench_service.py's
+    p.set_defaults(window_s=20.0, update_s=1.0, burst=False, aligned=False, rrd=False, state_dir=False)
     args = p.parse_args(argv)
     names = fleet_names(str(args.streams))
     blocks = fleet_blocks(fleet_data(args.rate, args.duration), int(round(args.rate * args.batch_ms / 1000)))
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    env = dict(os.environ)
-    if args.zenoh_runtime is not None:
-        env["ZENOH_RUNTIME"] = args.zenoh_runtime
     with tempfile.TemporaryDirectory(prefix="relay-service-") as tmp:
         log = Path(tmp) / "serve.out"
-        with open(log, "w") as out:
-            serve = subprocess.Popen(["taskset", "-c", str(args.service_cpu), sys.executable, "-m", "servoid.cli",
-                                      "serve", "--listen", endpoint, "--window-s", "20", "--update-s", "1"],
-                                     stdout=out, stderr=subprocess.STDOUT, env=env)
+        serve = start_service(args, endpoint, Path(tmp))
         try:
-            deadline = time.monotonic() + 60
-            while "ready" not in log.read_text():
-                if serve.poll() is not None or time.monotonic() > deadline:
-                    print(log.read_text(), file=sys.stderr)
-                    return 1
-                time.sleep(0.2)
             print(next(line for line in log.read_text().splitlines() if "listening" in line), flush=True)
             ctx = multiprocessing.get_context("spawn")
             ready, stop = ctx.Event(), ctx.Event()

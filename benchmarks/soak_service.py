@@ -183,19 +183,19 @@ def run(args, data) -> dict:
                     while (now := time.monotonic()) < due:
                         time.sleep(min(due - now, 0.002))
                     lag_max = max(lag_max, now - due)
-                    bodies, ends = [], []
+                    sent = []  # (stream, seq, body, end of its last sample [µs])
                     for i in group:
                         puts = args.flood_factor if (i == 0 and flood_from <= k < flood_to) else 1
                         for _ in range(puts):
                             s = seq[i]
                             t = offset_us[i] + step_us * np.arange(s * batch, (s + 1) * batch, dtype=np.int64)
                             blocks = loops[(i % 8) % len(loops)]
-                            bodies.append((s, payload(*wire_names[i], s, args.rate, t, blocks[s % len(blocks)])))
+                            sent.append((i, s, payload(*wire_names[i], s, args.rate, t, blocks[s % len(blocks)]),
+                                         int(t[-1]) + step_us))
                             seq[i] = s + 1
-                            ends.append((i, int(t[-1]) + step_us))
                     if args.bundle:
-                        pub.put(encode_bundle([body for _, body in bodies]))
-                    for (s, body), (i, end_us) in zip(bodies, ends):
+                        pub.put(encode_bundle([body for _, _, body, _ in sent]))
+                    for i, s, body, end_us in sent:
                         if not args.bundle:
                             pub.put(body, attachment=f"seq={s}".encode())
                         if end_us % update_us == 0:  # the window's last batch is out: latency counts from here
