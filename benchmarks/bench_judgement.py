@@ -14,6 +14,12 @@ structure, the service's judge process (niceness 10) on the same CPU.
     python benchmarks/bench_judgement.py                 # ≈ 30 s
     taskset -c 1 python benchmarks/bench_judgement.py --json judgement.json
     python benchmarks/bench_judgement.py --handover     # ≈ 20 s
+
+``--every-lag`` times each reused judgement twice, one after the other in alternating order: as the service makes
+it (replicates at the lags of the judged horizon, docs/resources.md) and with its replicates at every lag of the
+window (the same model); it reports both medians and the median of the paired ratios.
+
+    taskset -c 1 python benchmarks/bench_judgement.py --every-lag    # ≈ 60 s
 """
 
 from __future__ import annotations
@@ -47,6 +53,34 @@ def fleet_window(spec, seed: int) -> WindowSums:
     lo, hi = lag_window(1, 1, 1)
     signals = simulate_closed_loop(spec, int(round(20.0 / spec.truth.ts)), np.random.default_rng(seed)).signals
     return window_sums(signals, lo, hi, blocks=20)
+
+
+def every_lag(windows: int, repeats: int) -> dict:
+    """Reused judgements with replicates at the judged horizon's lags against every lag, paired (module docstring)."""
+    import servoid.core.trust as trust
+
+    own, whole = trust.lags_of, lag_window(1, 1, 1)
+    out = {}
+    print("loop | horizon | reused, replicates at its lags: median ms | at every lag: median ms | paired ratio")
+    for spec in fleet_plants():
+        chosen = [fleet_window(spec, seed) for seed in range(1, windows + 2)]
+        structure = identify_window(chosen[0]).structure
+        times: dict[bool, list[float]] = {True: [], False: []}
+        try:
+            for k in range(repeats):
+                for w in chosen[1:]:
+                    for every in ((True, False) if k % 2 == 0 else (False, True)):
+                        trust.lags_of = (lambda *_: whole) if every else own
+                        times[every].append(timed(w, structure=structure))
+        finally:
+            trust.lags_of = own
+        ratio = float(np.median(np.array(times[False]) / np.array(times[True])))
+        out[spec.name] = {"horizon": structure.horizon, "own_lags_median_ms": 1e3 * float(np.median(times[False])),
+                          "every_lag_median_ms": 1e3 * float(np.median(times[True])), "paired_ratio": ratio}
+        r = out[spec.name]
+        print(f"{spec.name} | {structure.horizon} | {r['own_lags_median_ms']:.1f} | {r['every_lag_median_ms']:.1f} | "
+              f"{ratio:.3f}", flush=True)
+    return out
 
 
 def handover(count: int) -> dict:
@@ -90,7 +124,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", type=Path)
     p.add_argument("--handover", action="store_true", help="the service's CPU per judgement handed over, instead")
     p.add_argument("--handovers", type=int, default=150, help="judgements measured by --handover [150]")
+    p.add_argument("--every-lag", action="store_true",
+                   help="reused judgements against replicates at every lag of the window, paired, instead")
     args = p.parse_args(argv)
+    if args.every_lag:
+        out = every_lag(args.windows, args.repeats)
+        if args.json:
+            args.json.write_text(json.dumps({"args": vars(args) | {"json": str(args.json)}, "every_lag": out},
+                                            indent=1))
+        return 0
     if args.handover:
         out = handover(args.handovers)
         if args.json:

@@ -15,12 +15,10 @@ cause and the remedy. Thresholds and the measurements behind them: docs/trust.md
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-import scipy.linalg
 
 from servoid.core.correlation import Correlations
 from servoid.core.resample import Resampling, jackknife, simultaneous_multiplier
@@ -89,13 +87,12 @@ def output_reach(res: Resampling, tau0: int, tau1: int) -> tuple[float, Finding 
 
     Under "``y`` independent of ``r``" it is about 1; a dead or mis-mapped sensor stays there.
     """
-    k = slice(tau0 - res.full.tau0, tau1 - res.full.tau0 + 1)
     reps = [res.replicate(i) for i in range(res.size)]
     if any(r is None for r in reps):
         return float("nan"), None
-    _, sd = jackknife(np.array([r.r_yr[k] for r in reps]))
+    _, sd = jackknife(np.array([r.at(tau0, tau1).r_yr for r in reps]))
     noise = float(np.sum(sd * sd))
-    signal = float(np.sum(res.full.r_yr[k] ** 2))
+    signal = float(np.sum(res.full.at(tau0, tau1).r_yr ** 2))
     snr = signal / noise if noise > 0 else float("inf")
     if snr >= MIN_OUTPUT_SNR:
         return snr, None
@@ -194,7 +191,7 @@ def feedback(res: Resampling) -> tuple[dict[str, float], Finding | None]:
     reps = [res.replicate(i) for i in range(res.size)]
     if any(r is None for r in reps):
         return {}, None
-    every = _whitened_ccf([res.full, *reps])
+    every = _whitened_ccf([res.full.at(reps[0].tau0, reps[0].tau1), *reps])  # one lag window for the stack
     rho = every[0]
     dev, sd = jackknife(every[1:].reshape(len(reps), -1))
     flat = rho.reshape(-1)

@@ -54,21 +54,25 @@ class Resampling:
     groups: tuple[frozenset[int], ...]
     folds: int
     full: Correlations
+    replicate_lags: tuple[int, int] | None = None  # the lags replicates are made at (default: the window's)
     _cache: dict = field(default_factory=dict, repr=False)
 
     @classmethod
-    def of(cls, window: WindowSums, groups: tuple[frozenset[int], ...], folds: int) -> "Resampling":
+    def of(cls, window: WindowSums, groups: tuple[frozenset[int], ...], folds: int,
+           replicate_lags: tuple[int, int] | None = None) -> "Resampling":
         full = window.correlations()
-        return cls(window, groups, max(2, min(folds, len(groups))), full)
+        return cls(window, groups, max(2, min(folds, len(groups))), full, replicate_lags)
 
     @property
     def size(self) -> int:
         return len(self.groups)
 
     def replicate(self, i: int) -> Correlations | None:
-        """The window without group ``i`` (all replicates are made at the first call, in one stacked pass)."""
+        """The window without group ``i``, at :attr:`replicate_lags` (all replicates are made at the first call, in
+        one stacked pass)."""
         if "replicates" not in self._cache:
-            self._cache["replicates"] = self.window.correlations_of([(None, g) for g in self.groups])
+            window = self.window if self.replicate_lags is None else self.window.restricted(*self.replicate_lags)
+            self._cache["replicates"] = window.correlations_of([(None, g) for g in self.groups])
         return self._cache["replicates"][i]
 
     def fold(self, k: int) -> tuple[Correlations | None, Correlations | None]:

@@ -119,6 +119,21 @@ class WindowSums:
                   np.stack([x.shift for x in p]))
         return _unpacked, (counts, arrays, self.tau0, self.tau1, self.layout, self.ts, self._total, self._whole)
 
+    def restricted(self, tau0: int, tau1: int) -> "WindowSums":
+        """This window at the lags ``[tau0, tau1]`` only (inside its own): the same numbers there — to the bit but
+        where a run starts with a piece shorter than the lag reach, :meth:`_run_sums`, to rounding — from arrays
+        a fraction of the size. A judgement's replicates read its horizons' lags only (docs/resources.md,
+        "Replicates at the lags they are read at")."""
+        if tau0 < self.tau0 or tau1 > self.tau1 or tau1 < tau0:
+            raise DataShapeError(f"lags [{tau0}, {tau1}] are not inside the window's [{self.tau0}, {self.tau1}]")
+        if (tau0, tau1) == (self.tau0, self.tau1):
+            return self
+        k = slice(min(tau0, 0) - self.lo, max(tau1, 0) - self.lo + 1)
+        pieces = tuple(Piece(p.block, p.segment, p.samples, RawSums(p.internal.pairs[k], p.internal.sq),
+                             RawSums(p.cross.pairs[k], p.cross.sq), p.pre, p.head, p.shift) for p in self.pieces)
+        total = None if self._total is None else (self._total[0][k], self._total[1])
+        return WindowSums(pieces, int(tau0), int(tau1), self.layout, self.ts, total)
+
     def samples_per_block(self) -> dict[int, int]:
         out: dict[int, int] = {}
         for p in self.pieces:
@@ -179,7 +194,9 @@ class WindowSums:
         ``k``), made once per window: any run's sums are then one difference, so that the 30-odd subsets a
         judgement needs (replicates, folds) cost what one does."""
         if self._prefix is None:
-            pairs = np.cumsum([p.internal.pairs + p.cross.pairs for p in self.pieces], axis=0)
+            pairs = np.stack([p.internal.pairs + p.cross.pairs for p in self.pieces])
+            for k in range(1, len(pairs)):  # numpy's cumsum along the pieces: the same sums, 4x slower (strided)
+                np.add(pairs[k - 1], pairs[k], out=pairs[k])
             sq = np.cumsum([p.internal.sq + p.cross.sq for p in self.pieces], axis=0)
             object.__setattr__(self, "_prefix", (pairs, sq))
         return self._prefix

@@ -143,10 +143,13 @@ def window_length(horizon: int, n_r: int, n_u: int, n_y: int) -> int:
 def lag_window(n_r: int, n_u: int, n_y: int, horizon: int | None = None,
                config: TrustConfig = DEFAULT_TRUST) -> tuple[int, int]:
     """Lags the sums must cover for :func:`identify_window` (every candidate horizon and the judgement)."""
-    horizons = config.horizons if horizon is None else (horizon,)
-    f_max = max(horizons)
+    return lags_of(config.horizons if horizon is None else (horizon,), n_r, n_u, n_y)
+
+
+def lags_of(horizons: tuple[int, ...], n_r: int, n_u: int, n_y: int) -> tuple[int, int]:
+    """Lags the judgement and fits of ``horizons`` read (:func:`lag_window` of those horizons)."""
     lo_fb, hi_fb = feedback_lag_window()
-    return min(-f_max, lo_fb), max(max(window_length(f, n_r, n_u, n_y) - f - 1 for f in horizons), hi_fb)
+    return min(-max(horizons), lo_fb), max(max(window_length(f, n_r, n_u, n_y) - f - 1 for f in horizons), hi_fb)
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -175,7 +178,7 @@ def _plan(window: WindowSums, horizons: tuple[int, ...], config: TrustConfig):
         longest = window_length(usable[-1], n_r, n_u, n_y)
         groups = group_blocks(per_block, 2 * longest, config.max_groups)
         if len(groups) >= config.min_groups:
-            return full, usable, Resampling.of(window, groups, config.folds), None
+            return full, usable, Resampling.of(window, groups, config.folds, lags_of(usable, n_r, n_u, n_y)), None
     f = supported[0] if supported else min(horizons)
     longest = window_length(f, n_r, n_u, n_y)
     return full, (), None, Finding(

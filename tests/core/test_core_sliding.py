@@ -10,6 +10,7 @@ from hypothesis import strategies as st
 
 from servoid.core import CorrelationAccumulator, Correlations, RawSums, Signals, SlidingCorrelations, correlations
 from servoid.core.correlation import Layout
+from servoid.core.errors import DataShapeError
 from servoid.core.sliding import crossing, piece_sums, window_sums
 
 TS = 0.01
@@ -243,3 +244,43 @@ def test_a_window_handed_to_another_process_gives_the_same_numbers(seed, blocks,
         for name in ("r_ur", "r_yr", "r_rr", "r_yy", "pairs", "var_u", "mean_y"):
             np.testing.assert_array_equal(getattr(got, name), getattr(want, name), err_msg=name)
     np.testing.assert_array_equal(copy.correlations().pairs, window.correlations().pairs)
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 10_000), blocks=st.integers(2, 12), cuts=st.lists(st.integers(1, 399), max_size=4),
+       drop=st.sets(st.integers(0, 11), max_size=4), lags=st.tuples(st.integers(TAU0, 0), st.integers(0, TAU1)))
+def test_a_window_at_fewer_lags_gives_the_same_numbers_at_those_lags(seed, blocks, cuts, drop, lags):
+    """``restricted`` (a judgement's replicates at the lags they are read at): every subset's correlations at its
+    lags are those of the whole window's lag window cut there — to the bit where no run starts with a piece
+    shorter than the reach, to rounding where one does (the pairs reaching past it are summed again)."""
+    window = segmented_window(seed, blocks, cuts)
+    small = window.restricted(*lags)
+    assert (small.tau0, small.tau1) == lags and small.blocks == window.blocks
+    subsets = [(None, frozenset(drop)), (frozenset(drop), None), (None, None)]
+    for got, want in zip(small.correlations_of(subsets), window.correlations_of(subsets), strict=True):
+        if want is None:
+            assert got is None
+            continue
+        want = want.at(*lags)
+        np.testing.assert_array_equal(got.lags, want.lags)
+        assert (got.samples, got.segments, got.weight) == (want.samples, want.segments, want.weight)
+        for name in ("r_ur", "r_yr", "r_rr", "r_yy", "pairs", "var_u", "mean_y"):
+            np.testing.assert_allclose(getattr(got, name), getattr(want, name), rtol=1e-12, atol=1e-13, err_msg=name)
+    np.testing.assert_array_equal(small.correlations().r_yr, window.correlations().at(*lags).r_yr)
+    assert window.restricted(window.tau0, window.tau1) is window
+    with pytest.raises(DataShapeError, match="not inside"):
+        window.restricted(TAU0 - 1, TAU1)
+
+
+@pytest.mark.parametrize("lags", [(-3, 5), (0, 2), (-6, 0)])
+def test_a_window_at_fewer_lags_sums_again_the_pairs_reaching_past_a_short_first_piece(lags):
+    """A run that starts with a piece shorter than the reach, the rows before it left out: the pairs from those
+    rows into the run's later pieces are taken away again, from the restricted window's own edge rows."""
+    x = stream(5, 400)
+    sig = Signals(r=x[:, :1], u=x[:, 1:2], y=x[:, 2:], ts=TS)
+    window = window_sums(sig, TAU0, TAU1, edges=[0, 100, 103, 200, 400])  # block 1: 3 samples, inside a segment
+    got = window.restricted(*lags).correlations(exclude={0})
+    want = window.correlations(exclude={0}).at(*lags)
+    np.testing.assert_allclose(got.pairs, want.pairs, rtol=1e-12)
+    for name in ("r_ur", "r_yr", "r_rr", "r_yy"):
+        np.testing.assert_allclose(getattr(got, name), getattr(want, name), rtol=1e-10, atol=1e-12, err_msg=name)

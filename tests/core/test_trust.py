@@ -294,3 +294,32 @@ def test_a_reused_structure_is_scored_over_its_search_lags_and_a_stale_one_shows
     assert reused.info["score_ratio"] > 4.0
     fresh = identify_window(later)
     assert fresh.ok and frequency_response_error(fresh, truth) < 0.3
+
+
+@pytest.mark.parametrize("gaps", [False, True])
+def test_a_judgement_is_the_same_with_its_replicates_at_every_lag_of_the_window(monkeypatch, gaps):
+    """A judgement makes its replicates at the lags of the horizons it judges only (``lags_of``; at a reused
+    structure a fraction of the window's, docs/resources.md): searched, reused and with a template, the model is
+    the one replicates at every lag of the window give, to the last digit of its JSON (with gaps: segments whose
+    first pieces are shorter than the lag reach)."""
+    import servoid.core.trust as trust
+    from servoid.core.sliding import WindowSums
+    from servoid.sim.plants.fleet import fleet_plants
+
+    lo, hi = lag_window(1, 1, 1)
+    spec = fleet_plants()[0]  # the ESC
+    sig = simulate_closed_loop(spec, 20_000, np.random.default_rng(3)).signals
+    if gaps:
+        sig = dataclasses.replace(sig, segments=np.arange(20_000) // 1_700)
+    window = window_sums(sig, lo, hi, blocks=20)
+
+    def fresh() -> WindowSums:
+        return WindowSums(window.pieces, window.tau0, window.tau1, window.layout, window.ts, window._total)
+
+    searched = identify_window(fresh())
+    assert searched.ok and trust.lags_of((searched.structure.horizon,), 1, 1, 1)[1] < hi  # fewer lags reused
+    kinds = {"searched": {}, "reused": {"structure": searched.structure}, "template": {"template": "auto"}}
+    restricted = {k: identify_window(fresh(), **kw).to_json(identified_at=0.0) for k, kw in kinds.items()}
+    monkeypatch.setattr(trust, "lags_of", lambda *args: (lo, hi))
+    every_lag = {k: identify_window(fresh(), **kw).to_json(identified_at=0.0) for k, kw in kinds.items()}
+    assert restricted == every_lag
