@@ -35,6 +35,7 @@ from typing import TextIO
 import zenoh
 
 from servoid.core.errors import DataShapeError, UsageError
+from servoid.core.model import Model
 from servoid.core.wire import (BUNDLE_CHUNK, MODEL_KEYS, SAMPLES_KEYS, DecodeError, StreamStatus, bundle_key,
                                bundle_parts, bundle_subscriptions, bundle_vehicle, liveliness_key, model_key,
                                parse_stream_key, peek, samples_key, status_key)
@@ -206,6 +207,7 @@ class Service:
         self.decode_errors = _BoundedCounter()
         self.latest, self.latest_ok = _ModelTable(), _ModelTable()
         self.store: ModelStore | None = None
+        self._persisted: dict[tuple[str, str], tuple] = {}  # each stream's verdict last written (_persist)
         self.recorder = None
         self.session: zenoh.Session | None = None
         self._subscribers: list = []
@@ -271,6 +273,8 @@ class Service:
 
     def _abandon(self) -> None:
         """Undo a half-done ``__enter__`` (declarations go with the session)."""
+        if self.store is not None:
+            self.store.close()
         if self.judge is not None:
             self.judge.shutdown()
         if self.session is not None:
@@ -287,7 +291,7 @@ class Service:
             self._say("state: not persisted (no --state-dir)")
             return
         try:
-            self.store = ModelStore(self.config.state_dir)
+            self.store = ModelStore(self.config.state_dir, on_error=self._state_failed)
         except StateError as exc:
             self._complain(f"error: {exc}; models will not be persisted")
             return
@@ -323,6 +327,8 @@ class Service:
                 self.recorder.close()
             except Exception as error:  # a viewer gone away must not turn a clean stop into a crash
                 self._complain(f"error: flushing the recording failed: {error}")
+        if self.store is not None:
+            self.store.close()  # the deferred writes: a clean stop leaves every stream's latest model on disk
         for decl in self._declared:
             decl.undeclare()
         for pub in self._publishers.values():
@@ -559,15 +565,32 @@ class Service:
             self.recorder = None
 
     def _persist(self, update: ModelUpdate, body: str) -> None:
+        """A new verdict is written before its put; an update that repeats the stream's last written verdict
+        (tracked and carried updates: the same model on a newer window) is left to the store's writer thread
+        (docs/resources.md, "State directory")."""
         if self.store is None:
             return
+        stream, verdict = (update.vehicle, update.actuator), _verdict(update.model)
         try:
-            self.store.save(update.vehicle, update.actuator, body, ok=update.model.ok)
+            if self._persisted.get(stream) == verdict:
+                self.store.save_later(*stream, body, ok=update.model.ok)
+            else:
+                self.store.save(*stream, body, ok=update.model.ok)
+                self._persisted[stream] = verdict
         except OSError as exc:
-            self._state_errors += 1
-            if self._state_errors == 1 or self._state_errors % 1000 == 0:
-                self._complain(f"error: cannot write the state dir ({exc}); {self._state_errors} failed writes, "
-                               "still serving")
+            self._state_failed(exc)
+
+    def _state_failed(self, exc: OSError) -> None:
+        self._state_errors += 1
+        if self._state_errors == 1 or self._state_errors % 1000 == 0:
+            self._complain(f"error: cannot write the state dir ({exc}); {self._state_errors} failed writes, "
+                           "still serving")
+
+
+def _verdict(model: Model) -> tuple:
+    """What a restart after SIGKILL must serve as it was put: the status, the message and the matrices (an update
+    between two judgements repeats its judgement's, with a newer window's counts)."""
+    return (model.status, model.message, *(m.tobytes() for m in (model.a, model.b, model.c, model.d)))
 
 
 def _describe_pipeline(cfg: ServeConfig) -> str:

@@ -10,13 +10,22 @@ the directory: a reader (or a restart after SIGKILL or a power cut) sees the old
 one, never a torn one. Nothing in the directory is trusted on reading (docs/resources.md, "State
 directory"): symbolic links are not followed, only regular files of bounded size and depth are
 read, and temporary files of interrupted writes are removed.
+
+A write costs about a millisecond of the caller's time, and the disk's flush now and then far more
+(docs/resources.md, "Persisting a fleet"): :meth:`ModelStore.save` writes at once, for what a restart
+must serve exactly; :meth:`ModelStore.save_later` leaves a stream's body to a writer thread, at most
+one write per stream and ``repeat_period_s``, the latest body winning, never over a newer one.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import os
 import secrets
+import threading
+import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -108,19 +117,27 @@ def atomic_write(path: Path, text: str, *, also: Path | None = None) -> None:
         os.close(dir_fd)
 
 
+#: Seconds between two deferred writes of one stream (:meth:`ModelStore.save_later`), and how often the writer looks.
+REPEAT_PERIOD_S = 5.0
+WRITER_TICK_S = 0.25
+
+
 class ModelStore:
     """Latest models per actuator on disk.
 
     Parameters
     ----------
     root : the state directory (created if missing).
+    repeat_period_s : at most one deferred write per stream in this time (:meth:`save_later`).
+    on_error : called with the ``OSError`` of a deferred write (in the writer thread).
 
     Raises
     ------
     StateError — the directory cannot be created or written.
     """
 
-    def __init__(self, root: Path):
+    def __init__(self, root: Path, *, repeat_period_s: float = REPEAT_PERIOD_S,
+                 on_error: Callable[[OSError], None] | None = None):
         self.root = Path(root)
         try:
             self.root.mkdir(parents=True, exist_ok=True)
@@ -130,18 +147,77 @@ class ModelStore:
         except OSError as exc:
             raise StateError(f"state dir {self.root} is not writable: {exc.strerror or exc}") from None
         self.write_errors = 0
+        self.deferred_writes = 0  # written by the writer thread
+        self.repeat_period_s, self._on_error = float(repeat_period_s), on_error
+        self._pending: dict[tuple[str, str], tuple[str, bool, float, int]] = {}  # → body, ok, due, sequence
+        self._sequence = 0  # of every save and save_later, under _pending_lock
+        self._written: dict[tuple[str, str], int] = {}  # the sequence of what is on disk, under _write_lock
+        self._pending_lock, self._write_lock = threading.Lock(), threading.Lock()
+        self._stop = threading.Event()
+        self._writer: threading.Thread | None = None
 
     def save(self, vehicle: str, actuator: str, body: str, *, ok: bool) -> None:
-        """Store ``body`` (model JSON) as the latest model, and as the latest ok one if ``ok``.
+        """Store ``body`` (model JSON) as the latest model, and as the latest ok one if ``ok``, now (a deferred
+        body of the stream is dropped: this one is newer).
 
         Raises ``OSError`` on a failed write (counted in ``write_errors``).
         """
-        try:
-            atomic_write(_path(self.root, vehicle, actuator, LATEST_SUFFIX), body,
-                         also=_path(self.root, vehicle, actuator, OK_SUFFIX) if ok else None)
-        except OSError:
-            self.write_errors += 1
-            raise
+        stream = (check_name(vehicle, "vehicle"), check_name(actuator, "actuator"))
+        with self._pending_lock:
+            self._sequence += 1
+            sequence = self._sequence
+            self._pending.pop(stream, None)
+        self._write(stream, body, ok, sequence)
+
+    def save_later(self, vehicle: str, actuator: str, body: str, *, ok: bool) -> None:
+        """:meth:`save`, by the writer thread within ``repeat_period_s`` of the stream's first deferred body since
+        its last write; a later body of the stream replaces the one waiting."""
+        stream = (check_name(vehicle, "vehicle"), check_name(actuator, "actuator"))
+        with self._pending_lock:
+            self._sequence += 1
+            waiting = self._pending.get(stream)
+            due = waiting[2] if waiting is not None else time.monotonic() + self.repeat_period_s
+            self._pending[stream] = (body, ok, due, self._sequence)
+        if self._writer is None:
+            self._writer = threading.Thread(target=self._write_due, name="servoid-state", daemon=True)
+            self._writer.start()
+
+    def close(self) -> None:
+        """Write every deferred body now and stop the writer thread (a clean stop loses none)."""
+        self._stop.set()
+        if self._writer is not None:
+            self._writer.join()
+        self._write_pending(math.inf)
+
+    def _write_due(self) -> None:
+        while not self._stop.wait(WRITER_TICK_S):
+            self._write_pending(time.monotonic())
+
+    def _write_pending(self, now: float) -> None:
+        with self._pending_lock:
+            due = [(stream, entry) for stream, entry in self._pending.items() if entry[2] <= now]
+            for stream, _ in due:
+                del self._pending[stream]
+        for stream, (body, ok, _, sequence) in due:
+            try:
+                self._write(stream, body, ok, sequence)
+                self.deferred_writes += 1
+            except OSError as exc:
+                if self._on_error is not None:
+                    self._on_error(exc)
+
+    def _write(self, stream: tuple[str, str], body: str, ok: bool, sequence: int) -> None:
+        vehicle, actuator = stream
+        with self._write_lock:
+            if self._written.get(stream, 0) > sequence:
+                return  # a newer body of the stream is on disk already (saved while this one waited)
+            try:
+                atomic_write(_path(self.root, vehicle, actuator, LATEST_SUFFIX), body,
+                             also=_path(self.root, vehicle, actuator, OK_SUFFIX) if ok else None)
+            except OSError:
+                self.write_errors += 1
+                raise
+            self._written[stream] = sequence
 
     def load(self) -> list[StoredModel]:
         """Every valid stored model; anything else is skipped with a warning: symbolic links, files

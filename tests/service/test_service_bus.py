@@ -133,6 +133,38 @@ def test_restart_after_sigkill_serves_the_last_model_at_once(serve, client, tmp_
     assert second.stop(signal.SIGTERM) == 0
 
 
+def verdict(obj: dict) -> tuple:
+    model = Model.from_dict(obj)
+    return (model.status, model.message, *(m.tolist() for m in (model.a, model.b, model.c, model.d)))
+
+
+def test_a_tracked_update_reaches_the_state_dir_at_a_clean_stop_and_its_verdict_survives_a_sigkill(serve, client,
+                                                                                                     tmp_path):
+    """An update that repeats its judgement's verdict (tracked) is written by the state's writer thread, not before
+    its put (docs/resources.md, "State directory"): a clean stop writes it, exactly as it was put; a restart after
+    SIGKILL serves the same verdict — status, message, matrices — from that update or the judgement it repeats."""
+    batches = servo_batches("uav1", "roll", 15_000, seed=4)  # 75 s: judged at 50 s, tracked at 75 s
+    for stop in ("clean", "kill"):
+        state = tmp_path / stop
+        svc = serve(["--window-s", "50", "--update-s", "25", "--state-dir", str(state)], name=stop)
+        session = client(svc.endpoint)
+        publish(session, batches[:20])
+        model_ending_at(session, "servoid/uav1/roll/model", 50.0, settle_s=1.0)  # judged, before the next block
+        publish(session, batches[20:])
+        tracked = model_ending_at(session, "servoid/uav1/roll/model", 75.0)
+        assert tracked["status"] == "ok" and tracked["order_selection"] == "tracked", tracked["order_selection"]
+        if stop == "clean":
+            assert svc.stop(signal.SIGTERM) == 0
+            assert json.loads((state / "uav1" / "roll.json").read_text()) == tracked
+            continue
+        svc.proc.send_signal(signal.SIGKILL)
+        svc.proc.wait(timeout=TIMEOUT_S)
+        again = serve(["--window-s", "50", "--update-s", "25", "--state-dir", str(state)], name="again")
+        served = get_models(client(again.endpoint))["servoid/uav1/roll/model"]
+        assert verdict(served) == verdict(tracked) and served["window"]["end"] in (50.0, 75.0)
+        assert again.stop(signal.SIGTERM) == 0
+
+
 def test_unwritable_state_dir_and_recording_keep_the_service_serving(serve, client, tmp_path):
     blocker = tmp_path / "a-file"
     blocker.write_text("")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import time
 
 import numpy as np
 import pytest
@@ -131,3 +132,67 @@ def test_bad_toml_is_a_config_error(tmp_path):
     toml.write_text("[serve]\nwindow = 3\n")
     with pytest.raises(ConfigError, match="unknown"):
         from_args(["--config", str(toml)])
+
+
+def test_deferred_writes_keep_the_latest_body_once_per_period_and_never_overwrite_a_newer_one(tmp_path):
+    """``save_later`` (a tracked update repeating its verdict): one write per stream and period, the latest body;
+    a ``save`` meanwhile wins over what waits; ``close`` writes what is left, so a clean stop loses nothing."""
+    store = ModelStore(tmp_path, repeat_period_s=3600.0)  # nothing comes due while the test runs
+    bodies = [model_body("uav1", "roll").replace('"samples": 200', f'"samples": {n}') for n in (201, 202, 203)]
+    assert len(set(bodies)) == 3
+    store.save("uav1", "roll", bodies[0], ok=True)
+    for body in bodies[1:]:
+        store.save_later("uav1", "roll", body, ok=True)
+    store.save_later("uav1", "pitch", model_body("uav1", "pitch"), ok=True)
+    assert (tmp_path / "uav1" / "roll.json").read_text() == bodies[0]  # not yet: the writer waits for the period
+    newer = model_body("uav1", "pitch", "uncertain")
+    store.save("uav1", "pitch", newer, ok=False)  # a new verdict: written now, the waiting body dropped
+    store.close()
+    assert (tmp_path / "uav1" / "roll.json").read_text() == bodies[2]
+    assert (tmp_path / "uav1" / "roll.ok.json").read_text() == bodies[2]
+    assert (tmp_path / "uav1" / "pitch.json").read_text() == newer and store.deferred_writes == 1
+    # A body the writer took before a newer save landed is not written over it afterwards.
+    store._write(("uav1", "pitch"), model_body("uav1", "pitch"), True, sequence=1)
+    assert (tmp_path / "uav1" / "pitch.json").read_text() == newer
+
+
+def test_the_writer_thread_writes_a_deferred_body_when_it_comes_due(tmp_path):
+    store = ModelStore(tmp_path, repeat_period_s=0.05)
+    store.save_later("uav1", "roll", model_body("uav1", "roll"), ok=False)
+    deadline = time.monotonic() + 30
+    while store.deferred_writes == 0 and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert (tmp_path / "uav1" / "roll.json").read_text() == model_body("uav1", "roll")
+    assert not (tmp_path / "uav1" / "roll.ok.json").exists()
+    store.close()
+    assert store.deferred_writes == 1
+
+
+def test_an_update_between_judgements_repeats_its_judgements_verdict_and_a_new_judgement_does_not():
+    """What the service writes before the put and what it defers (``_verdict``): on a real stream, each tracked
+    update has the verdict of the judgement it tracks (only its window's counts differ), every judgement a new one."""
+    import dataclasses
+
+    from servoid.service.app import _verdict
+    from servoid.service.pipeline import Pipeline, PipelineConfig
+    from servoid.sim import plant, simulate_closed_loop
+    from service_helpers import to_batches
+
+    servo = dataclasses.replace(plant("servo"), output_noise_std=0.02, input_noise_std=0.01)
+    data = simulate_closed_loop(servo, 30_000, np.random.default_rng(4)).signals
+    pipeline = Pipeline(PipelineConfig(window_s=50.0, update_s=10.0))
+    updates = [u for k, b in enumerate(to_batches(data, "uav1", "roll", 500))
+               for u in pipeline.on_batch(b, now=2.5 * k).models]
+    by_block = {u.block: u for u in updates}
+    judged: dict[int, tuple] = {}
+    kinds = set()
+    for u in updates:
+        if "judged_at_block" in u.model.info:
+            kinds.add("between")
+            assert _verdict(u.model) == judged[u.model.info["judged_at_block"]]
+            assert u.to_json(identified_at=0.0) != by_block[u.model.info["judged_at_block"]].to_json(identified_at=0.0)
+        else:
+            kinds.add("judged")
+            assert _verdict(u.model) not in judged.values()
+            judged[u.block] = _verdict(u.model)
+    assert kinds == {"between", "judged"} and len(judged) >= 3
