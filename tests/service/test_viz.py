@@ -348,3 +348,37 @@ def test_the_recording_errors_tool_reads_each_windows_error_against_the_truth_ba
         assert row.bode_error == pytest.approx(np.linalg.norm(g - truth) / np.linalg.norm(truth), rel=1e-3, abs=1e-4)
         checked += 1
     assert checked >= 5, rows
+
+
+def test_a_fleet_records_every_kth_model_each_change_of_status_and_the_last(tmp_path, monkeypatch):
+    """Beyond ``DETAIL_STREAMS`` actuators each one's every k-th model is recorded, and every model whose status
+    differs from the last recorded, and its last at the close; their signals all reach the recording."""
+    from servoid.core.model import Model
+    from servoid.service.pipeline import ModelUpdate, WindowInfo
+
+    monkeypatch.setattr(viz, "DETAIL_STREAMS", 1)  # two actuators: every second model
+    ok = Model(np.array([[0.9]]), np.array([[0.1]]), np.array([[1.0]]), np.zeros((1, 1)), 0.005)
+    uncertain = Model.failed("uncertain", "why", ts=0.005, n_u=1, n_y=1, method="corr")
+    statuses = {("uav1", "roll"): [ok, ok, ok, uncertain, uncertain, ok, ok], ("uav2", "yaw"): [ok] * 6}
+    path = tmp_path / "fleet.rrd"
+    recorder = viz.Recorder(viz.open_service_recording(rrd=path, connect_url=None, recording_id="fleet"),
+                            display_hz=50.0)
+    for k in range(7):
+        for (vehicle, actuator), models in statuses.items():
+            if k >= len(models):
+                continue
+            data = simulate_closed_loop(plant("servo"), 200, np.random.default_rng(k)).signals
+            for b in to_batches(data, vehicle, actuator, 100, t0_us=k * 1_000_000):
+                recorder.on_batch(b)
+            recorder.on_model(ModelUpdate(vehicle, actuator, models[k], WindowInfo(0.0, k + 1.0, 200 * (k + 1), 1,
+                                                                                     200.0 * (k + 1), "sliding"),
+                                          k, 0.0))
+    recorder.close()
+    paths = chunks_by_path(path)
+    recorded = {stream: sorted(np.round(seconds(table(paths[f"/{stream[0]}/{stream[1]}/model/status"])), 6))
+                for stream in statuses}
+    # roll: models 1, 3, 5, 7 and the changes at 4 (uncertain) and 6 (ok); yaw: 1, 3, 5 and its last, 6
+    assert recorded == {("uav1", "roll"): [1.0, 3.0, 4.0, 5.0, 6.0, 7.0], ("uav2", "yaw"): [1.0, 3.0, 5.0, 6.0]}
+    for vehicle, actuator in statuses:
+        t = seconds(table(paths[f"/{vehicle}/{actuator}/signals/u"]))
+        assert len(t) == 50 * len(statuses[(vehicle, actuator)])  # a second of data per model, shown at 50 Hz
