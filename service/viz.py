@@ -417,18 +417,16 @@ def _basis(info: dict) -> str:
     return out
 
 
-def log_model(rec: rr.RecordingStream, update: ModelUpdate, *, detail: bool = True,
-              clock: StreamClock = StreamClock()) -> None:
-    """Status, poles, fit, bandwidth and phase delay, the physical template's parameters and the dominant
-    pole at the window end; with ``detail`` also the Bode plot and the singular values (each costs
-    ~0.6 ms to log)."""
+def log_model(rec: rr.RecordingStream, update: ModelUpdate, *, clock: StreamClock = StreamClock()) -> None:
+    """Status, singular values, poles, Bode plot, fit, bandwidth and phase delay, the physical template's
+    parameters and the dominant pole at the window end."""
     v, a, model = update.vehicle, update.actuator, update.model
     clock.set_time(rec, update.window.end)
     level = "INFO" if model.ok else "WARN"
     text = f"{model.status}: order {model.order}, {update.window.samples} samples" + _basis(model.info)
     rec.log(model_path(v, a, "status"), rr.TextLog(text + (f" — {model.message}" if model.message else ""),
                                                    level=level))
-    if detail and len(model.singular_values):
+    if len(model.singular_values):
         log_singular_values(rec, model_path(v, a, "singular_values"), model.singular_values, model.order)
     log_physical(rec, v, a, model)
     if model.order == 0:
@@ -442,8 +440,7 @@ def log_model(rec: rr.RecordingStream, update: ModelUpdate, *, detail: bool = Tr
     upper = [(ps.z, sd) for ps, sd in spreads]
     log_pole_spreads(rec, model_path(v, a, "poles/spread"), [z for z, _ in upper + mirrored],
                      [sd for _, sd in upper + mirrored], colour=colour)
-    if detail:
-        _log_bode(rec, v, a, model)
+    _log_bode(rec, v, a, model)
     fit = model.fit.get("holdout_fit_pct", model.fit.get("correlation_fit_pct"))
     if fit is not None and np.isfinite(fit):
         rec.log(model_path(v, a, "fit"), rr.Scalars(max(fit, -100.0)))  # a garbage fold must not flatten the plot
@@ -524,20 +521,19 @@ class Recorder:
         self.maybe_send_blueprint()
 
     def on_model(self, update: ModelUpdate) -> None:
-        """Record every model of up to :data:`DETAIL_STREAMS` actuators; beyond, each actuator's every k-th model
-        and its last one (at :meth:`close`), and without the Bode plot and the singular values every change of its
-        status, so that recording costs about the same per update period whatever the fleet (docs/resources.md,
-        "Recording a fleet"). The signals of the models left out stay buffered for the next one recorded."""
+        """Record every model of up to :data:`DETAIL_STREAMS` actuators; beyond, each actuator's every k-th model,
+        every change of its status and its last one (at :meth:`close`), so that recording costs about the same per
+        update period whatever the fleet (docs/resources.md, "Recording a fleet"). The signals of the models
+        left out stay buffered for the next one recorded."""
         key = (update.vehicle, update.actuator)
         count = self._models[key] = self._models.get(key, 0) + 1
         stride = max(1, math.ceil(len(self._streams) / DETAIL_STREAMS))
-        due = (count - 1) % stride == 0
-        if not due and update.model.status == self._status.get(key):
+        if (count - 1) % stride and update.model.status == self._status.get(key):
             self._unrecorded[key] = update
             return
-        self._record(key, update, detail=due)
+        self._record(key, update)
 
-    def _record(self, key: tuple[str, str], update: ModelUpdate, *, detail: bool = True) -> None:
+    def _record(self, key: tuple[str, str], update: ModelUpdate) -> None:
         self._unrecorded.pop(key, None)
         self._status[key] = update.model.status
         self._flush_signals(key)
@@ -549,7 +545,7 @@ class Recorder:
             log_truth(self.rec, *key, truth, bode_curves(update.model)[0])
         elif truth is not None:
             self._truths[key] = truth
-        log_model(self.rec, update, detail=detail, clock=clock)
+        log_model(self.rec, update, clock=clock)
         # Every template parameter seen keeps its plot (``auto`` may switch templates from one window to
         # the next: the layout grows, it does not jump); a title follows the latest model's template.
         shown = dict((v.name, v) for v in self._physical.get(key, ()))

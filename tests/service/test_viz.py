@@ -351,9 +351,8 @@ def test_the_recording_errors_tool_reads_each_windows_error_against_the_truth_ba
 
 
 def test_a_fleet_records_every_kth_model_each_change_of_status_and_the_last(tmp_path, monkeypatch):
-    """Beyond ``DETAIL_STREAMS`` actuators each one's every k-th model is recorded, and its last at the close, and
-    without the Bode plot every model whose status differs from the last recorded; their signals all reach the
-    recording."""
+    """Beyond ``DETAIL_STREAMS`` actuators each one's every k-th model is recorded, and every model whose status
+    differs from the last recorded, and its last at the close; their signals all reach the recording."""
     from servoid.core.model import Model
     from servoid.service.pipeline import ModelUpdate, WindowInfo
 
@@ -380,9 +379,6 @@ def test_a_fleet_records_every_kth_model_each_change_of_status_and_the_last(tmp_
                 for stream in statuses}
     # roll: models 1, 3, 5, 7 and the changes at 4 (uncertain) and 6 (ok); yaw: 1, 3, 5 and its last, 6
     assert recorded == {("uav1", "roll"): [1.0, 3.0, 4.0, 5.0, 6.0, 7.0], ("uav2", "yaw"): [1.0, 3.0, 5.0, 6.0]}
-    # the Bode plot with every k-th model that has one (5 is uncertain, without matrices), not with the change at 6
-    bode = sorted(np.round(seconds(table(paths["/uav1/roll/model/bode/magnitude_db"])), 6))
-    assert bode == [1.0, 3.0, 7.0]
     for vehicle, actuator in statuses:
         t = seconds(table(paths[f"/{vehicle}/{actuator}/signals/u"]))
         assert len(t) == 50 * len(statuses[(vehicle, actuator)])  # a second of data per model, shown at 50 Hz
