@@ -22,6 +22,7 @@ gets ~10 models a second) — then returns to its nominal rate.
     python benchmarks/soak_service.py                                   # 50 streams, 10 minutes
     python benchmarks/soak_service.py --minutes 1 --streams 50          # smoke run
     python benchmarks/soak_service.py --flood --minutes 1.5             # 30 s warm-up, 60 s flood
+    python benchmarks/soak_service.py --streams 128 --bundle --rrd --state-dir  # as the README's serve command
 """
 
 from __future__ import annotations
@@ -341,12 +342,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--publisher-cpu", type=int, default=1)
     p.add_argument("--bundle", action="store_true", help="each vehicle's batches (8 streams) as one sample on its "
                    "bundle key (a driver's --bundle), the vehicles spread over the period")
+    p.add_argument("--rrd", action="store_true", help="let the service record to a .rrd (temporary)")
+    p.add_argument("--state-dir", action="store_true", help="let the service persist models (temporary)")
     p.add_argument("--quiet", action="store_true", help="no per-sample lines on stderr")
     p.add_argument("--json", type=Path, help="write every figure (and the RSS samples) to this file")
     args = p.parse_args(argv)
     if args.bundle and args.flood:
         p.error("--bundle and --flood: choose one (a flood is one stream's, a bundle a vehicle's)")
-    args.rrd = args.state_dir = args.aligned = args.burst = False  # for bench_service's helpers
+    args.aligned = args.burst = False  # for bench_service's helpers
     args.duration = args.minutes * 60
     os.sched_setaffinity(0, {args.publisher_cpu})
     data = fleet_data(args.rate, 120.0)
