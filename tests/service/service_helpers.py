@@ -13,12 +13,20 @@ import sys
 import time
 from pathlib import Path
 
+import dataclasses
+
 import numpy as np
 
 from servoid.core.signals import Signals
 from servoid.core.wire import SampleBatch
+from servoid.sim import PlantSpec, plant
 
 TIMEOUT_S = 30.0
+
+
+def quiet(name: str) -> PlantSpec:
+    """Benchmark plant ``name`` with quiet sensors: windows of 10 s give ``ok`` models."""
+    return dataclasses.replace(plant(name), output_noise_std=0.02, input_noise_std=0.01)
 
 
 

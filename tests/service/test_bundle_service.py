@@ -17,13 +17,13 @@ import zenoh
 
 from servoid.core import Model, frequency_response_error
 from servoid.core.wire import BUNDLE_ENCODING, bundle_key, encode_bundle
-from servoid.sim import plant, simulate_closed_loop
-from service_helpers import TIMEOUT_S, get_models, publish, to_batches, wait_for
+from servoid.sim import simulate_closed_loop
+from service_helpers import TIMEOUT_S, get_models, publish, quiet, to_batches, wait_for
 
 pytestmark = pytest.mark.bus
 
 ROOT = Path(__file__).resolve().parents[2]
-SERVO = dataclasses.replace(plant("servo"), output_noise_std=0.02, input_noise_std=0.01)
+SERVO = quiet("servo")
 #: Judged inline with searches never deferred: a window's model then depends on its samples alone.
 DETERMINISTIC = ["--judge", "inline", "--searches-per-s", "1000"]
 

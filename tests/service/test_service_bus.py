@@ -3,7 +3,6 @@ keys, status and liveliness, restart after SIGKILL, clean stop on SIGINT/SIGTERM
 
 from __future__ import annotations
 
-import dataclasses
 
 import io
 import json
@@ -22,13 +21,13 @@ from servoid.core import Model, frequency_response_error
 from servoid.core.wire import samples_key
 from servoid.service.app import run_service
 from servoid.service.config import from_args
-from servoid.sim import plant, simulate_closed_loop
-from service_helpers import TIMEOUT_S, free_port, get_models, publish, to_batches, wait_for
+from servoid.sim import simulate_closed_loop
+from service_helpers import TIMEOUT_S, free_port, get_models, publish, quiet, to_batches, wait_for
 
 pytestmark = pytest.mark.bus
 
 #: The servo benchmark with quiet sensors: windows of 10 s (2 000 samples) give ``ok`` models.
-SERVO = dataclasses.replace(plant("servo"), output_noise_std=0.02, input_noise_std=0.01)
+SERVO = quiet("servo")
 
 
 def servo_batches(vehicle: str, actuator: str, n: int, seed: int, **kw):

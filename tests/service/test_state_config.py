@@ -171,14 +171,12 @@ def test_the_writer_thread_writes_a_deferred_body_when_it_comes_due(tmp_path):
 def test_an_update_between_judgements_repeats_its_judgements_verdict_and_a_new_judgement_does_not():
     """What the service writes before the put and what it defers (``_verdict``): on a real stream, each tracked
     update has the verdict of the judgement it tracks (only its window's counts differ), every judgement a new one."""
-    import dataclasses
-
     from servoid.service.app import _verdict
     from servoid.service.pipeline import Pipeline, PipelineConfig
-    from servoid.sim import plant, simulate_closed_loop
-    from service_helpers import to_batches
+    from servoid.sim import simulate_closed_loop
+    from service_helpers import quiet, to_batches
 
-    servo = dataclasses.replace(plant("servo"), output_noise_std=0.02, input_noise_std=0.01)
+    servo = quiet("servo")
     data = simulate_closed_loop(servo, 30_000, np.random.default_rng(4)).signals
     pipeline = Pipeline(PipelineConfig(window_s=50.0, update_s=10.0))
     updates = [u for k, b in enumerate(to_batches(data, "uav1", "roll", 500))

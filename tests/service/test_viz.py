@@ -11,7 +11,7 @@ import pytest
 from servoid.service import viz
 from servoid.service.pipeline import Pipeline, PipelineConfig
 from servoid.sim import plant, simulate_closed_loop
-from service_helpers import load_script, to_batches
+from service_helpers import load_script, quiet, to_batches
 
 from rerun.chunk import RrdReader  # noqa: E402  (after servoid.service.viz set CI / telemetry off)
 
@@ -29,7 +29,7 @@ def record(path, streams: dict[tuple[str, str], str], *, display_hz: float = 50.
     recorder = viz.Recorder(rec, display_hz=display_hz)
     for k, ((vehicle, actuator), plant_name) in enumerate(streams.items()):
         # Quiet sensors: 10 s windows (2000 samples) give ``ok`` models whose band is drawn.
-        spec = dataclasses.replace(plant(plant_name), output_noise_std=0.02, input_noise_std=0.01)
+        spec = quiet(plant_name)
         data = simulate_closed_loop(spec, samples, np.random.default_rng(k)).signals
         for b in to_batches(data, vehicle, actuator, 137):
             recorder.on_batch(b)
@@ -138,7 +138,7 @@ EPOCH_T0_US = 1_797_554_585_290_000  # a DroneCAN stream: stamped with the host'
 def mixed_clocks(tmp_path_factory):
     """A boot-clock stream (MAVLink) and an epoch-clock one (DroneCAN) in one run, with the truth of one."""
     path = tmp_path_factory.mktemp("rrd") / "mixed.rrd"
-    spec = dataclasses.replace(plant("servo"), output_noise_std=0.02, input_noise_std=0.01)
+    spec = quiet("servo")
     pipeline = Pipeline(PipelineConfig(window_s=10.0, update_s=5.0))
     rec = viz.open_service_recording(rrd=path, connect_url=None, recording_id="mixed")
     recorder = viz.Recorder(rec, display_hz=20.0, truths={("bench", "servo3"): spec.truth})

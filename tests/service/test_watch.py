@@ -39,12 +39,11 @@ def test_table_has_one_sorted_row_per_actuator():
 
 
 def test_the_band_of_a_served_model_is_shown():
-    import dataclasses
-
     from servoid.core import identify
-    from servoid.sim import plant, simulate_closed_loop
+    from servoid.sim import simulate_closed_loop
+    from service_helpers import quiet
 
-    spec = dataclasses.replace(plant("servo"), output_noise_std=0.02, input_noise_std=0.01)
+    spec = quiet("servo")
     model = identify(simulate_closed_loop(spec, 4000, np.random.default_rng(0)).signals)
     assert model.ok
     obj = {**model.to_dict(vehicle="uav1", actuator="servo"), "identified_at": 10.0}
