@@ -320,6 +320,8 @@ def start_service(args, endpoint: str, workdir: Path) -> subprocess.Popen:
     cmd += ["--structure-every", str(args.structure_every)] if getattr(args, "structure_every", None) else []
     if args.rrd:
         cmd += ["--rrd", str(workdir / "bench.rrd")]
+        segment = getattr(args, "rrd_segment_mib", None)
+        cmd += [] if segment is None else ["--rrd-segment-mib", str(segment)]
     if args.state_dir:
         cmd += ["--state-dir", str(workdir / "state")]
     env = {**os.environ, "CI": "1", "TELEMETRY_ENABLED": "false"}
@@ -787,6 +789,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--burst", action="store_true", help="put all streams' batches at once each period "
                    "(default: spread over the period, as independent drivers do)")
     p.add_argument("--rrd", action="store_true", help="let the service record to a .rrd (temporary)")
+    p.add_argument("--rrd-segment-mib", type=float, help="the service's --rrd-segment-mib [its default]")
     p.add_argument("--state-dir", action="store_true", help="let the service persist models (temporary)")
     p.add_argument("--service-cpu", type=int, default=0, help="CPU of the single service process [0]")
     p.add_argument("--service-cpus", default="0,1", help="CPUs of the hub and shards with --workers [0,1]")

@@ -226,6 +226,7 @@ def run(args, data) -> dict:
                 except subprocess.TimeoutExpired:
                     proc.kill()
             final["returncode"] = proc.returncode
+            final["recording"] = sorted((f.name, f.stat().st_size) for f in Path(tmp).glob("*.rrd"))
             final["serve_tail"] = (Path(tmp) / "serve.out").read_text().splitlines()[-5:]
         received = json.loads(Path(f"{tmp}/received.json").read_text())
     return summarise(args, names, offset_us, seq, batch, step_us, update_us, put_ns, received, samples, final,
@@ -287,6 +288,8 @@ def summarise(args, names, offset_us, seq, batch, step_us, update_us, put_ns, re
         "final_get": f"{final['get_replies']}/{final['get_keys']} in {final['get_ms']:.1f} ms",
         "gets_during_run": f"{sum(s['get_replies'] for s in samples)}/{sum(s['get_keys'] for s in samples)}, "
                            f"slowest {max((s['get_ms'] for s in samples), default=float('nan')):.1f} ms",
+        "recording_files": len(final["recording"]),
+        "recording_mib": round(sum(size for _, size in final["recording"]) / (1 << 20), 1),
         "serve_tail": final["serve_tail"], "per_stream": per_stream, "samples": samples,
     }
 
@@ -297,6 +300,8 @@ def report(res: dict) -> None:
     print(f"memory (VmRSS): start {res['rss_start_mib']} MiB (t = {res['rss_start_t']} s), end {res['rss_end_mib']} MiB "
           f"(t = {res['rss_end_t']} s), max {res['rss_max_mib']} MiB, VmHWM {res['hwm_end_mib']} MiB; "
           f"growth {res['rss_growth_mib_per_h']} MiB/h (linear fit after warm-up)")
+    if res["recording_files"]:
+        print(f"recording: {res['recording_files']} file(s), {res['recording_mib']} MiB")
     print(f"batches: published {res['batches_published']}, counted by the service {res['batches_reported']}; "
           f"lost {res['lost_batches']}, queue drops {res['queue_drops']}, decode errors {res['decode_errors']}")
     print(f"models: {res['models_received']} windows received / {res['models_expected']} expected, "
@@ -343,6 +348,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--bundle", action="store_true", help="each vehicle's batches (8 streams) as one sample on its "
                    "bundle key (a driver's --bundle), the vehicles spread over the period")
     p.add_argument("--rrd", action="store_true", help="let the service record to a .rrd (temporary)")
+    p.add_argument("--rrd-segment-mib", type=float, help="the service's --rrd-segment-mib [its default]")
     p.add_argument("--state-dir", action="store_true", help="let the service persist models (temporary)")
     p.add_argument("--quiet", action="store_true", help="no per-sample lines on stderr")
     p.add_argument("--json", type=Path, help="write every figure (and the RSS samples) to this file")

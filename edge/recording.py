@@ -13,11 +13,15 @@ y axis points down), with a labelled grid (decades, 20 dB, 90°).
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 
 os.environ.setdefault("CI", "1")
 os.environ.setdefault("TELEMETRY_ENABLED", "false")
+# A file sink without a footer warns at every file it opens; the service's recordings have none, on purpose
+# (:func:`recording_sinks`).
+os.environ.setdefault("RUST_LOG", "warn,re_log_encoding::rrd::file_sink=error")
 
 from pathlib import Path  # noqa: E402
 
@@ -29,7 +33,7 @@ from servoid.core.errors import ResourceError  # noqa: E402
 
 __all__ = ["BODE_DEPTH_DB", "PHASE_SCALE", "RecordingError", "bode_grid", "bode_range", "bode_x", "check_writable",
            "log_bode_part", "log_pole_spreads", "log_singular_values", "log_unit_circle", "open_recording",
-           "pole_points", "rr", "rrb", "unit_circle_bounds"]
+           "pole_points", "recording_sinks", "rr", "rrb", "segment_path", "unit_circle_bounds"]
 
 #: Bode views: magnitude shown down to this many dB below the curve's peak; phase scaled so that 90°
 #: span 20 view units (the 2-D view keeps its aspect: a decade is 20 units wide).
@@ -55,17 +59,31 @@ def check_writable(path: Path) -> Path:
 
 
 def open_recording(application_id: str, recording_id: str, *, rrd: Path | None = None,
-                   connect_url: str | None = None) -> rr.RecordingStream:
+                   connect_url: str | None = None, footer: bool = True) -> rr.RecordingStream:
     """A recording stream (never rerun's global one) to a ``.rrd`` file and/or a viewer
     (``rerun+http://127.0.0.1:9876/proxy``; the caller checks that the URL is loopback)."""
     rec = rr.RecordingStream(application_id, recording_id=recording_id)
+    rec.set_sinks(*recording_sinks(rrd, connect_url, footer=footer))
+    return rec
+
+
+def recording_sinks(rrd: Path | None, connect_url: str | None, *, footer: bool = True) -> list:
+    """rerun sinks to the file ``rrd`` and/or the viewer at ``connect_url``. ``footer``: the file ends with an index
+    of its chunks, which rerun's file sink keeps in memory until the file is closed — not for a recording that runs
+    for hours (docs/resources.md, "A recording's memory")."""
     sinks = []
     if rrd is not None:
-        sinks.append(rr.FileSink(str(check_writable(rrd))))
+        sinks.append(rr.FileSink(str(check_writable(rrd)), write_footer=footer))
     if connect_url is not None:
         sinks.append(rr.GrpcSink(connect_url))
-    rec.set_sinks(*sinks)
-    return rec
+    return sinks
+
+
+def segment_path(rrd: Path, index: int) -> Path:
+    """File ``index`` of a recording written in segments: ``run.rrd`` (0), ``run.part-0001.rrd``, … (``rerun run*.rrd``
+    opens them all as one recording: they share its recording id)."""
+    rrd = Path(rrd)
+    return rrd if index == 0 else rrd.with_name(f"{rrd.stem}.part-{index:04d}{rrd.suffix}")
 
 
 # --- z-plane --------------------------------------------------------------------------------------
@@ -77,13 +95,19 @@ def pole_points(poles) -> np.ndarray:
     return np.column_stack([p.real, -p.imag]) if len(p) else np.zeros((0, 2))
 
 
-def log_unit_circle(rec: rr.RecordingStream, path: str) -> None:
-    """The unit circle and the axes (static), the frame of a pole map."""
+@functools.cache
+def unit_circle() -> rr.LineStrips2D:
+    """The unit circle and the axes, the frame of a pole map (built once: a fleet's recording logs it per actuator,
+    again in each file)."""
     angle = np.linspace(0.0, 2 * np.pi, 181)
     circle = np.column_stack([np.cos(angle), np.sin(angle)])
     axes = [np.array([[-1.1, 0.0], [1.1, 0.0]]), np.array([[0.0, -1.1], [0.0, 1.1]])]
-    rec.log(path, rr.LineStrips2D([circle, *axes], colors=[(150, 150, 150)], radii=rr.components.Radius.ui_points(1.0)),
-            static=True)
+    return rr.LineStrips2D([circle, *axes], colors=[(150, 150, 150)], radii=rr.components.Radius.ui_points(1.0))
+
+
+def log_unit_circle(rec: rr.RecordingStream, path: str) -> None:
+    """The unit circle and the axes (static), the frame of a pole map."""
+    rec.log(path, unit_circle(), static=True)
 
 
 def unit_circle_bounds() -> rrb.VisualBounds2D:

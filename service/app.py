@@ -307,14 +307,18 @@ class Service:
             return
         from servoid.service import viz
 
+        file = None if cfg.rrd is None else viz.RecordingFile(cfg.rrd, cfg.rrd_segment_bytes, cfg.rerun_connect)
         try:
             rec = viz.open_service_recording(rrd=cfg.rrd, connect_url=cfg.rerun_connect,
                                      recording_id=f"{cfg.service_id}-{int(time.time())}")
+            earlier = file.remove_earlier_segments() if file is not None else []
             self.recorder = viz.Recorder(rec, display_hz=cfg.display_hz, streams=list(cfg.actuators),
-                                         truths=dict(cfg.truths))
+                                         truths=dict(cfg.truths), file=file)
         except (viz.RecordingError, OSError, ValueError) as exc:
             self._complain(f"error: {exc}; continuing without a recording")
             return
+        if earlier:  # their run's first file was just replaced: they would open as a stray second recording
+            self._say(f"recording: removed {len(earlier)} segment(s) of an earlier run ({earlier[0].name} …)")
         where = [f"file {cfg.rrd}"] if cfg.rrd else []
         where += [f"viewer {cfg.rerun_connect}"] if cfg.rerun_connect else []
         self._say(f"recording: rerun to {' and '.join(where)}")

@@ -56,6 +56,11 @@ class ConfigError(UsageError):
     """Options that do not make a usable service (exit status 2, one line on stderr)."""
 
 
+#: A recording's file is closed, and the recording goes on in the next, once it holds this many MiB: files a viewer
+#: can open (it loads a whole file; a fleet records ~9 GiB an hour: docs/resources.md, "A recording's memory").
+RRD_SEGMENT_MIB = 1024.0
+
+
 @dataclass(frozen=True, slots=True)
 class ServeConfig:
     """Everything ``servoid serve`` needs; built by :func:`from_args`.
@@ -64,6 +69,7 @@ class ServeConfig:
     listen / connect : zenoh endpoints (loopback only here; ``zenoh_config`` for deployments).
     pipeline : windows, update period and identification options.
     rrd / rerun_connect : recording file / viewer URL (``None``: no recording).
+    rrd_segment_bytes : the recording goes on in a new file once its file holds this many bytes (``None``: one file).
     state_dir : where the latest models persist (``None``: not persisted).
     service_id : name of the liveliness token ``servoid/@live/service/<id>``.
     queue_size / queue_bytes : batches / payload bytes buffered between zenoh callbacks and the
@@ -89,6 +95,7 @@ class ServeConfig:
     zenoh_config: Path | None = None
     pipeline: PipelineConfig = field(default_factory=PipelineConfig)
     rrd: Path | None = None
+    rrd_segment_bytes: int | None = int(RRD_SEGMENT_MIB * (1 << 20))
     rerun_connect: str | None = None
     state_dir: Path | None = None
     service_id: str = field(default_factory=lambda: f"serve-{os.getpid()}")
@@ -134,6 +141,9 @@ def parser() -> argparse.ArgumentParser:
                    help="physical template fitted to every model (delay, time constants, gains with 95 %% "
                    "intervals), or auto; servoid templates lists them [none]")
     p.add_argument("--rrd", type=Path, metavar="FILE", help="save the rerun recording to FILE.rrd")
+    p.add_argument("--rrd-segment-mib", type=float, metavar="MIB", help="go on in FILE.part-0001.rrd, … once the "
+                   "recording's file holds MIB (0: one file) "
+                   f"[{RRD_SEGMENT_MIB:g}]")
     p.add_argument("--rerun-connect", metavar="URL", help="stream the recording to a viewer, "
                    "e.g. rerun+http://127.0.0.1:9876/proxy")
     p.add_argument("--state-dir", type=Path, metavar="DIR", help="persist the latest models in DIR, reload at start")
@@ -225,8 +235,8 @@ def _read_toml(path: Path) -> dict[str, Any]:
 
 
 _FILE_KEYS = {"keys", "listen", "connect", "zenoh_config", "window_s", "update_s", "forgetting", "order", "horizon",
-              "template",
-              "rrd", "rerun_connect", "state_dir", "service_id", "id", "queue_size", "display_hz", "truth",
+              "template", "rrd", "rrd_segment_mib", "rerun_connect", "state_dir", "service_id", "id", "queue_size",
+              "display_hz", "truth",
               "queue_mib", "max_streams", "max_memory_mib", "max_stream_mib", "max_payload_mib",
               "judge_every", "structure_every", "searches_per_s", "workers", "shard", "zenoh_mode", "judge"}
 
@@ -317,6 +327,10 @@ def _mib(value, what: str) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not (0 < value <= 1 << 20):
         raise ConfigError(f"--{what.replace('_', '-')} must be a number of MiB in (0, 1048576], got {value!r}")
     return int(value * (1 << 20))
+
+
+def _segment_bytes(value) -> int | None:
+    return None if value == 0 and not isinstance(value, bool) else _mib(value, "rrd_segment_mib")
 
 
 def _limits(doc: dict[str, Any], path: Path | None, opts: dict[str, Any]) -> Limits:
@@ -416,7 +430,8 @@ def from_args(argv: list[str] | None = None) -> ServeConfig:
     return ServeConfig(
         keys=_check_keys(str(opts.get("keys", DEFAULT_KEYS))), listen=listen, connect=connect,
         zenoh_config=opts.get("zenoh_config"), pipeline=pipeline,
-        rrd=opts.get("rrd"), rerun_connect=None if url is None else loopback_url(url, '--rerun-connect'),
+        rrd=opts.get("rrd"), rrd_segment_bytes=_segment_bytes(opts.get("rrd_segment_mib", RRD_SEGMENT_MIB)),
+        rerun_connect=None if url is None else loopback_url(url, '--rerun-connect'),
         state_dir=opts.get("state_dir"), service_id=str(service_id),
         queue_size=int(opts.get("queue_size", 4096)), display_hz=float(opts.get("display_hz", 100.0)),
         queue_bytes=_mib(opts.get("queue_mib", 256), "queue_mib"),

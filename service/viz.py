@@ -38,8 +38,11 @@ time cursor, and the layout opens on the latest models.
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
+import os
+import re
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -51,11 +54,13 @@ from servoid.core.model import Estimate, Model
 from servoid.core.trust import frequency_grid_log
 from servoid.core.wire import SampleBatch
 from servoid.edge.recording import (RecordingError, log_bode_part, log_pole_spreads, log_singular_values,
-                                    log_unit_circle, open_recording, pole_points, rr, rrb, unit_circle_bounds)
+                                    log_unit_circle, open_recording, pole_points, recording_sinks, rr, rrb,
+                                    segment_path, unit_circle_bounds)
 
 from servoid.service.pipeline import ModelUpdate
 
-__all__ = ["APPLICATION_ID", "TIMELINE", "WALL_TIMELINE", "ParamView", "Recorder", "RecordingError", "blueprint",
+__all__ = ["APPLICATION_ID", "TIMELINE", "WALL_TIMELINE", "ParamView", "Recorder", "RecordingError",
+           "RecordingFile", "blueprint",
            "bode_curves", "display_rows", "dominant_pole", "log_model", "open_service_recording", "param_views"]
 
 log = logging.getLogger(__name__)
@@ -228,16 +233,23 @@ def display_rows(t_us: np.ndarray, rate_hz: float, display_hz: float) -> np.ndar
     return np.flatnonzero(np.floor(t / period) != np.floor((t - 1e6 / rate_hz) / period))
 
 
+@functools.cache
+def _series_lines(name: str, channels: int = 0) -> rr.SeriesLines:
+    """A series' style, built once (a fleet's recording logs it per actuator, again in each file): ``channels``
+    lines in the colour of signal ``name``, or one line named ``name``."""
+    if not channels:
+        return rr.SeriesLines(names=name)
+    names = [name] if channels == 1 else [f"{name}{i + 1}" for i in range(channels)]
+    return rr.SeriesLines(names=names, colors=[SIGNAL_COLORS[name]] * channels, widths=[1.0] * channels)
+
+
 def log_stream_styles(rec: rr.RecordingStream, vehicle: str, actuator: str, channels: dict[str, int]) -> None:
     """Static parts of one actuator: series names and colours, the unit circle."""
     for name in SIGNAL_NAMES:
-        k = channels[name]
-        names = [name] if k == 1 else [f"{name}{i + 1}" for i in range(k)]
-        rec.log(signal_path(vehicle, actuator, name),
-                rr.SeriesLines(names=names, colors=[SIGNAL_COLORS[name]] * k, widths=[1.0] * k), static=True)
+        rec.log(signal_path(vehicle, actuator, name), _series_lines(name, channels[name]), static=True)
     log_unit_circle(rec, model_path(vehicle, actuator, "poles/unit_circle"))
-    rec.log(model_path(vehicle, actuator, "fit"), rr.SeriesLines(names="held-out fit [%]"), static=True)
-    rec.log(param_path(vehicle, actuator, "order"), rr.SeriesLines(names="order"), static=True)
+    rec.log(model_path(vehicle, actuator, "fit"), _series_lines("held-out fit [%]"), static=True)
+    rec.log(param_path(vehicle, actuator, "order"), _series_lines("order"), static=True)
 
 
 def log_signals(rec: rr.RecordingStream, vehicle: str, actuator: str, t_us: np.ndarray,
@@ -465,8 +477,51 @@ class _SignalBuffer:
 
 
 def open_service_recording(*, rrd: Path | None, connect_url: str | None, recording_id: str) -> rr.RecordingStream:
-    """The service run's recording stream, to a ``.rrd`` file and/or a viewer."""
-    return open_recording(APPLICATION_ID, recording_id, rrd=rrd, connect_url=connect_url)
+    """The service run's recording stream, to a ``.rrd`` file (without a footer: the run may last for days) and/or a
+    viewer."""
+    return open_recording(APPLICATION_ID, recording_id, rrd=rrd, connect_url=connect_url, footer=False)
+
+
+@dataclass(slots=True)
+class RecordingFile:
+    """Where a recording stream writes: ``rrd``, then its segments (:func:`segment_path`), each closed once it holds
+    ``segment_bytes`` (``None``: one file), beside the viewer at ``connect_url`` if any: files a viewer can open
+    (docs/resources.md, "A recording's memory")."""
+
+    rrd: Path
+    segment_bytes: int | None
+    connect_url: str | None = None
+    index: int = 0
+
+    def __post_init__(self):
+        self.rrd = Path(self.rrd)
+
+    @property
+    def path(self) -> Path:
+        return segment_path(self.rrd, self.index)
+
+    def full(self) -> bool:
+        if self.segment_bytes is None:
+            return False
+        try:
+            return os.path.getsize(self.path) >= self.segment_bytes
+        except OSError:  # not created yet, or removed under us: nothing to close
+            return False
+
+    def remove_earlier_segments(self) -> list[Path]:
+        """Remove the segments an earlier run left under this name (``run.part-0001.rrd``, … beside ``run.rrd``)."""
+        pattern = re.compile(rf"{re.escape(self.rrd.stem)}\.part-\d{{4,}}{re.escape(self.rrd.suffix)}")
+        earlier = sorted(p for p in self.rrd.parent.iterdir() if pattern.fullmatch(p.name) and p.is_file())
+        for path in earlier:
+            path.unlink(missing_ok=True)
+        return earlier
+
+    def next_segment(self, rec: rr.RecordingStream) -> Path:
+        """Send ``rec`` to the next segment (rerun closes the current file)."""
+        path = segment_path(self.rrd, self.index + 1)
+        rec.set_sinks(*recording_sinks(path, self.connect_url, footer=False))
+        self.index += 1
+        return path
 
 
 class Recorder:
@@ -482,11 +537,16 @@ class Recorder:
     streams : actuators known in advance (their tabs exist from the start).
     truths : true models by ``(vehicle, actuator)`` (a simulation's, a test bench's), drawn with the
         first model of that actuator.
+    file : the file ``rec`` writes, to go on in a new segment when it is full (``None``: never).
     """
 
     def __init__(self, rec: rr.RecordingStream, *, display_hz: float = 100.0, blueprint_period_s: float = 2.0,
-                 streams: list[tuple[str, str]] = (), truths: dict[tuple[str, str], Model] | None = None):
+                 streams: list[tuple[str, str]] = (), truths: dict[tuple[str, str], Model] | None = None,
+                 file: RecordingFile | None = None):
         self.rec, self.display_hz, self.blueprint_period_s = rec, float(display_hz), float(blueprint_period_s)
+        self.file = file
+        self._styles: dict[tuple[str, str], dict[str, int]] = {}  # static per actuator, again in each segment
+        self._drawn_truths: dict[tuple[str, str], tuple[Model, np.ndarray]] = {}
         self._buffers: dict[tuple[str, str], _SignalBuffer] = {}
         self._clocks: dict[tuple[str, str], StreamClock] = {}
         self._models: dict[tuple[str, str], int] = {}  # models seen per actuator
@@ -506,7 +566,8 @@ class Recorder:
             buf = self._buffers[key] = _SignalBuffer()
             if key not in self._clocks and len(batch):
                 self._clocks[key] = StreamClock.of(int(batch.t_us[0]))
-            log_stream_styles(self.rec, *key, {"r": batch.n_r, "u": batch.n_u, "y": batch.n_y})
+            self._styles[key] = {"r": batch.n_r, "u": batch.n_u, "y": batch.n_y}
+            log_stream_styles(self.rec, *key, self._styles[key])
             if key not in self._streams:
                 self._streams.append(key)
                 self._blueprint_dirty = True
@@ -542,7 +603,8 @@ class Recorder:
             clock = self._clocks[key] = StreamClock.of(int(update.window.start * 1e6))
         truth = self._truths.pop(key, None)
         if truth is not None and update.model.order:
-            log_truth(self.rec, *key, truth, bode_curves(update.model)[0])
+            self._drawn_truths[key] = (truth, bode_curves(update.model)[0])
+            log_truth(self.rec, *key, *self._drawn_truths[key])
         elif truth is not None:
             self._truths[key] = truth
         log_model(self.rec, update, clock=clock)
@@ -555,6 +617,24 @@ class Recorder:
             self._physical[key] = views
             self._blueprint_dirty = True
             self.maybe_send_blueprint()
+        if self.file is not None and self.file.full():
+            self._next_segment()
+
+    def _next_segment(self) -> None:
+        """Go on in the next file, which gets the static parts and the layout again (so that it opens alone too)."""
+        try:
+            path = self.file.next_segment(self.rec)
+        except (RecordingError, OSError) as exc:
+            log.warning("recording: cannot start a new file (%s); all of it goes on in %s", exc, self.file.path)
+            self.file.segment_bytes = None
+            return
+        log.info("recording: continued in %s", path)
+        for key, channels in self._styles.items():
+            log_stream_styles(self.rec, *key, channels)
+        for key, (truth, freqs) in self._drawn_truths.items():
+            log_truth(self.rec, *key, truth, freqs)
+        self._blueprint_dirty = True
+        self.maybe_send_blueprint(force=len(self._streams) <= LIVE_BLUEPRINT_MAX)
 
     def maybe_send_blueprint(self, *, force: bool = False) -> None:
         if not self._blueprint_dirty:

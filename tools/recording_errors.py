@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -66,8 +67,10 @@ def _same_grid(strip, truth_x: np.ndarray) -> bool:
 def window_errors(path: str | Path) -> list[WindowError]:
     """Every window of every stream with a recorded truth, in time order."""
     chunks: dict[str, list] = {}
-    for chunk in RrdReader(str(path)).stream().to_chunks():
-        chunks.setdefault(chunk.entity_path, []).append(chunk)
+    with warnings.catch_warnings():  # the service's recordings have no footer, on purpose
+        warnings.filterwarnings("ignore", message="RRD file has no footer")
+        for chunk in RrdReader(str(path)).stream().to_chunks():
+            chunks.setdefault(chunk.entity_path, []).append(chunk)
     out = []
     for truth_path in sorted(p for p in chunks if p.endswith("/truth") and MAGNITUDE in p):
         magnitude = truth_path[:-len("/truth")]

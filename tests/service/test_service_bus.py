@@ -55,7 +55,7 @@ def model_ending_at(session, key: str, end: float, *, settle_s: float = 0.0):
 
 def test_serve_identifies_streams_across_processes_and_stops_cleanly(serve, client, tmp_path):
     svc = serve(["--window-s", "100", "--update-s", "25", "--id", "svc-test", "--state-dir", str(tmp_path / "state"),
-                 "--rrd", str(tmp_path / "run.rrd")])
+                 "--rrd", str(tmp_path / "run.rrd"), "--rrd-segment-mib", "1e-6"])  # a byte: a new file per model
     assert svc.endpoint in svc.stdout and str(tmp_path / "run.rrd") in svc.stdout
     assert str(tmp_path / "state") in svc.stdout
     session = client(svc.endpoint)
@@ -106,7 +106,12 @@ def test_serve_identifies_streams_across_processes_and_stops_cleanly(serve, clie
     assert "stopped: 120 batches, 12 models, 1 decode errors, 0 queue drops" in svc.stdout
     from rerun.chunk import RrdReader
 
-    paths = {c.entity_path for c in RrdReader(str(tmp_path / "run.rrd")).stream().to_chunks()}
+    segments = sorted(tmp_path.glob("run*.rrd"))
+    status_rows = sum(c.num_rows for path in segments for c in RrdReader(str(path)).stream().to_chunks()
+                      if c.entity_path.endswith("/model/status"))
+    # Every model recorded (12, and those put again with a later judgement), each starting a new file.
+    assert status_rows >= 12 and len(segments) == status_rows + 1
+    paths = {c.entity_path for path in segments for c in RrdReader(str(path)).stream().to_chunks()}
     assert {"/uav1/roll/model/poles", "/uav2/yaw/model/bode/magnitude_db", "/uav1/roll/signals/y"} <= paths
     assert (tmp_path / "state" / "uav1" / "roll.json").exists()
 

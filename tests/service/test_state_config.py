@@ -108,7 +108,18 @@ def test_options_from_command_line_and_file(tmp_path):
     assert from_args(["--forgetting", "0.999"]).pipeline.mode == "forgetting"
 
 
+def test_recording_segments_from_command_line_and_file(tmp_path):
+    assert from_args([]).rrd_segment_bytes == 1 << 30
+    assert from_args(["--rrd-segment-mib", "0.5"]).rrd_segment_bytes == 512 << 10
+    assert from_args(["--rrd-segment-mib", "0"]).rrd_segment_bytes is None  # one file
+    toml = tmp_path / "serve.toml"
+    toml.write_text('[serve]\nrrd = "run.rrd"\nrrd_segment_mib = 64\n')
+    cfg = from_args(["--config", str(toml)])
+    assert cfg.rrd == tmp_path / "run.rrd" and cfg.rrd_segment_bytes == 64 << 20
+
+
 @pytest.mark.parametrize("argv, match", [
+    (["--rrd-segment-mib", "-1"], "--rrd-segment-mib must be"),
     (["--listen", "tcp/0.0.0.0:7447"], "refused"),
     (["--window-s", "10", "--forgetting", "0.99"], "exclude each other"),
     (["--order", "two"], "order must be"),

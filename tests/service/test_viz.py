@@ -23,10 +23,11 @@ DESIGN_PATHS = ["signals/r", "signals/u", "signals/y", "model/poles", "model/pol
                 "params/phase_delay_ms/band"]
 
 
-def record(path, streams: dict[tuple[str, str], str], *, display_hz: float = 50.0, samples: int = 4000):
+def record(path, streams: dict[tuple[str, str], str], *, display_hz: float = 50.0, samples: int = 4000,
+           file: viz.RecordingFile | None = None, truths=None):
     pipeline = Pipeline(PipelineConfig(window_s=10.0, update_s=5.0))
     rec = viz.open_service_recording(rrd=path, connect_url=None, recording_id="test-run")
-    recorder = viz.Recorder(rec, display_hz=display_hz)
+    recorder = viz.Recorder(rec, display_hz=display_hz, file=file, truths=truths)
     for k, ((vehicle, actuator), plant_name) in enumerate(streams.items()):
         # Quiet sensors: 10 s windows (2000 samples) give ``ok`` models whose band is drawn.
         spec = quiet(plant_name)
@@ -128,6 +129,68 @@ def test_unwritable_recording_is_a_clear_error(tmp_path):
     blocker.write_text("")
     with pytest.raises(viz.RecordingError, match="cannot write recording"):
         viz.open_service_recording(rrd=blocker / "run.rrd", connect_url=None, recording_id="x")
+
+
+# --- a recording in segments ---------------------------------------------------------------------
+def rows_by_path(paths) -> dict[str, int]:
+    rows: dict[str, int] = {}
+    for path in paths:
+        for chunk in RrdReader(str(path)).stream().to_chunks():
+            if not chunk.is_static:
+                rows[chunk.entity_path] = rows.get(chunk.entity_path, 0) + chunk.num_rows
+    return rows
+
+
+def test_a_recording_in_segments_holds_what_one_file_holds_and_each_opens_alone(tmp_path):
+    """A segment of one byte is full as soon as it is opened: every recorded model starts the next file. Together
+    they hold every row one file holds; each has the run's recording id, the static parts (series styles, unit
+    circles, the truth once drawn) and a layout."""
+    streams = {("uav1", "roll"): "servo", ("uav2", "yaw"): "servo"}
+    truths = {("uav1", "roll"): plant("servo").truth}
+    record(tmp_path / "one.rrd", streams, truths=truths)
+    record(tmp_path / "run.rrd", streams, truths=truths, file=viz.RecordingFile(tmp_path / "run.rrd", 1))
+    segments = sorted(tmp_path.glob("run*.rrd"))
+    assert [p.name for p in segments] == [f"run.part-{k:04d}.rrd" for k in range(1, 9)] + ["run.rrd"]
+    assert rows_by_path(segments) == rows_by_path([tmp_path / "one.rrd"])
+    for path in segments:
+        reader = RrdReader(str(path))
+        assert [(r.application_id, r.recording_id) for r in reader.recordings()] == [("servoid", "test-run")]
+        with pytest.raises(RuntimeError, match="without footer"):  # no index of its chunks held for a footer
+            reader.store()
+        assert reader.blueprints(), path.name
+        chunks = list(reader.stream().to_chunks())
+        static = {c.entity_path for c in chunks if c.is_static}
+        for vehicle, actuator in streams:  # from the first file it has data in, on
+            if any(c.entity_path.startswith(f"/{vehicle}/{actuator}/") for c in chunks if not c.is_static):
+                assert {f"/{vehicle}/{actuator}/signals/u", f"/{vehicle}/{actuator}/model/poles/unit_circle"} <= static
+        assert "/uav1/roll/model/poles/truth" in static  # drawn with the first model, before the first new file
+
+
+def test_a_segment_is_full_at_its_size(tmp_path):
+    path = tmp_path / "run.rrd"
+    assert not viz.RecordingFile(path, 10).full()  # not written yet
+    path.write_bytes(b"x" * 10)
+    assert viz.RecordingFile(path, 10).full() and not viz.RecordingFile(path, 11).full()
+    assert not viz.RecordingFile(path, None).full()
+    assert viz.RecordingFile(path, 10, index=1).path == tmp_path / "run.part-0001.rrd"
+
+
+def test_a_new_run_removes_only_the_parts_an_earlier_run_left_under_its_name(tmp_path):
+    names = ["run.part-0001.rrd", "run.part-0002.rrd", "run.part-12345.rrd", "run.2025.rrd", "run.part-0001.rrd.bak",
+             "other.part-0001.rrd", "run.rrd"]
+    for name in names:
+        (tmp_path / name).write_bytes(b"x")
+    removed = viz.RecordingFile(tmp_path / "run.rrd", 1).remove_earlier_segments()
+    assert [p.name for p in removed] == ["run.part-0001.rrd", "run.part-0002.rrd", "run.part-12345.rrd"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(names[3:])
+
+
+def test_a_segment_that_cannot_be_written_keeps_the_recording_in_its_file(tmp_path, caplog):
+    (tmp_path / "run.part-0001.rrd").mkdir()  # where the next segment would go
+    file = viz.RecordingFile(tmp_path / "run.rrd", 1)
+    record(tmp_path / "run.rrd", {("uav1", "roll"): "servo"}, file=file)
+    assert "cannot start a new file" in caplog.text and file.segment_bytes is None and file.index == 0
+    assert rows_by_path([tmp_path / "run.rrd"])["/uav1/roll/model/status"] == 4  # every model, in the first file
 
 
 # --- clocks, layout, what each view shows --------------------------------------------------------
