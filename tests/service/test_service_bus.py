@@ -54,9 +54,12 @@ def model_ending_at(session, key: str, end: float, *, settle_s: float = 0.0):
 
 
 def test_serve_identifies_streams_across_processes_and_stops_cleanly(serve, client, tmp_path):
+    (tmp_path / "run.part-0099.rrd").write_bytes(b"an earlier run's")
     svc = serve(["--window-s", "100", "--update-s", "25", "--id", "svc-test", "--state-dir", str(tmp_path / "state"),
                  "--rrd", str(tmp_path / "run.rrd"), "--rrd-segment-mib", "1e-6"])  # a byte: a new file per model
     assert svc.endpoint in svc.stdout and str(tmp_path / "run.rrd") in svc.stdout
+    assert "removed 1 segment(s) of an earlier run (run.part-0099.rrd" in svc.stdout
+    assert not (tmp_path / "run.part-0099.rrd").exists()
     assert str(tmp_path / "state") in svc.stdout
     session = client(svc.endpoint)
     statuses: dict[str, dict] = {}

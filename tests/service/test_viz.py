@@ -177,7 +177,7 @@ def test_a_segment_is_full_at_its_size(tmp_path):
 
 def test_a_new_run_removes_only_the_parts_an_earlier_run_left_under_its_name(tmp_path):
     names = ["run.part-0001.rrd", "run.part-0002.rrd", "run.part-12345.rrd", "run.2025.rrd", "run.part-0001.rrd.bak",
-             "other.part-0001.rrd", "run.rrd"]
+             "run.part-old.rrd", "other.part-0001.rrd", "run.rrd"]
     for name in names:
         (tmp_path / name).write_bytes(b"x")
     removed = viz.RecordingFile(tmp_path / "run.rrd", 1).remove_earlier_segments()
