@@ -320,6 +320,8 @@ class Service:
         if earlier:  # their run's first file was just replaced: they would open as a stray second recording
             self._say(f"recording: removed {len(earlier)} segment(s) of an earlier run ({earlier[0].name} …)")
         where = [f"file {cfg.rrd}"] if cfg.rrd else []
+        if file is not None and file.segment_bytes is not None:
+            where[0] += f" (then {file.next_path.name}, … every {file.segment_bytes / (1 << 20):g} MiB)"
         where += [f"viewer {cfg.rerun_connect}"] if cfg.rerun_connect else []
         self._say(f"recording: rerun to {' and '.join(where)}")
 

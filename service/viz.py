@@ -500,6 +500,10 @@ class RecordingFile:
     def path(self) -> Path:
         return segment_path(self.rrd, self.index)
 
+    @property
+    def next_path(self) -> Path:
+        return segment_path(self.rrd, self.index + 1)
+
     def full(self) -> bool:
         if self.segment_bytes is None:
             return False
@@ -518,7 +522,7 @@ class RecordingFile:
 
     def next_segment(self, rec: rr.RecordingStream) -> Path:
         """Send ``rec`` to the next segment (rerun closes the current file)."""
-        path = segment_path(self.rrd, self.index + 1)
+        path = self.next_path
         rec.set_sinks(*recording_sinks(path, self.connect_url, footer=False))
         self.index += 1
         return path

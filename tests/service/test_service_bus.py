@@ -59,6 +59,7 @@ def test_serve_identifies_streams_across_processes_and_stops_cleanly(serve, clie
                  "--rrd", str(tmp_path / "run.rrd"), "--rrd-segment-mib", "1e-6"])  # a byte: a new file per model
     assert svc.endpoint in svc.stdout and str(tmp_path / "run.rrd") in svc.stdout
     assert "removed 1 segment(s) of an earlier run (run.part-0099.rrd" in svc.stdout
+    assert "run.rrd (then run.part-0001.rrd, … every " in svc.stdout
     assert not (tmp_path / "run.part-0099.rrd").exists()
     assert str(tmp_path / "state") in svc.stdout
     session = client(svc.endpoint)
