@@ -57,7 +57,7 @@ class ConfigError(UsageError):
 
 
 #: A recording's file is closed, and the recording goes on in the next, once it holds this many MiB: files a viewer
-#: can open (it loads a whole file; a fleet records ~9 GiB an hour: docs/resources.md, "A recording's memory").
+#: can open (it loads a whole file; a fleet records ~6.5 GiB an hour: docs/resources.md, "A recording's memory").
 RRD_SEGMENT_MIB = 1024.0
 
 

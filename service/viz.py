@@ -93,6 +93,9 @@ MAX_BUFFERED_ROWS = 20_000
 LIVE_BLUEPRINT_MAX = 16
 #: Actuators whose every model is recorded (beyond, every k-th of each: :meth:`Recorder.on_model`).
 DETAIL_STREAMS = 16
+#: The service's recording files have no footer: rerun's file sink would keep an index entry per chunk in memory
+#: until the file is closed, and a run may last for days (docs/resources.md, "A recording's memory").
+FOOTER = False
 
 
 def base_path(vehicle: str, actuator: str) -> str:
@@ -477,9 +480,8 @@ class _SignalBuffer:
 
 
 def open_service_recording(*, rrd: Path | None, connect_url: str | None, recording_id: str) -> rr.RecordingStream:
-    """The service run's recording stream, to a ``.rrd`` file (without a footer: the run may last for days) and/or a
-    viewer."""
-    return open_recording(APPLICATION_ID, recording_id, rrd=rrd, connect_url=connect_url, footer=False)
+    """The service run's recording stream, to a ``.rrd`` file (without a footer: :data:`FOOTER`) and/or a viewer."""
+    return open_recording(APPLICATION_ID, recording_id, rrd=rrd, connect_url=connect_url, footer=FOOTER)
 
 
 @dataclass(slots=True)
@@ -523,7 +525,7 @@ class RecordingFile:
     def next_segment(self, rec: rr.RecordingStream) -> Path:
         """Send ``rec`` to the next segment (rerun closes the current file)."""
         path = self.next_path
-        rec.set_sinks(*recording_sinks(path, self.connect_url, footer=False))
+        rec.set_sinks(*recording_sinks(path, self.connect_url, footer=FOOTER))
         self.index += 1
         return path
 

@@ -3,6 +3,7 @@ on a free loopback port, and driver-like publishing (every socket on 127.0.0.1, 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import re
@@ -12,8 +13,6 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-
-import dataclasses
 
 import numpy as np
 
@@ -27,7 +26,6 @@ TIMEOUT_S = 30.0
 def quiet(name: str) -> PlantSpec:
     """Benchmark plant ``name`` with quiet sensors: windows of 10 s give ``ok`` models."""
     return dataclasses.replace(plant(name), output_noise_std=0.02, input_noise_std=0.01)
-
 
 
 def to_batches(signals: Signals, vehicle: str, actuator: str, sizes, *, t0_us: int = 0, seq0: int = 0,

@@ -3,7 +3,6 @@ keys, status and liveliness, restart after SIGKILL, clean stop on SIGINT/SIGTERM
 
 from __future__ import annotations
 
-
 import io
 import json
 import re
