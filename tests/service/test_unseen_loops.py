@@ -1,0 +1,50 @@
+"""The unseen loops of the trust study (servoid.sim.plants.unseen, benchmarks/unseen_loops.py; docs/trust.md §9)."""
+
+from __future__ import annotations
+
+from collections import Counter
+
+import numpy as np
+
+from servoid.sim.plants.unseen import (EXCITATIONS, KINDS, MAX_CLOSED_LOOP_RADIUS, closed_loop_radius,
+                                       random_loop)
+from service_helpers import load_script
+
+
+def test_a_seed_draws_the_same_loop_and_the_same_data_every_time():
+    first, again = random_loop(7013), random_loop(7013)
+    assert (first.kind, first.excitation, first.params) == (again.kind, again.excitation, again.params)
+    a, b = first.data(2_000).signals, again.data(2_000).signals
+    assert np.array_equal(a.r, b.r) and np.array_equal(a.u, b.u) and np.array_equal(a.y, b.y)
+    assert random_loop(7014).params != first.params
+
+
+def test_every_drawn_loop_settles_and_unstable_draws_are_refused():
+    drawn = {seed: random_loop(seed) for seed in range(7000, 7400)}
+    refused = [seed for seed, loop in drawn.items() if loop is None]
+    assert refused, "the draws must include loops the stability check refuses"
+    loops = [loop for loop in drawn.values() if loop is not None]
+    assert all(closed_loop_radius(loop.spec.truth, loop.spec.controller) <= MAX_CLOSED_LOOP_RADIUS for loop in loops)
+    assert set(Counter((loop.kind, loop.excitation) for loop in loops)) == {(k, e) for k in KINDS for e in EXCITATIONS}
+    for loop in loops[:12]:
+        y = loop.data(4_000).signals.y
+        assert np.isfinite(y).all() and np.abs(y).max() < 1e3
+
+
+def test_a_square_wave_loop_is_excited_by_two_levels_and_a_chirp_by_many():
+    square = next(random_loop(s) for s in range(7000, 7100) if random_loop(s) and random_loop(s).excitation == "square")
+    chirp = next(random_loop(s) for s in range(7000, 7100) if random_loop(s) and random_loop(s).excitation == "chirp")
+    assert len(np.unique(square.data(3_000).signals.r)) == 2
+    assert len(np.unique(chirp.data(3_000).signals.r)) > 100
+
+
+def test_the_benchmark_judges_a_loop_as_the_cli_and_the_service_would():
+    """benchmarks/unseen_loops.py on one loop whose `ok` model is right: both verdicts `ok`, a small error, a band
+    that holds the truth; a refused seed gives no row."""
+    bench = load_script("benchmarks", "unseen_loops")
+    row = bench.run_seed(7002, 20_000)  # a first-order loop under filtered noise
+    assert row["status"] == "ok" and row["service_ok"]
+    assert row["fr_error"] < 0.1 and row["coverage"] > 0.9
+    assert bench.run_seed(7375, 1_000) is None
+    s = bench.summary([row, {**row, "fr_error": 0.5, "service_ok": False}])
+    assert (s["ok"], s["wrong"], s["service_ok"], s["service_wrong"]) == (2, 1, 1, 0)
