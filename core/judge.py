@@ -11,6 +11,7 @@ cause and the remedy. Thresholds and the measurements behind them: docs/trust.md
   (persistent excitation; finer shortfalls show in the band).
 * :func:`feedback` — ``r`` does not react to earlier ``y`` (the prewhitened cross-correlation of
   ``r`` with past ``y`` is zero).
+* :func:`reference_spectrum_db` — where ``r`` has power: a model's response elsewhere is extrapolated.
 """
 
 from __future__ import annotations
@@ -39,6 +40,8 @@ FEEDBACK_CAUSAL_TAPS = 20
 FEEDBACK_LAGS = 8
 FEEDBACK_LEVEL = 0.999
 FEEDBACK_MIN_CORRELATION = 0.03
+#: ``r``'s power this far below its peak excites nothing (the same 40 dB the band is judged within).
+UNEXCITED_DB = 40.0
 
 
 def feedback_lag_window() -> tuple[int, int]:
@@ -116,6 +119,20 @@ def excitation_rank(corr: Correlations, directions: int) -> int:
     blocks = np.where((lag >= 0)[..., None, None], lagged, np.swapaxes(lagged, -1, -2))
     ev = np.linalg.eigvalsh(blocks.transpose(0, 2, 1, 3).reshape(size * n_r, size * n_r))
     return int(np.sum(ev > MIN_EXCITATION_EIGENVALUE * ev[-1])) if ev[-1] > 0 else 0
+
+
+def reference_spectrum_db(corr: Correlations, freqs_hz: np.ndarray) -> np.ndarray:
+    """The power of ``r`` (its channels' auto-spectra summed) at ``freqs_hz``, in dB relative to its largest: a
+    Blackman–Tukey estimate from ``R_rr`` at lags ``0 … τ1`` under a Hann lag window (docs/trust.md §9)."""
+    lags = np.arange(corr.tau1 + 1)
+    rr = np.trace(corr.r_rr[lags - corr.tau0], axis1=1, axis2=2)
+    taper = 0.5 * (1 + np.cos(np.pi * lags / (corr.tau1 + 1))) * np.where(lags == 0, 1.0, 2.0)
+    power = np.cos(2 * np.pi * corr.ts * np.outer(freqs_hz, lags)) @ (taper * rr)
+    peak = power.max()
+    if not peak > 0:
+        return np.full(len(freqs_hz), -np.inf)
+    with np.errstate(divide="ignore"):
+        return 10 * np.log10(np.maximum(power, 0.0) / peak)
 
 
 def not_exciting(rank: int, needed: int) -> Finding:

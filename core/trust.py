@@ -38,7 +38,7 @@ from scipy.optimize import linear_sum_assignment
 from servoid.core.correlation import Correlations
 from servoid.core.errors import DataShapeError
 from servoid.core.judge import (Finding, excitation_rank, feedback, feedback_lag_window, lag_support, not_exciting,
-                    output_reach, short_segments, MIN_LAG_SUPPORT)
+                    output_reach, reference_spectrum_db, short_segments, MIN_LAG_SUPPORT, UNEXCITED_DB)
 from servoid.core.lti import frequency_grid
 from servoid.core.model import Band, Candidate, Model, Physical, Structure
 from servoid.core.physical import AUTO_TEMPLATES, characteristics, check_template, choose_template, estimate_physical
@@ -62,6 +62,9 @@ class TrustConfig:
     level : band level; max_width_db / max_width_deg : widest usable band (median half-width);
     max_relative_se : largest usable standard error of the whole response relative to its size (the norm
         frequency-response errors are measured in: docs/trust.md §4);
+    max_unexcited_share : largest share of the model's response (its size in the norm frequency-response errors are
+        measured in) at frequencies ``r`` does not excite (its power more than 40 dB below its peak): there the
+        model is extrapolated (docs/trust.md §9);
     min_holdout_fit_pct : a model predicting held-out correlations worse than this is ``uncertain`` (0: no
         better than predicting zero; held-out blocks carry their own noise, so even the true model
         scores well below 100 % on short records);
@@ -79,6 +82,7 @@ class TrustConfig:
     max_width_db: float = 6.0
     max_width_deg: float = 45.0
     max_relative_se: float = 0.3
+    max_unexcited_share: float = 0.15
     min_holdout_fit_pct: float = 0.0
     check_feedback: bool = True
     frequencies: int = 60
@@ -86,6 +90,10 @@ class TrustConfig:
 
 
 DEFAULT_TRUST = TrustConfig()
+
+#: A response up to this factor beyond the frequencies ``r`` excites (a third of an octave) counts as measured: the
+#: model continues what it fitted there; the paper's filtered noise, for one, has a null at Nyquist (docs/trust.md §9).
+REACH_MARGIN = 1.25
 
 
 @dataclass(frozen=True, slots=True)
@@ -160,6 +168,7 @@ class Verdict:
     resampling: Resampling | None
     finding: Finding | None
     stats: dict = field(default_factory=dict)
+    reference_db: np.ndarray | None = None  # r's power on frequency_grid(ts), dB from its peak
 
 
 def _plan(window: WindowSums, horizons: tuple[int, ...], config: TrustConfig):
@@ -207,11 +216,12 @@ def judge(window: WindowSums, horizons: tuple[int, ...], config: TrustConfig = D
     stats["output_snr"] = snr
     if finding:
         return Verdict((), res, finding, stats)
+    reference = reference_spectrum_db(full, frequency_grid(full.ts))
     if config.check_feedback:
         fb, finding = feedback(res)
         stats.update(fb)
         if finding:
-            return Verdict(usable, res, finding, stats)
+            return Verdict(usable, res, finding, stats, reference)
     # Gross poverty only (a few sinusoids), counted over the longest lag span tried, so that a slow but
     # broadband excitation counts all it excites: full rank at every size is too much to ask (the paper's
     # Butterworth noise has a spectral null at Nyquist that costs a few directions without harming the fit).
@@ -220,7 +230,7 @@ def judge(window: WindowSums, horizons: tuple[int, ...], config: TrustConfig = D
     stats["excitation_rank"] = rank
     if rank < needed:
         return Verdict((), res, not_exciting(rank, needed), stats)
-    return Verdict(usable, res, None, stats)
+    return Verdict(usable, res, None, stats, reference)
 
 
 # --- structure selection --------------------------------------------------------------------------
@@ -585,6 +595,7 @@ def _identify_window(window: WindowSums, *, order: int | str = "auto", horizon: 
         return Model.failed("ill_conditioned", f"the fit at horizon {f}, order {n} failed numerically", ts=ts,
                             n_u=n_u, n_y=n_y, method="corr", singular_values=sv, info=info, structure=chosen)
     holdout = selection.holdout_fit_pct((f, n))
+    info.update(excitation_reach(Model(fit.a[0], fit.b[0], fit.c[0], fit.d[0], ts), verdict.reference_db))
     if score_then > 0:
         info["score_ratio"] = selection.span_scores.get((f, n), selection.score((f, n))) / score_then
     fits = replicate_fits(res, f, n, estimate_d)
@@ -695,6 +706,30 @@ def unpinned(unc: Band, config: TrustConfig = DEFAULT_TRUST) -> bool:
     return not unc.relative_se <= config.max_relative_se
 
 
+def excitation_reach(model: Model, reference_db: np.ndarray | None) -> dict:
+    """Where ``r`` excites (``excited_hz``: the lowest and highest frequency of :func:`frequency_grid` where its power
+    is within :data:`UNEXCITED_DB` of its peak) and ``unexcited_share``: the size of ``model``'s response beyond that
+    reach by more than :data:`REACH_MARGIN` over its whole size, in the norm of
+    :func:`servoid.core.lti.frequency_response_error` (docs/trust.md §9). Gaps inside the reach count as excited:
+    there the model interpolates between measured frequencies."""
+    if reference_db is None:
+        return {}
+    freqs = frequency_grid(model.ts)
+    excited = reference_db >= -UNEXCITED_DB
+    size = np.sum(np.abs(model.frequency_response(freqs)) ** 2, axis=(1, 2))
+    total = float(size.sum())
+    if not excited.any() or not (total > 0 and np.isfinite(total)):
+        return {"unexcited_share": 1.0, "excited_hz": None}
+    lo, hi = float(freqs[excited].min()), float(freqs[excited].max())
+    beyond = (freqs > hi * REACH_MARGIN) | (freqs < lo / REACH_MARGIN)
+    return {"unexcited_share": round(math.sqrt(float(size[beyond].sum()) / total), 4), "excited_hz": [lo, hi]}
+
+
+def extrapolated(model: Model, config: TrustConfig = DEFAULT_TRUST) -> bool:
+    """Whether more of ``model``'s response than ``config.max_unexcited_share`` lies where ``r`` does not excite."""
+    return model.info.get("unexcited_share", 0.0) > config.max_unexcited_share
+
+
 def predicts_held_out(model: Model, config: TrustConfig = DEFAULT_TRUST) -> bool:
     """Whether ``model`` predicts its window's held-out folds better than ``config.min_holdout_fit_pct`` (step 6)."""
     return model.fit.get("holdout_fit_pct", math.nan) > config.min_holdout_fit_pct
@@ -722,6 +757,14 @@ def _verdict(model: Model, finding: Finding | None, unc: Band | None, failed: in
                               f"{100 * config.max_relative_se:g} %): the data do not pin down where the gain is "
                               f"largest (for an integrating loop, the lowest frequencies); excite lower "
                               f"frequencies (a slower square wave or a chirp) or record longer")
+    if extrapolated(model, config):
+        reach = model.info.get("excited_hz")
+        where = f"{reach[0]:.3g}–{reach[1]:.3g} Hz" if reach else "no frequency"
+        return model.rejected("uncertain", f"{100 * model.info['unexcited_share']:.0f} % of the response lies at "
+                              f"frequencies r does not reach (r's power is within {UNEXCITED_DB:g} dB of its peak "
+                              f"over {where} only; usable: <= {100 * config.max_unexcited_share:g} %): the model there "
+                              f"is extrapolated, not measured; excite every frequency the actuator responds at (a "
+                              f"chirp up to a higher frequency, noise, PRBS)")
     if not predicts_held_out(model, config):
         return model.rejected("uncertain", f"the model predicts held-out data to {holdout:.0f} % (needs > "
                               f"{config.min_holdout_fit_pct:g} %): the data are not consistent with one linear model "
