@@ -121,16 +121,18 @@ def excitation_rank(corr: Correlations, directions: int) -> int:
     return int(np.sum(ev > MIN_EXCITATION_EIGENVALUE * ev[-1])) if ev[-1] > 0 else 0
 
 
-def reference_spectrum_db(corr: Correlations, freqs_hz: np.ndarray) -> np.ndarray:
-    """The power of ``r`` (its channels' auto-spectra summed) at ``freqs_hz``, in dB relative to its largest: a
-    Blackman–Tukey estimate from ``R_rr`` at lags ``0 … τ1`` under a Hann lag window (docs/trust.md §9)."""
+def reference_spectrum_db(corr: Correlations, count: int = 200) -> np.ndarray:
+    """The power of ``r`` (its channels' auto-spectra summed) on :func:`servoid.core.lti.frequency_grid` ``(ts, count)``
+    (``k`` · Nyquist / ``count``), in dB relative to its largest: a Blackman–Tukey estimate from ``R_rr`` at lags
+    ``0 … τ1`` under a Hann lag window, one real FFT (docs/trust.md §9)."""
     lags = np.arange(corr.tau1 + 1)
     rr = np.trace(corr.r_rr[lags - corr.tau0], axis1=1, axis2=2)
     taper = 0.5 * (1 + np.cos(np.pi * lags / (corr.tau1 + 1))) * np.where(lags == 0, 1.0, 2.0)
-    power = np.cos(2 * np.pi * corr.ts * np.outer(freqs_hz, lags)) @ (taper * rr)
+    step = -(-len(lags) // (2 * count))  # the transform's length, a multiple of the grid's 2·count bins
+    power = np.fft.rfft(taper * rr, n=2 * count * step).real[step::step][:count]
     peak = power.max()
     if not peak > 0:
-        return np.full(len(freqs_hz), -np.inf)
+        return np.full(count, -np.inf)
     with np.errstate(divide="ignore"):
         return 10 * np.log10(np.maximum(power, 0.0) / peak)
 

@@ -216,7 +216,7 @@ def judge(window: WindowSums, horizons: tuple[int, ...], config: TrustConfig = D
     stats["output_snr"] = snr
     if finding:
         return Verdict((), res, finding, stats)
-    reference = reference_spectrum_db(full, frequency_grid(full.ts))
+    reference = reference_spectrum_db(full)
     if config.check_feedback:
         fb, finding = feedback(res)
         stats.update(fb)

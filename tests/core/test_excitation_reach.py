@@ -24,7 +24,7 @@ def test_a_chirp_reaches_the_frequencies_it_sweeps_and_white_noise_every_frequen
                      (rng.standard_normal((n, 1)), (0.95 * f[-1], f[-1]))):
         sig = np.hstack([r, r, r])  # r, u, y: only R_rr is read
         corr = correlations(Signals(r=sig[:, :1], u=sig[:, 1:2], y=sig[:, 2:], ts=ts), -45, 179)
-        db = reference_spectrum_db(corr, f)
+        db = reference_spectrum_db(corr)
         top = f[db >= -UNEXCITED_DB].max()
         assert reach[0] <= top <= reach[1], top
         assert db.max() == 0.0
