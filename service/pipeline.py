@@ -83,8 +83,8 @@ import numpy as np
 
 from servoid.core.errors import DataShapeError, ServoIdError
 from servoid.core.model import Model, Structure
-from servoid.core.trust import (DEFAULT_TRUST, IdentifyOptions, Predictor, TrustConfig, identify_window,
-                               predicts_held_out, track, unpinned)
+from servoid.core.trust import (DEFAULT_TRUST, IdentifyOptions, Predictor, TrustConfig, extrapolated,
+                               identify_window, predicts_held_out, track, unpinned)
 from servoid.core.wire import BatchHeader, SampleBatch, StreamStatus
 
 from servoid.core.windows import ForgettingWindow, LagWindow, SlidingWindow, Snapshot, sub_blocks
@@ -946,6 +946,8 @@ class _Stream:
             return False
         if model.ok:
             return is_marginal(model, self.config.trust) or is_stale(model)
+        if extrapolated(model, self.config.trust):  # r's reach, not the structure: a search would say the same
+            return False
         return model.status in ("uncertain", "ill_conditioned")
 
     def _apply(self, job: "_Job", model: Model) -> None:

@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+import dataclasses
 from collections import Counter
 
 import numpy as np
 
+from servoid.core.sliding import window_sums
+from servoid.core.trust import extrapolated, identify_window, lag_window
+from servoid.service.pipeline import Pipeline, PipelineConfig
 from servoid.sim.plants.unseen import (EXCITATIONS, KINDS, MAX_CLOSED_LOOP_RADIUS, closed_loop_radius,
                                        random_loop)
-from service_helpers import load_script
+from service_helpers import load_script, to_batches
 
 
 def test_a_seed_draws_the_same_loop_and_the_same_data_every_time():
@@ -48,3 +52,19 @@ def test_the_benchmark_judges_a_loop_as_the_cli_and_the_service_would():
     assert bench.run_seed(7375, 1_000) is None
     s = bench.summary([row, {**row, "fr_error": 0.5, "service_ok": False}])
     assert (s["ok"], s["wrong"], s["service_ok"], s["service_wrong"]) == (2, 1, 1, 0)
+
+
+def test_a_judgement_uncertain_for_r_s_reach_asks_for_no_search_of_its_window():
+    """A reused structure's judgement that is `uncertain` because r does not reach far enough (docs/trust.md §9) is
+    not followed by a search of the same window: a search changes the structure, not r's reach. One uncertain for
+    another reason still is (docs/trust.md §7, "Stale structures, and a search at once")."""
+    loop = random_loop(7134)  # 2 ms, a first-order plant; its square wave reaches up to 121 of 250 Hz
+    sig = loop.data(20_000).signals
+    window = window_sums(sig, *lag_window(1, 1, 1), blocks=20)
+    reused = identify_window(window, structure=identify_window(window).structure)
+    assert reused.status == "uncertain" and extrapolated(reused)
+    pipeline = Pipeline(PipelineConfig(window_s=20.0, update_s=1.0))
+    pipeline.on_batch(to_batches(sig, "v", "a", 250)[0], now=0.0)
+    stream = pipeline._streams[("v", "a")]
+    assert not stream._search_may_help(reused)
+    assert stream._search_may_help(dataclasses.replace(reused, info={**reused.info, "unexcited_share": 0.0}))
