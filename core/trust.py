@@ -33,6 +33,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 import scipy.fft as sfft
+import scipy.linalg
 from scipy.optimize import linear_sum_assignment
 
 from servoid.core.correlation import Correlations
@@ -65,6 +66,9 @@ class TrustConfig:
     max_unexcited_share : largest share of the model's response (its size in the norm frequency-response errors are
         measured in) at frequencies ``r`` does not excite (its power more than 40 dB below its peak): there the
         model is extrapolated (docs/trust.md §9);
+    min_data_at_onset : where the model's response starts (:data:`ONSET_SHARE` of its peak), a higher-order fit of the
+        same correlations must show at least this share of that peak, or the model responds where the data show a
+        delay (docs/trust.md §10);
     min_holdout_fit_pct : a model predicting held-out correlations worse than this is ``uncertain`` (0: no
         better than predicting zero; held-out blocks carry their own noise, so even the true model
         scores well below 100 % on short records);
@@ -83,6 +87,7 @@ class TrustConfig:
     max_width_deg: float = 45.0
     max_relative_se: float = 0.3
     max_unexcited_share: float = 0.15
+    min_data_at_onset: float = 0.1
     min_holdout_fit_pct: float = 0.0
     check_feedback: bool = True
     frequencies: int = 60
@@ -94,6 +99,11 @@ DEFAULT_TRUST = TrustConfig()
 #: A response up to this factor beyond the frequencies ``r`` excites (a third of an octave) counts as measured: the
 #: model continues what it fitted there; the paper's filtered noise, for one, has a null at Nyquist (docs/trust.md §9).
 REACH_MARGIN = 1.25
+#: A model's response starts at its first Markov parameter this large against the largest (docs/trust.md §10).
+ONSET_SHARE = 0.4
+#: Orders (denominator, numerator) of the correlation-domain ARX that reads the data's own onset: enough lags for
+#: the delays of the loops of docs/trust.md §9 (up to 4.5 samples) and a second-order plant (§10).
+ONSET_ARX = (8, 12)
 
 
 @dataclass(frozen=True, slots=True)
@@ -595,7 +605,9 @@ def _identify_window(window: WindowSums, *, order: int | str = "auto", horizon: 
         return Model.failed("ill_conditioned", f"the fit at horizon {f}, order {n} failed numerically", ts=ts,
                             n_u=n_u, n_y=n_y, method="corr", singular_values=sv, info=info, structure=chosen)
     holdout = selection.holdout_fit_pct((f, n))
-    info.update(excitation_reach(Model(fit.a[0], fit.b[0], fit.c[0], fit.d[0], ts), verdict.reference_db))
+    bare = Model(fit.a[0], fit.b[0], fit.c[0], fit.d[0], ts)
+    info.update(excitation_reach(bare, verdict.reference_db))
+    info.update(response_onset(bare, full.at(proj.tau0, int(full.lags[-1]))))
     if score_then > 0:
         info["score_ratio"] = selection.span_scores.get((f, n), selection.score((f, n))) / score_then
     fits = replicate_fits(res, f, n, estimate_d)
@@ -725,6 +737,64 @@ def excitation_reach(model: Model, reference_db: np.ndarray | None) -> dict:
     return {"unexcited_share": round(math.sqrt(float(size[beyond].sum()) / total), 4), "excited_hz": [lo, hi]}
 
 
+def _markov(model: Model, count: int) -> np.ndarray:
+    """``D, CB, CAB, …``: the first ``count`` Markov parameters, ``(count, n_y, n_u)``."""
+    with np.errstate(all="ignore"):
+        powers = observability_powers(model.a[None], model.c[None], max(count - 1, 0))[0]
+        return np.concatenate([model.d[None], powers @ model.b], axis=0)
+
+
+def _arx_impulse(corr: Correlations, count: int) -> np.ndarray | None:
+    """The first ``count`` taps of the impulse response of an ARX of orders :data:`ONSET_ARX` fitted to the
+    correlation form of ``y(t) + Σ aᵢ y(t−i) = Σ bⱼ u(t−j) + v(t)`` against every reference:
+    ``R_yr(τ) + Σ aᵢ R_yr(τ−i) = Σ bⱼ R_ur(τ−j)``, which holds at every lag because ``r`` is uncorrelated
+    with the noise ``v`` (SISO; ``None`` when the lags are too few or the fit fails)."""
+    na, nb = ONSET_ARX
+    first = max(na, nb - 1)
+    ryr, rur = corr.r_yr[:, 0, :], corr.r_ur[:, 0, :]  # (L, n_r)
+    rows = np.arange(first, ryr.shape[0])
+    if rows.size * ryr.shape[1] < 2 * (na + nb):
+        return None
+    x = np.concatenate([-ryr[rows[:, None] - np.arange(1, na + 1)], rur[rows[:, None] - np.arange(nb)]], axis=1)
+    x = x.transpose(2, 0, 1).reshape(-1, na + nb)  # (n_r · rows, na + nb)
+    target = ryr[rows].T.reshape(-1)
+    if not (np.isfinite(x).all() and np.isfinite(target).all()):
+        return None
+    theta = scipy.linalg.lstsq(x, target, lapack_driver="gelsy", check_finite=False)[0]  # QR: 2/3 of an SVD's time
+    if not np.isfinite(theta).all():
+        return None
+    a, b = theta[:na], theta[na:]
+    h = np.zeros(count)
+    for t in range(count):
+        k = np.arange(1, min(na, t) + 1)
+        h[t] = (b[t] if t < nb else 0.0) - float(a[k - 1] @ h[t - k])
+    return h
+
+
+def response_onset(model: Model, corr: Correlations) -> dict:
+    """Where ``model``'s response starts and what the data say there (docs/trust.md §10): ``onset_sample``, its
+    first Markov parameter at least :data:`ONSET_SHARE` of its largest over the lags of ``corr``, and
+    ``data_at_onset``, the largest tap of a higher-order fit of the same correlations (:func:`_arx_impulse`) up to
+    that sample over the model's largest. Single-input single-output models only (``{}`` otherwise)."""
+    if model.d.shape != (1, 1) or model.order < 1:
+        return {}
+    h = np.abs(_markov(model, corr.lags.size)[:, 0, 0])
+    peak = float(h.max()) if np.isfinite(h).all() else math.nan
+    if not peak > 0:
+        return {}
+    onset = int(np.argmax(h >= ONSET_SHARE * peak))
+    data = _arx_impulse(corr, onset + 1)
+    if data is None:
+        return {}
+    return {"onset_sample": onset, "data_at_onset": round(float(np.abs(data).max()) / peak, 4)}
+
+
+def responds_early(model: Model, config: TrustConfig = DEFAULT_TRUST) -> bool:
+    """Whether ``model`` responds where the data show a delay (``data_at_onset`` under
+    ``config.min_data_at_onset``)."""
+    return model.info.get("data_at_onset", math.inf) < config.min_data_at_onset
+
+
 def extrapolated(model: Model, config: TrustConfig = DEFAULT_TRUST) -> bool:
     """Whether more of ``model``'s response than ``config.max_unexcited_share`` lies where ``r`` does not excite."""
     return model.info.get("unexcited_share", 0.0) > config.max_unexcited_share
@@ -765,6 +835,12 @@ def _verdict(model: Model, finding: Finding | None, unc: Band | None, failed: in
                               f"over {where} only; usable: <= {100 * config.max_unexcited_share:g} %): the model there "
                               f"is extrapolated, not measured; excite every frequency the actuator responds at (a "
                               f"chirp up to a higher frequency, noise, PRBS)")
+    if responds_early(model, config):
+        return model.rejected("uncertain", f"the model responds {model.info['onset_sample']} sample(s) after its "
+                              f"input (at {100 * ONSET_SHARE:g} % of its peak) where a fit of the same correlations with "
+                              f"more lags shows {100 * model.info['data_at_onset']:.0f} % of it (usable: >= "
+                              f"{100 * config.min_data_at_onset:g} %): the data show a delay that order {n} cannot hold; "
+                              f"fix a higher --order, or excite every frequency (noise, PRBS) so the search can tell")
     if not predicts_held_out(model, config):
         return model.rejected("uncertain", f"the model predicts held-out data to {holdout:.0f} % (needs > "
                               f"{config.min_holdout_fit_pct:g} %): the data are not consistent with one linear model "
