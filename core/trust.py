@@ -775,7 +775,9 @@ def response_onset(model: Model, corr: Correlations) -> dict:
     """Where ``model``'s response starts and what the data say there (docs/trust.md §10): ``onset_sample``, its
     first Markov parameter at least :data:`ONSET_SHARE` of its largest over the lags of ``corr``, and
     ``data_at_onset``, the largest tap of a higher-order fit of the same correlations (:func:`_arx_impulse`) up to
-    that sample over the model's largest. Single-input single-output models only (``{}`` otherwise)."""
+    that sample over the model's largest — only for an onset within the ARX's numerator taps: a later one (a slow
+    plant, an integrator's ramp to the end of the lags) is no delay it can read. Single-input single-output models
+    only (``{}`` otherwise)."""
     if model.d.shape != (1, 1) or model.order < 1:
         return {}
     h = np.abs(_markov(model, corr.lags.size)[:, 0, 0])
@@ -783,9 +785,9 @@ def response_onset(model: Model, corr: Correlations) -> dict:
     if not peak > 0:
         return {}
     onset = int(np.argmax(h >= ONSET_SHARE * peak))
-    data = _arx_impulse(corr, onset + 1)
+    data = _arx_impulse(corr, onset + 1) if onset < ONSET_ARX[1] else None  # past its taps the ARX reads no delay
     if data is None:
-        return {}
+        return {"onset_sample": onset}
     return {"onset_sample": onset, "data_at_onset": round(float(np.abs(data).max()) / peak, 4)}
 
 
@@ -837,10 +839,11 @@ def _verdict(model: Model, finding: Finding | None, unc: Band | None, failed: in
                               f"chirp up to a higher frequency, noise, PRBS)")
     if responds_early(model, config):
         return model.rejected("uncertain", f"the model responds {model.info['onset_sample']} sample(s) after its "
-                              f"input (at {100 * ONSET_SHARE:g} % of its peak) where a fit of the same correlations with "
-                              f"more lags shows {100 * model.info['data_at_onset']:.0f} % of it (usable: >= "
-                              f"{100 * config.min_data_at_onset:g} %): the data show a delay that order {n} cannot hold; "
-                              f"fix a higher --order, or excite every frequency (noise, PRBS) so the search can tell")
+                              f"input (at {100 * ONSET_SHARE:g} % of its peak) where a fit of the same correlations "
+                              f"with more lags shows {100 * model.info['data_at_onset']:.0f} % of it (usable: >= "
+                              f"{100 * config.min_data_at_onset:g} %): the data show a delay that order {n} cannot "
+                              f"hold; fix a higher --order, or excite every frequency (noise, PRBS) so the search can "
+                              f"tell")
     if not predicts_held_out(model, config):
         return model.rejected("uncertain", f"the model predicts held-out data to {holdout:.0f} % (needs > "
                               f"{config.min_holdout_fit_pct:g} %): the data are not consistent with one linear model "

@@ -8,6 +8,7 @@ import numpy as np
 
 from servoid.core import frequency_response_error, identify
 from servoid.core.correlation import correlations
+from servoid.core.model import Model
 from servoid.core.trust import TrustConfig, _arx_impulse, _markov, response_onset
 from servoid.sim.plants.unseen import random_loop
 
@@ -47,4 +48,15 @@ def test_the_onset_is_read_for_single_input_single_output_models_only():
     assert found["onset_sample"] == 3 and found["data_at_onset"] > 0.5
     wide = dataclasses.replace(truth, b=np.hstack([truth.b, truth.b]), d=np.zeros((1, 2)))
     assert response_onset(wide, corr) == {}
-    assert response_onset(truth, corr.at(-6, 10)) == {}  # too few lags for the fit
+    assert response_onset(truth, corr.at(-6, 10)) == {"onset_sample": 3}  # too few lags for the fit
+
+
+def test_an_onset_past_the_arx_taps_is_reported_and_not_judged():
+    """An onset later than the ARX's numerator taps is no delay it reads (docs/trust.md §10: the demo's integrating
+    axis, whose order-3 model grows to the end of the lags)."""
+    loop = random_loop(SQUARE_LOOP)
+    corr = correlations(loop.data(4_000).signals, -6, 179)
+    late = 15
+    shift = Model(np.eye(late, k=-1), np.eye(late, 1), np.eye(1, late, late - 1), np.zeros((1, 1)), loop.spec.ts)
+    assert np.argmax(np.abs(_markov(shift, 20)[:, 0, 0])) == late
+    assert response_onset(shift, corr) == {"onset_sample": late}

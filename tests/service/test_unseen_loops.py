@@ -8,7 +8,7 @@ from collections import Counter
 import numpy as np
 
 from servoid.core.sliding import window_sums
-from servoid.core.trust import extrapolated, identify_window, lag_window
+from servoid.core.trust import extrapolated, identify_window, lag_window, responds_early
 from servoid.service.pipeline import Pipeline, PipelineConfig
 from servoid.sim.plants.unseen import (EXCITATIONS, KINDS, MAX_CLOSED_LOOP_RADIUS, closed_loop_radius,
                                        random_loop)
@@ -68,3 +68,16 @@ def test_a_judgement_uncertain_for_r_s_reach_asks_for_no_search_of_its_window():
     stream = pipeline._streams[("v", "a")]
     assert not stream._search_may_help(reused)
     assert stream._search_may_help(dataclasses.replace(reused, info={**reused.info, "unexcited_share": 0.0}))
+
+
+def test_a_judgement_uncertain_for_responding_inside_the_delay_asks_for_a_search_of_its_window():
+    """A reused structure's judgement that is `uncertain` because the model responds where the data show a delay
+    (docs/trust.md §10) is followed by a search of the same window: another structure may hold the delay."""
+    loop = random_loop(7235)  # 4 ms, a first-order plant with 2 samples of delay under a square wave
+    sig = loop.data(20_000).signals
+    window = window_sums(sig, *lag_window(1, 1, 1), blocks=20)
+    reused = identify_window(window, structure=identify_window(window).structure)
+    assert reused.status == "uncertain" and responds_early(reused) and not extrapolated(reused)
+    pipeline = Pipeline(PipelineConfig(window_s=20.0, update_s=1.0))
+    pipeline.on_batch(to_batches(sig, "v", "a", 250)[0], now=0.0)
+    assert pipeline._streams[("v", "a")]._search_may_help(reused)
