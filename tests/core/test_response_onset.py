@@ -15,6 +15,12 @@ from servoid.sim.plants.unseen import random_loop
 SQUARE_LOOP = 7235  # a 4 ms first-order loop, 2 samples of delay on top of the plant's one, under a 1 s square wave
 
 
+def _taps_model(taps: np.ndarray, ts: float) -> Model:
+    """A model whose impulse response is ``0, taps[0], taps[1], …`` (a shift register)."""
+    n = taps.size
+    return Model(np.eye(n, k=-1), np.eye(n, 1), taps[None, :], np.zeros((1, 1)), ts)
+
+
 def test_the_correlation_arx_reads_the_delay_and_the_first_taps_from_a_square_wave():
     loop = random_loop(SQUARE_LOOP)
     assert loop.excitation == "square" and loop.kind == "first-order"
@@ -57,6 +63,23 @@ def test_an_onset_past_the_arx_taps_is_reported_and_not_judged():
     loop = random_loop(SQUARE_LOOP)
     corr = correlations(loop.data(4_000).signals, -6, 179)
     late = 15
-    shift = Model(np.eye(late, k=-1), np.eye(late, 1), np.eye(1, late, late - 1), np.zeros((1, 1)), loop.spec.ts)
+    shift = _taps_model(np.eye(1, late, late - 1)[0], loop.spec.ts)
     assert np.argmax(np.abs(_markov(shift, 20)[:, 0, 0])) == late
     assert response_onset(shift, corr) == {"onset_sample": late}
+
+
+def test_a_small_early_tap_is_no_onset_and_a_large_one_is_judged_against_the_data():
+    """A tap at 0.3 of the peak before the truth's first (a fractional delay smears so) leaves the onset where the
+    data respond; one at 0.6 (a delay mimicked by a zero outside the unit circle) is the onset, and the data are
+    quiet there."""
+    loop = random_loop(SQUARE_LOOP)
+    corr = correlations(loop.data(20_000).signals, -6, 179)
+    taps = _markov(loop.spec.truth, 60)[1:, 0, 0]  # samples 1 … 59; the truth's first response is at sample 3
+    peak = np.abs(taps).max()
+    smeared, early = taps.copy(), taps.copy()
+    smeared[1] = 0.3 * peak
+    early[0] = -0.6 * peak
+    at_truth = response_onset(_taps_model(smeared, loop.spec.ts), corr)
+    assert at_truth["onset_sample"] == 3 and at_truth["data_at_onset"] > 0.5
+    inside = response_onset(_taps_model(early, loop.spec.ts), corr)
+    assert inside["onset_sample"] == 1 and inside["data_at_onset"] < 0.1
