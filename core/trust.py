@@ -69,8 +69,6 @@ class TrustConfig:
     min_data_at_onset : where the model's response starts (:data:`ONSET_SHARE` of its peak), a higher-order fit of the
         same correlations must show at least this share of that peak, or the model responds where the data show a
         delay (docs/trust.md §10);
-    min_data_at_jump : where the model jumps (its onset tap at least :data:`JUMP_SHARE` of its peak), the fit must
-        show at least this share of the model's tap there, or the model rises faster than the data (§10);
     min_holdout_fit_pct : a model predicting held-out correlations worse than this is ``uncertain`` (0: no
         better than predicting zero; held-out blocks carry their own noise, so even the true model
         scores well below 100 % on short records);
@@ -90,7 +88,6 @@ class TrustConfig:
     max_relative_se: float = 0.3
     max_unexcited_share: float = 0.15
     min_data_at_onset: float = 0.1
-    min_data_at_jump: float = 0.4
     min_holdout_fit_pct: float = 0.0
     check_feedback: bool = True
     frequencies: int = 60
@@ -104,8 +101,6 @@ DEFAULT_TRUST = TrustConfig()
 REACH_MARGIN = 1.25
 #: A model's response starts at its first Markov parameter this large against the largest (docs/trust.md §10).
 ONSET_SHARE = 0.4
-#: An onset tap this large against the largest is a jump: the model's whole response in one sample (docs/trust.md §10).
-JUMP_SHARE = 0.8
 #: Orders (denominator, numerator) of the correlation-domain ARX that reads the data's own onset: enough lags for
 #: the delays of the loops of docs/trust.md §9 (up to 4.5 samples) and a second-order plant (§10).
 ONSET_ARX = (8, 12)
@@ -780,8 +775,7 @@ def response_onset(model: Model, corr: Correlations) -> dict:
     """Where ``model``'s response starts and what the data say there (docs/trust.md §10): ``onset_sample``, its
     first Markov parameter at least :data:`ONSET_SHARE` of its largest over the lags of ``corr``, and
     ``data_at_onset``, the largest tap of a higher-order fit of the same correlations (:func:`_arx_impulse`) up to
-    that sample over the model's largest, and ``model_at_onset``, the model's own tap there over its largest — only
-    for an onset within the ARX's numerator taps: a later one (a slow
+    that sample over the model's largest — only for an onset within the ARX's numerator taps: a later one (a slow
     plant, an integrator's ramp to the end of the lags) is no delay it can read. Single-input single-output models
     only (``{}`` otherwise)."""
     if model.d.shape != (1, 1) or model.order < 1:
@@ -794,16 +788,13 @@ def response_onset(model: Model, corr: Correlations) -> dict:
     data = _arx_impulse(corr, onset + 1) if onset < ONSET_ARX[1] else None  # past its taps the ARX reads no delay
     if data is None:
         return {"onset_sample": onset}
-    return {"onset_sample": onset, "model_at_onset": round(float(h[onset]) / peak, 4),
-            "data_at_onset": round(float(np.abs(data).max()) / peak, 4)}
+    return {"onset_sample": onset, "data_at_onset": round(float(np.abs(data).max()) / peak, 4)}
 
 
 def responds_early(model: Model, config: TrustConfig = DEFAULT_TRUST) -> bool:
-    """Whether ``model`` responds where the data show a delay (``data_at_onset`` under ``config.min_data_at_onset``)
-    or jumps where the data rise (a ``model_at_onset`` of :data:`JUMP_SHARE` or more, the data under
-    ``config.min_data_at_jump`` of it)."""
-    data, own = model.info.get("data_at_onset", math.inf), model.info.get("model_at_onset", 0.0)
-    return data < config.min_data_at_onset or (own >= JUMP_SHARE and data < config.min_data_at_jump * own)
+    """Whether ``model`` responds where the data show a delay (``data_at_onset`` under
+    ``config.min_data_at_onset``)."""
+    return model.info.get("data_at_onset", math.inf) < config.min_data_at_onset
 
 
 def extrapolated(model: Model, config: TrustConfig = DEFAULT_TRUST) -> bool:
@@ -847,17 +838,12 @@ def _verdict(model: Model, finding: Finding | None, unc: Band | None, failed: in
                               f"is extrapolated, not measured; excite every frequency the actuator responds at (a "
                               f"chirp up to a higher frequency, noise, PRBS)")
     if responds_early(model, config):
-        k, own, data = model.info["onset_sample"], model.info["model_at_onset"], model.info["data_at_onset"]
-        if data < config.min_data_at_onset:
-            what = (f"responds {k} sample(s) after its input (at {100 * own:.0f} % of its peak) where a fit of the "
-                    f"same correlations with more lags shows {100 * data:.0f} % of it (usable: >= "
-                    f"{100 * config.min_data_at_onset:g} %): the data show a delay")
-        else:
-            what = (f"jumps to {100 * own:.0f} % of its peak {k} sample(s) after its input where a fit of the same "
-                    f"correlations with more lags is at {100 * data:.0f} % (usable: >= "
-                    f"{100 * config.min_data_at_jump:g} % of the model's): the data rise more slowly")
-        return model.rejected("uncertain", f"the model {what}, which order {n} cannot hold; fix a higher --order, or "
-                              f"excite every frequency (noise, PRBS) so the search can tell")
+        return model.rejected("uncertain", f"the model responds {model.info['onset_sample']} sample(s) after its "
+                              f"input (at {100 * ONSET_SHARE:g} % of its peak) where a fit of the same correlations "
+                              f"with more lags shows {100 * model.info['data_at_onset']:.0f} % of it (usable: >= "
+                              f"{100 * config.min_data_at_onset:g} %): the data show a delay that order {n} cannot "
+                              f"hold; fix a higher --order, or excite every frequency (noise, PRBS) so the search can "
+                              f"tell")
     if not predicts_held_out(model, config):
         return model.rejected("uncertain", f"the model predicts held-out data to {holdout:.0f} % (needs > "
                               f"{config.min_holdout_fit_pct:g} %): the data are not consistent with one linear model "

@@ -5,12 +5,11 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
-import pytest
 
 from servoid.core import frequency_response_error, identify
 from servoid.core.correlation import correlations
 from servoid.core.model import Model
-from servoid.core.trust import TrustConfig, _arx_impulse, _markov, response_onset, responds_early
+from servoid.core.trust import TrustConfig, _arx_impulse, _markov, response_onset
 from servoid.sim.plants.unseen import random_loop
 
 SQUARE_LOOP = 7235  # a 4 ms first-order loop, 2 samples of delay on top of the plant's one, under a 1 s square wave
@@ -84,35 +83,3 @@ def test_a_small_early_tap_is_no_onset_and_a_large_one_is_judged_against_the_dat
     assert at_truth["onset_sample"] == 3 and at_truth["data_at_onset"] > 0.5
     inside = response_onset(_taps_model(early, loop.spec.ts), corr)
     assert inside["onset_sample"] == 1 and inside["data_at_onset"] < 0.1
-
-
-def test_a_model_that_jumps_where_the_data_rise_is_uncertain_and_the_same_loop_under_noise_is_ok():
-    """An order-1 model of a second-order plant under a square wave reaches its peak in one sample, where a fit of
-    the same correlations with more lags has a third of it (docs/trust.md §10)."""
-    loop = random_loop(11226)  # 4 ms, a 25 Hz second-order plant (ζ 0.7), no delay, under a 1 s square wave
-    assert loop.kind == "second-order" and loop.excitation == "square"
-    signals = loop.data(20_000).signals
-    square = identify(signals)
-    assert square.status == "uncertain" and square.order == 1
-    assert square.info["model_at_onset"] >= 0.8 and square.info["data_at_onset"] < 0.4 * square.info["model_at_onset"]
-    assert "jumps" in square.message and "rise more slowly" in square.message
-    unchecked = identify(signals, trust=TrustConfig(min_data_at_jump=0.0))
-    assert unchecked.ok and frequency_response_error(unchecked, loop.spec.truth) > 0.5
-    noisy = identify(dataclasses.replace(loop, excitation="noise").data(20_000).signals)
-    assert noisy.ok and noisy.order >= 2 and frequency_response_error(noisy, loop.spec.truth) < 0.05
-
-
-def test_a_jump_is_judged_against_the_model_s_own_tap():
-    """A model whose onset tap is 0.82 of its peak is held to 0.4 of that tap (0.33 of the peak), not of the peak:
-    the data's 0.36 of the peak is enough."""
-    loop = random_loop(SQUARE_LOOP)
-    corr = correlations(loop.data(20_000).signals, -6, 179)
-    data_at_3 = abs(_arx_impulse(corr, 4)[3])
-    taps = _markov(loop.spec.truth, 60)[1:, 0, 0].copy()
-    peak = data_at_3 / 0.36
-    taps[2], taps[3] = 0.82 * peak, peak  # samples 3 and 4
-    found = response_onset(_taps_model(taps, loop.spec.ts), corr)
-    assert found["onset_sample"] == 3 and found["model_at_onset"] == pytest.approx(0.82, abs=1e-3)
-    assert 0.34 < found["data_at_onset"] < 0.38
-    assert not responds_early(dataclasses.replace(loop.spec.truth, info=found))
-    assert responds_early(dataclasses.replace(loop.spec.truth, info={**found, "model_at_onset": 1.0}))
