@@ -11,7 +11,8 @@ and the service's on the same window (`ok` and not marginal: its band at most ha
 coverage of the truth (the share of its frequencies where the truth lies inside) and the statuses.
 
 Seeds 7000–8399 and 11000–11799 were looked at while docs/trust.md §9–10 were written; the default seeds (9000
-on), 10000–10399 and 12000–12399 were not, and report what a user would get. Not a test: it prints figures and never fails a build.
+on), 10000–10399 and 12000–12399 were not, and report what a user would get. Not a test: it prints figures and
+never fails a build.
 """
 
 from __future__ import annotations
