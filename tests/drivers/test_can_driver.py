@@ -321,14 +321,17 @@ def test_link_status_goes_out_every_second(hub_run):
 
 def test_candump_replay_gives_the_live_windows(hub_run):
     """Same samples; the grid anchors (live: receive at the driver, log: the servo's clock) differ by a
-    whole number of periods, constant within each live segment (an emulator pause on a loaded machine
-    re-anchors the live clock and starts a new segment, so different segments may differ)."""
+    whole number of periods, constant wherever neither clock re-anchored. A pause on a loaded machine
+    re-anchors a clock and starts a new segment; the driver's receive clock and the servo's see it a few
+    samples apart (measured: a 510 ms pause two samples into a live segment), so the offset is constant
+    within each pair of a live and a replayed segment."""
     for name in ("r", "u", "y"):
         np.testing.assert_array_equal(hub_run.replay[name], hub_run.live[name], err_msg=name)
     offset = hub_run.live["t_us"] - hub_run.replay["t_us"]
     assert np.all(offset % PERIOD_US == 0), np.unique(offset)
-    for segment in np.unique(hub_run.live["segment"]):
-        assert len(np.unique(offset[hub_run.live["segment"] == segment])) == 1, segment
+    pairs = np.stack([hub_run.live["segment"], hub_run.replay["segment"]], axis=1)
+    for pair in np.unique(pairs, axis=0):
+        assert len(np.unique(offset[(pairs == pair).all(axis=1)])) == 1, pair
     assert hub_run.replay_counters["samples"] == HUB_TICKS and hub_run.replay_counters["log_errors"] == 0
 
 

@@ -96,7 +96,10 @@ def test_driver_survives_a_hub_restart(tmp_path):
             hub.send_signal(signal.SIGINT)
             hub.wait(timeout=30)
             down = statuses.wait_for(lambda s: s.get("link_up") is False, "link_up false", driver)
-            assert down["bus_disconnects"] == 1 and "closed the connection" in down["bus_last_error"]
+            # The first status after the loss may follow the first retry (a loaded machine): its last error is then
+            # the refused reconnect; the loss's own cause is checked in the log below.
+            assert down["bus_disconnects"] == 1
+            assert any(cause in down["bus_last_error"] for cause in ("closed the connection", "Connection refused"))
             # Down and retrying every second: alive, and not spinning on the dead socket.
             cpu0, t0 = _cpu_s(driver.pid), time.monotonic()
             time.sleep(3.0)
