@@ -49,7 +49,8 @@ from servoid.core.model import Characteristics, Estimate, Model, Physical
 from servoid.core.resample import jackknife
 from servoid.core.signals import Signals
 from servoid.core.statespace import frequency_responses
-from servoid.core.subspace import CorrConfig, causal_matmul, identify_correlations, observability_powers
+from servoid.core.subspace import (CorrConfig, causal_matmul, identify_correlations, markov_parameters,
+                                   observability_powers)
 
 Residual = Literal["complex", "log"]
 
@@ -574,7 +575,7 @@ def correlation_residual(model: Model, r_ur: np.ndarray, r_yr: np.ndarray) -> np
     length, n_y, n_r = r_yr.shape
     a, b, c, d = (x[None] for x in (model.a, model.b, model.c, model.d))
     powers = observability_powers(a, c, length)
-    markov = np.concatenate([d[:, None], powers[:, :-1] @ b[:, None]], axis=1)
+    markov = markov_parameters(powers, b, d)
     resid = (r_yr[None] - causal_matmul(markov, r_ur[None])).reshape(length * n_y, n_r)
     flat = powers.reshape(length * n_y, model.order)
     # Truncated SVD: a delay's registers are nearly unobservable when its fractional part is near 0 or 1,

@@ -133,6 +133,13 @@ def observability_powers(a: np.ndarray, c: np.ndarray, count: int) -> np.ndarray
     return out
 
 
+def markov_parameters(powers: np.ndarray, b: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """``D, CB, CAB, …`` from ``powers = C Aⁱ`` (:func:`observability_powers`, ``(…, L, n_y, n)``), ``b (…, n, n_u)``
+    and ``d (…, n_y, n_u)``: the first ``L`` Markov parameters, ``(…, L, n_y, n_u)``."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        return np.concatenate([d[..., None, :, :], powers[..., :-1, :, :] @ b[..., None, :, :]], axis=-3)
+
+
 def _rfft_len(length: int) -> int:
     return sfft.next_fast_len(max(2 * length - 1, 1), real=True)
 

@@ -34,6 +34,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import scipy.fft as sfft
 import scipy.linalg
+import scipy.signal
 from scipy.optimize import linear_sum_assignment
 
 from servoid.core.correlation import Correlations
@@ -46,7 +47,7 @@ from servoid.core.physical import AUTO_TEMPLATES, characteristics, check_templat
 from servoid.core.resample import Resampling, group_blocks, jackknife, simultaneous_multiplier
 from servoid.core.sliding import WindowSums
 from servoid.core.subspace import (NO_DYNAMICS, Fit, Projection, check_excitation, default_columns, fit_order,
-                                   no_dynamics, observability_powers, project)
+                                   markov_parameters, no_dynamics, observability_powers, project)
 
 #: Horizons tried by the automatic structure selection (about ×1.4 apart).
 HORIZONS: tuple[int, ...] = (4, 6, 8, 11, 16, 22, 32, 45)
@@ -655,7 +656,7 @@ class Predictor:
         fit = _as_fit(model, n_r)
         with np.errstate(all="ignore"):
             powers = observability_powers(fit.a, fit.c, length)[0]  # (L, n_y, n)
-            markov = np.concatenate([fit.d, powers[:-1] @ fit.b[0]], axis=0)  # (L, n_y, n_u)
+            markov = markov_parameters(powers, fit.b[0], fit.d[0])  # (L, n_y, n_u)
             flat = powers.reshape(length * n_y, model.order)
             valid = bool(np.isfinite(markov).all() and np.isfinite(flat).all())
             if valid:
@@ -738,10 +739,8 @@ def excitation_reach(model: Model, reference_db: np.ndarray | None) -> dict:
 
 
 def _markov(model: Model, count: int) -> np.ndarray:
-    """``D, CB, CAB, …``: the first ``count`` Markov parameters, ``(count, n_y, n_u)``."""
-    with np.errstate(all="ignore"):
-        powers = observability_powers(model.a[None], model.c[None], max(count - 1, 0))[0]
-        return np.concatenate([model.d[None], powers @ model.b], axis=0)
+    """``model``'s first ``count`` Markov parameters, ``(count, n_y, n_u)``."""
+    return markov_parameters(observability_powers(model.a, model.c, count), model.b, model.d)
 
 
 def _arx_impulse(corr: Correlations, count: int) -> np.ndarray | None:
@@ -763,12 +762,9 @@ def _arx_impulse(corr: Correlations, count: int) -> np.ndarray | None:
     theta = scipy.linalg.lstsq(x, target, lapack_driver="gelsy", check_finite=False)[0]  # QR: 2/3 of an SVD's time
     if not np.isfinite(theta).all():
         return None
-    a, b = theta[:na], theta[na:]
-    h = np.zeros(count)
-    for t in range(count):
-        k = np.arange(1, min(na, t) + 1)
-        h[t] = (b[t] if t < nb else 0.0) - float(a[k - 1] @ h[t - k])
-    return h
+    impulse = np.zeros(count)
+    impulse[0] = 1.0
+    return scipy.signal.lfilter(theta[na:], np.r_[1.0, theta[:na]], impulse)
 
 
 def response_onset(model: Model, corr: Correlations) -> dict:
